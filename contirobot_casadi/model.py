@@ -1,0 +1,314 @@
+"""The symbolic model: every expression built once, as named ``casadi.Function`` objects.
+
+>>> from contirobot_casadi import RobotParams, build_model
+>>> model = build_model(RobotParams.paper())
+>>> model.fk([0.1, 0.0, 0.2, 0.0]).shape
+(6,)
+
+A :class:`Model` is data: integrators, controllers and code generation are
+functions of it and never change it.  Its functions take the physical
+parameters as the runtime vector ``p`` (:meth:`RobotParams.to_vector`); the
+numpy methods evaluate them at the model's own robot.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from . import dynamics as dyn
+from . import kinematics as kin
+from .parameters import N_TENDONS, RobotParams, SymbolicParams, n_params
+
+#: Gauss-Legendre points per section: the smallest order whose successor changes
+#: M and G of the default robot by < 1e-9 relative (tests/test_dynamics.py shows it).
+DEFAULT_N_QUAD = 6
+
+#: Tolerance on the IK chord residual, relative to the section length.
+IK_TOLERANCE = 1e-9
+
+
+def as_vector(name: str, value: object, size: int) -> np.ndarray:
+    """``value`` as a finite float vector of ``size`` entries, or a ``ValueError`` naming it."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a vector of {size} numbers, got {value!r}") from None
+    if arr.ndim > 1 and arr.squeeze().ndim <= 1:
+        arr = arr.reshape(-1)
+    if arr.ndim != 1 or arr.size != size:
+        raise ValueError(f"{name} must have shape ({size},), got shape {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.flatnonzero(~np.isfinite(arr))[0])
+        raise ValueError(f"{name}[{bad}] is not finite ({arr[bad]!r})")
+    return arr
+
+
+@dataclass(frozen=True)
+class Model:
+    """The symbolic PCC model of one robot structure.
+
+    Attributes
+    ----------
+    robot : RobotParams
+        The robot whose parameters the numpy methods use (and ``default_params`` returns).
+    n_quad : int
+        Gauss-Legendre points per section (structural).
+    functions : Mapping[str, casadi.Function]
+        Named functions; inputs are named ``q``, ``qd``, ``qdd``, ``tau``,
+        ``f_ext``, ``x``, ``f_tendon``, ``sigma``, ``p``.
+    """
+
+    robot: RobotParams
+    n_quad: int
+    functions: Mapping[str, ca.Function] = field(repr=False)
+
+    @property
+    def n_sections(self) -> int:
+        """Number of sections ``n``."""
+        return self.robot.n_sections
+
+    @property
+    def nq(self) -> int:
+        """Configuration size ``2n``."""
+        return 2 * self.n_sections
+
+    @property
+    def nx(self) -> int:
+        """Task-space size ``3n``."""
+        return 3 * self.n_sections
+
+    @property
+    def np(self) -> int:
+        """Runtime parameter vector size."""
+        return n_params(self.n_sections)
+
+    @property
+    def p(self) -> np.ndarray:
+        """The robot's runtime parameter vector."""
+        return self.robot.to_vector()
+
+    @property
+    def structure(self) -> dict:
+        """What fixes the generated code: sections, disks per section, quadrature order."""
+        return {"n_sections": self.n_sections, "disks": list(self.robot.disks),
+                "n_quad": self.n_quad}
+
+    @property
+    def structure_id(self) -> str:
+        """Short stable identity of :attr:`structure`, e.g. ``"n2_d5-5_q5"``."""
+        s = self.structure
+        return f"n{s['n_sections']}_d{'-'.join(map(str, s['disks']))}_q{s['n_quad']}"
+
+    def fingerprint(self) -> str:
+        """Hash of the expressions of all functions (changes if the model code changes)."""
+        h = hashlib.sha256()
+        for name in sorted(self.functions):
+            h.update(name.encode())
+            h.update(self.functions[name].serialize().encode())
+        return h.hexdigest()
+
+    # ----------------------------------------------------------------- numpy API
+    def _call(self, name: str, *args: np.ndarray) -> list[np.ndarray]:
+        out = self.functions[name](*args, self.p)
+        outs = out if isinstance(out, (tuple, list)) else [out]
+        return [np.array(o) for o in outs]
+
+    def _q(self, q: object) -> np.ndarray:
+        return as_vector("q", q, self.nq)
+
+    def _qd(self, qd: object) -> np.ndarray:
+        return as_vector("qd", qd, self.nq)
+
+    def _f(self, f_ext: object) -> np.ndarray:
+        return np.zeros(self.nx) if f_ext is None else as_vector("f_ext", f_ext, self.nx)
+
+    def fk(self, q: Sequence[float]) -> np.ndarray:
+        """Section end points ``X`` (3n,) [m] at configuration ``q`` (2n,) [rad]."""
+        return self._call("fk", self._q(q))[0].ravel()
+
+    def jacobian(self, q: Sequence[float]) -> np.ndarray:
+        """``J = dX/dq`` (3n, 2n) [m/rad]."""
+        return self._call("jacobian", self._q(q))[0]
+
+    def jacobian_dot(self, q: Sequence[float], qd: Sequence[float]) -> np.ndarray:
+        """``Jdot = sum_k dJ/dq_k qd_k`` (3n, 2n) [m/(rad s)]."""
+        return self._call("jacobian_dot", self._q(q), self._qd(qd))[0]
+
+    def ik_residual(self, x: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Configuration (2n,) and per-section chord residual (n,) [m] for end points ``x`` (3n,)."""
+        q, res = self._call("ik", as_vector("x", x, self.nx))
+        return q.ravel(), res.ravel()
+
+    def ik(self, x: Sequence[float], tol: float = IK_TOLERANCE) -> np.ndarray:
+        """Inverse kinematics: ``q`` (2n,) with ``theta_i >= 0`` whose end points are ``x``.
+
+        Raises
+        ------
+        ValueError
+            If a section's end point is not reachable by an inextensible section
+            (chord residual above ``tol`` times the section length).
+        """
+        q, res = self.ik_residual(x)
+        for i, r in enumerate(res):
+            length = self.robot.sections[i].length
+            if abs(r) > tol * length:
+                raise ValueError(
+                    f"x is not reachable: section {i} end point is {r:+.3e} m off the chord "
+                    f"that an inextensible {length} m section can have (theta = "
+                    f"{math.degrees(q[2 * i]):.3f} deg)")
+        return q
+
+    def tendon_lengths(self, q: Sequence[float]) -> np.ndarray:
+        """Secondary-backbone lengths ``L_ij`` (3n,) [m], section-major."""
+        return self._call("tendon_lengths", self._q(q))[0].ravel()
+
+    def tendon_to_tau(self, q: Sequence[float], f_tendon: Sequence[float]) -> np.ndarray:
+        """Generalised forces ``tau = -(dL/dq)^T f`` (2n,) [N m] from tendon forces (3n,) [N]."""
+        f = as_vector("f_tendon", f_tendon, N_TENDONS * self.n_sections)
+        return self._call("tendon_to_tau", self._q(q), f)[0].ravel()
+
+    def backbone_points(self, q: Sequence[float], n_points: int = 20) -> np.ndarray:
+        """Points along the backbone, base to tip, for drawing: (n * (n_points - 1) + 1, 3) [m].
+
+        Each section is sampled at ``n_points`` equally spaced arc lengths,
+        the shared end points counted once; the first row is the base (origin).
+        """
+        if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) \
+                or n_points < 2:
+            raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
+        sig = np.linspace(0.0, 1.0, int(n_points))
+        fmap = self.functions["backbone"].map(int(n_points))
+        pts = np.array(fmap(self._q(q), np.tile(sig, (self.n_sections, 1)), self.p))
+        # pts is (3n, n_points): section i in rows 3i..3i+2.
+        rows = [np.zeros((1, 3))]
+        for i in range(self.n_sections):
+            rows.append(pts[3 * i:3 * i + 3, 1:].T)
+        return np.vstack(rows)
+
+    def mass_matrix(self, q: Sequence[float]) -> np.ndarray:
+        """Generalised inertia ``M(q)`` (2n, 2n)."""
+        return self._call("mass_matrix", self._q(q))[0]
+
+    def coriolis_matrix(self, q: Sequence[float], qd: Sequence[float]) -> np.ndarray:
+        """Christoffel Coriolis matrix ``C(q, qd)`` (2n, 2n)."""
+        return self._call("coriolis_matrix", self._q(q), self._qd(qd))[0]
+
+    def gravity(self, q: Sequence[float]) -> np.ndarray:
+        """``G(q) = dPE/dq`` (2n,) [N m]: gravity and backbone elasticity."""
+        return self._call("gravity", self._q(q))[0].ravel()
+
+    def kinetic_energy(self, q: Sequence[float], qd: Sequence[float]) -> float:
+        """Kinetic energy [J]."""
+        return self._call("kinetic_energy", self._q(q), self._qd(qd))[0].item()
+
+    def potential_energy(self, q: Sequence[float]) -> float:
+        """Potential energy [J] (elastic plus gravitational; zero-point at the base)."""
+        return self._call("potential_energy", self._q(q))[0].item()
+
+    def forward_dynamics(self, q: Sequence[float], qd: Sequence[float], tau: Sequence[float],
+                         f_ext: Sequence[float] | None = None) -> np.ndarray:
+        """``qdd = M^-1 (tau - C qd - G - D qd - J^T f_ext)`` (2n,) [rad/s^2].
+
+        ``f_ext`` (3n,) [N] is the force each section end applies to the environment.
+        """
+        return self._call("forward_dynamics", self._q(q), self._qd(qd),
+                          as_vector("tau", tau, self.nq), self._f(f_ext))[0].ravel()
+
+    def inverse_dynamics(self, q: Sequence[float], qd: Sequence[float], qdd: Sequence[float],
+                         f_ext: Sequence[float] | None = None) -> np.ndarray:
+        """``tau = M qdd + C qd + G + D qd + J^T f_ext`` (2n,) [N m]."""
+        return self._call("inverse_dynamics", self._q(q), self._qd(qd),
+                          as_vector("qdd", qdd, self.nq), self._f(f_ext))[0].ravel()
+
+
+def _function(name: str, inputs: dict[str, ca.SX], outputs: dict[str, ca.SX]) -> ca.Function:
+    """A Function with named inputs/outputs, outputs common-subexpression-eliminated."""
+    outs = [ca.cse(o) for o in outputs.values()]
+    return ca.Function(name, list(inputs.values()), outs, list(inputs), list(outputs))
+
+
+def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) -> Model:
+    """Build every symbolic function of the robot's structure once.
+
+    Parameters
+    ----------
+    robot : RobotParams, optional
+        The robot (default :meth:`RobotParams.paper`).  Its number of sections
+        and disks fix the structure; its physical values become the default
+        ``p`` of the numpy methods.
+    n_quad : int
+        Gauss-Legendre points per section (>= 2).
+
+    Returns
+    -------
+    Model
+    """
+    robot = RobotParams.paper() if robot is None else robot
+    if not isinstance(robot, RobotParams):
+        raise ValueError(f"robot must be a RobotParams, got {robot!r}")
+    if isinstance(n_quad, bool) or not isinstance(n_quad, (int, np.integer)) or n_quad < 2:
+        raise ValueError(f"n_quad must be an integer >= 2, got {n_quad!r}")
+    n = robot.n_sections
+    nq, nx = 2 * n, 3 * n
+    q = ca.SX.sym("q", nq)
+    qd = ca.SX.sym("qd", nq)
+    qdd = ca.SX.sym("qdd", nq)
+    tau = ca.SX.sym("tau", nq)
+    f_ext = ca.SX.sym("f_ext", nx)
+    x = ca.SX.sym("x", nx)
+    f_tendon = ca.SX.sym("f_tendon", N_TENDONS * n)
+    sigma = ca.SX.sym("sigma", n)
+    p = ca.SX.sym("p", n_params(n))
+    pv = SymbolicParams(p, n)
+    samples = dyn.ArcSamples.build(robot.disks, int(n_quad))
+
+    xk = kin.forward_kinematics(q, pv)
+    jac = ca.jacobian(xk, q)
+    jac_dot = ca.jtimes(jac, q, qd)
+    q_ik, res_ik = kin.inverse_kinematics(x, pv)
+    lengths = kin.tendon_lengths(q, pv)
+    frames = kin.section_frames(q, pv)
+    backbone = ca.vertcat(*[kin.point_on_section(q, pv, i, sigma[i] * pv.section(i).length,
+                                                 frames) for i in range(n)])
+    lumped = dyn.lumped_inertia(q, pv, samples)
+    m = dyn.mass_matrix(q, lumped)
+    c = dyn.coriolis_matrix(q, qd, lumped)
+    c_qd = dyn.coriolis_vector(q, qd, lumped)
+    g = dyn.gravity_vector(q, pv, lumped)
+    pe = dyn.potential_energy(q, pv, samples)
+    ke = dyn.kinetic_energy(q, qd, pv, samples)
+    d_qd = ca.mtimes(dyn.damping_matrix(pv), qd)
+    bias = c_qd + g + d_qd + ca.mtimes(jac.T, f_ext)
+    qdd_fd = dyn.cholesky_solve(m, tau - bias)
+    tau_id = ca.mtimes(m, qdd) + bias
+
+    fns = [
+        _function("fk", {"q": q, "p": p}, {"x": xk}),
+        _function("jacobian", {"q": q, "p": p}, {"J": jac}),
+        _function("jacobian_dot", {"q": q, "qd": qd, "p": p}, {"Jdot": jac_dot}),
+        _function("ik", {"x": x, "p": p}, {"q": q_ik, "residual": res_ik}),
+        _function("tendon_lengths", {"q": q, "p": p}, {"l": lengths}),
+        _function("tendon_to_tau", {"q": q, "f_tendon": f_tendon, "p": p},
+                  {"tau": -ca.mtimes(ca.jacobian(lengths, q).T, f_tendon)}),
+        _function("backbone", {"q": q, "sigma": sigma, "p": p}, {"points": backbone}),
+        _function("mass_matrix", {"q": q, "p": p}, {"M": m}),
+        _function("coriolis_matrix", {"q": q, "qd": qd, "p": p}, {"C": c}),
+        _function("coriolis", {"q": q, "qd": qd, "p": p}, {"C_qd": c_qd}),
+        _function("gravity", {"q": q, "p": p}, {"G": g}),
+        _function("kinetic_energy", {"q": q, "qd": qd, "p": p}, {"T": ke}),
+        _function("potential_energy", {"q": q, "p": p}, {"V": pe}),
+        _function("forward_dynamics", {"q": q, "qd": qd, "tau": tau, "f_ext": f_ext, "p": p},
+                  {"qdd": qdd_fd}),
+        _function("inverse_dynamics", {"q": q, "qd": qd, "qdd": qdd, "f_ext": f_ext, "p": p},
+                  {"tau": tau_id}),
+        ca.Function("default_params", [], [ca.DM(robot.to_vector())], [], ["p"]),
+    ]
+    return Model(robot=robot, n_quad=int(n_quad),
+                 functions=MappingProxyType({f.name(): f for f in fns}))

@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+
+from contirobot_casadi import RobotParams, SectionParams, build_model
+
+
+@pytest.fixture(scope="session")
+def model2():
+    """The default two-section robot (the paper's)."""
+    return build_model(RobotParams.paper())
+
+
+@pytest.fixture(scope="session", params=[1, 2, 3], ids=lambda n: f"n{n}")
+def model_n(request):
+    """One, two and three sections; the third with different section lengths and disks."""
+    n = request.param
+    secs = [SectionParams(), SectionParams(length=0.04, n_disks=3, pitch_radius=2.5e-3),
+            SectionParams(length=0.03, n_disks=4, disk_mass=1e-3)][:n]
+    return build_model(RobotParams(sections=tuple(secs), gravity=(9.81, 1.0, -2.0)))
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+def random_configs(rng, n_sections, count=6, with_zero=True):
+    """Random configurations plus the straight pose, theta = 1e-7 and a mixed one."""
+    nq = 2 * n_sections
+    qs = [rng.uniform(-1.5, 1.5, nq) for _ in range(count)]
+    if with_zero:
+        z = rng.uniform(-1.0, 1.0, nq)
+        z[0::2] = 0.0
+        tiny = z.copy()
+        tiny[0::2] = 1e-7
+        mixed = rng.uniform(-1.0, 1.0, nq)
+        mixed[0] = 0.0
+        qs += [z, tiny, mixed, np.zeros(nq)]
+    return qs

@@ -1,0 +1,153 @@
+import math
+
+import numpy as np
+import pytest
+from conftest import random_configs
+from tolerances import EXACT, FD, FD_STEP, assert_close
+
+from contirobot_casadi import RobotParams, SectionParams, build_model
+from contirobot_casadi.analytic import single_section_fk
+
+
+def central_diff(f, x, h=FD_STEP):
+    cols = []
+    for k in range(x.size):
+        e = np.zeros(x.size)
+        e[k] = h
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def test_single_section_closed_form():
+    m = build_model(RobotParams(sections=(SectionParams(length=0.08),)))
+    for th, ph in [(0.3, 0.0), (1.2, 0.7), (-0.9, 2.5), (3.0, -1.0)]:
+        assert np.allclose(m.fk([th, ph]), single_section_fk(0.08, th, ph), rtol=EXACT, atol=1e-16)
+    # Straight: the end point is on the z axis, whatever phi.
+    assert np.allclose(m.fk([0.0, 1.3]), [0, 0, 0.08], atol=1e-16)
+    # Half circle in the xz plane: tip at (2r, 0, 0), r = L/pi.
+    assert np.allclose(m.fk([math.pi, 0.0]), [2 * 0.08 / math.pi, 0, 0], atol=1e-16)
+
+
+def test_paper_points(model2):
+    # SPEC experiment B: x_d = X(20, 0, 40, 0 deg) = [0.0086, 0, 0.0490, 0.0401, 0, 0.0865] m.
+    x = model2.fk(np.radians([20, 0, 40, 0]))
+    assert np.allclose(x, [0.0086, 0, 0.0490, 0.0401, 0, 0.0865], atol=5e-5)
+    # SPEC experiment A, first wall (paper, in cm: [0.69, 0.69, 4.86, 2.51, 3.43, 8.5]).
+    # The paper truncates to 0.01 cm (3.4390 is printed 3.43); 0.69 against our 0.7001
+    # is its one entry off by more than that.
+    x = model2.fk(np.radians([23, 45, 40, 23])) * 100
+    assert np.all((x - [0.69, 0.69, 4.86, 2.51, 3.43, 8.5] >= 0)
+                  & (x - [0.69, 0.69, 4.86, 2.51, 3.43, 8.5] < 0.011))
+
+
+def test_two_sections_hand_worked():
+    # Section 1 bent 90 deg in the xz plane ends at (r, 0, r) pointing along +x;
+    # a straight section 2 continues along +x.
+    length = 0.05
+    m = build_model(RobotParams.uniform(2, SectionParams(length=length)))
+    r = length / (math.pi / 2)
+    assert np.allclose(m.fk([math.pi / 2, 0, 0, 0]), [r, 0, r, r + length, 0, r], atol=1e-16)
+    # Section 1 straight, section 2 bent 90 deg with phi = 90 deg: bends toward +y.
+    assert np.allclose(m.fk([0, 0, math.pi / 2, math.pi / 2]),
+                       [0, 0, length, 0, r, length + r], atol=1e-16)
+
+
+def test_jacobian_and_jdot_finite_differences(model_n, rng):
+    m = model_n
+    for q in random_configs(rng, m.n_sections):
+        jac = m.jacobian(q)
+        assert np.all(np.isfinite(jac))
+        assert_close(jac, central_diff(m.fk, q), FD, 'J')
+        qd = rng.normal(size=m.nq)
+        fd = (m.jacobian(q + FD_STEP * qd) - m.jacobian(q - FD_STEP * qd)) / (2 * FD_STEP)
+        assert_close(m.jacobian_dot(q, qd), fd, FD, 'Jdot')
+
+
+def test_exact_zero_is_smooth(model2):
+    # At theta = 0 every function equals the mean of its values at theta = +-h, to O(h^2):
+    # no kink, no jump, no NaN where the series branch takes over.
+    h = 1e-5
+    q0 = np.array([0.0, 0.4, 0.0, -0.3])
+    qd = np.array([0.3, -0.2, 0.5, 0.1])
+    funcs = {"fk": model2.fk, "J": model2.jacobian, "M": model2.mass_matrix,
+             "G": model2.gravity, "Jdot": lambda q: model2.jacobian_dot(q, qd),
+             "C": lambda q: model2.coriolis_matrix(q, qd)}
+    for k in (0, 2):
+        e = np.zeros(4)
+        e[k] = h
+        for name, f in funcs.items():
+            assert_close(f(q0), 0.5 * (f(q0 + e) + f(q0 - e)), 1e-8, name)
+
+
+def test_ik_inverts_fk(model_n, rng):
+    m = model_n
+    for _ in range(20):
+        q = np.empty(m.nq)
+        q[0::2] = rng.uniform(0.05, 3.0, m.n_sections)
+        q[1::2] = rng.uniform(-3.0, 3.0, m.n_sections)
+        assert np.allclose(m.ik(m.fk(q)), q, rtol=0, atol=1e-9)
+    for q in random_configs(rng, m.n_sections):  # negative and zero theta: another q, same x
+        x = m.fk(q)
+        assert np.allclose(m.fk(m.ik(x)), x, rtol=0, atol=1e-13)
+
+
+def test_ik_straight_returns_phi_zero(model2):
+    q = model2.ik(model2.fk([0.0, 0.0, 0.0, 0.0]))
+    assert np.array_equal(q, np.zeros(4))
+
+
+def test_ik_unreachable_is_an_error(model2):
+    # SPEC erratum 5: the paper's second wall vector is not reachable.
+    x = np.array([1.93, 1.93, 3.79, 4.6, 2.7, 4.74]) * 1e-2
+    q, res = model2.ik_residual(x)
+    assert abs(res[1]) > 1e-2  # section 2: a 2.9 cm chord where 4.9 cm is needed
+    with pytest.raises(ValueError, match="not reachable: section 0"):  # printed to 0.1 mm
+        model2.ik(x)
+    with pytest.raises(ValueError, match="not reachable: section 0"):
+        model2.ik([0.0, 0.0, 0.06, 0.0, 0.0, 0.1])  # longer than the section
+
+
+def test_tendon_lengths(model_n, rng):
+    m = model_n
+    for q in random_configs(rng, m.n_sections):
+        lengths = m.tendon_lengths(q).reshape(m.n_sections, 3)
+        for i, sec in enumerate(m.robot.sections):
+            assert np.allclose(lengths[i].mean(), sec.length, rtol=EXACT)
+        f = rng.uniform(0, 5, 3 * m.n_sections)
+        dl = central_diff(m.tendon_lengths, q)
+        assert_close(m.tendon_to_tau(q, f), -dl.T @ f, FD, 'tau from tendons')
+
+
+def test_tendon_lengths_closed_form(model2):
+    th1, ph1, th2, ph2 = 0.4, 0.3, 0.7, -0.5
+    lengths = model2.tendon_lengths([th1, ph1, th2, ph2])
+    rd, beta = 3e-3, 2 * math.pi / 3
+    expect = [0.05 - rd * th1 * math.cos(ph1 + j * beta) for j in range(3)] + \
+             [0.05 - rd * th2 * math.cos(ph1 + ph2 + j * beta) for j in range(3)]
+    assert np.allclose(lengths, expect, rtol=EXACT)
+
+
+def test_backbone_points(model2):
+    q = np.radians([30, 10, 50, 80])
+    pts = model2.backbone_points(q, 11)
+    assert pts.shape == (21, 3)
+    assert np.allclose(pts[0], 0) and np.allclose(pts[10], model2.fk(q)[:3])
+    assert np.allclose(pts[-1], model2.fk(q)[3:])
+    # Inextensible: the polyline is a little shorter than the arc, and close to it.
+    arc = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+    assert 0.0999 < arc <= 0.1
+    with pytest.raises(ValueError, match="n_points"):
+        model2.backbone_points(q, 1)
+
+
+@pytest.mark.parametrize("bad,msg", [
+    ([0.1, 0.2, 0.3], r"q must have shape \(4,\)"),
+    ([0.1, float("nan"), 0.3, 0.4], r"q\[1\] is not finite"),
+    ("abcd", "q must be a vector"),
+    (np.zeros((2, 2)), r"q must have shape \(4,\)"),
+])
+def test_bad_inputs(model2, bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        model2.fk(bad)
+    with pytest.raises(ValueError, match=msg):
+        model2.mass_matrix(bad)
