@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from types import MappingProxyType
 from typing import Mapping, Sequence
 
@@ -36,6 +37,9 @@ IK_TOLERANCE = 1e-9
 
 def as_vector(name: str, value: object, size: int) -> np.ndarray:
     """``value`` as a finite float vector of ``size`` entries, or a ``ValueError`` naming it."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,) \
+            and np.isfinite(value).all():
+        return value  # the common case, checked cheaply
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -89,10 +93,12 @@ class Model:
         """Runtime parameter vector size."""
         return n_params(self.n_sections)
 
-    @property
+    @cached_property
     def p(self) -> np.ndarray:
-        """The robot's runtime parameter vector."""
-        return self.robot.to_vector()
+        """The robot's runtime parameter vector (read-only)."""
+        p = self.robot.to_vector()
+        p.flags.writeable = False
+        return p
 
     @property
     def structure(self) -> dict:

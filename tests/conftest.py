@@ -37,3 +37,18 @@ def random_configs(rng, n_sections, count=6, with_zero=True):
         mixed[0] = 0.0
         qs += [z, tiny, mixed, np.zeros(nq)]
     return qs
+
+
+@pytest.fixture(scope="session")
+def compiled2(model2):
+    """The default robot's compiled library (built once, cached across sessions)."""
+    from contirobot_casadi.compiled import compile_model
+
+    return compile_model(model2)
+
+
+@pytest.fixture(scope="session")
+def compiled_n(model_n):
+    from contirobot_casadi.compiled import compile_model
+
+    return compile_model(model_n)

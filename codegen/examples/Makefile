@@ -1,0 +1,21 @@
+# Build the example C client against a generated library.
+#
+#   python build.py --out build/contirobot      # from the project root
+#   make -C codegen/examples BUILD=$(realpath build/contirobot)
+#   LD_LIBRARY_PATH=build/contirobot/lib codegen/examples/forward_dynamics_demo
+#
+# BUILD is the folder build.py wrote (include/, lib/, src/).  The rpath makes
+# the binary find the library without LD_LIBRARY_PATH.
+BUILD ?= ../../build/contirobot
+CC ?= cc
+CFLAGS ?= -O2 -Wall -Wextra -Werror -std=c99 -D_POSIX_C_SOURCE=199309L
+LDFLAGS ?=
+
+forward_dynamics_demo: forward_dynamics_demo.c $(BUILD)/include/contirobot.h
+	$(CC) $(CFLAGS) -I$(BUILD)/include $< -o $@ -L$(BUILD)/lib -lcontirobot \
+		-Wl,-rpath,$(abspath $(BUILD))/lib -lm $(LDFLAGS)
+
+clean:
+	rm -f forward_dynamics_demo
+
+.PHONY: clean

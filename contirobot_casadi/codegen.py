@@ -1,0 +1,365 @@
+"""Code generation (pure) and compilation (a separate step) of CasADi functions to C.
+
+``generate`` turns functions into C text and a documented header; it writes
+nothing.  ``build`` writes the sources, compiles one translation unit per
+function in parallel and links a shared library, cached by a hash of
+everything that determines the output::
+
+    DIR/include/<name>.h   DIR/lib/lib<name>.so   DIR/src/<name>_<function>.c
+
+Exported symbols follow CasADi's calling convention
+(``int <name>_<function>(const double** arg, double** res, long long* iw,
+double* w, int mem)`` plus ``_n_in``, ``_name_in``, ``_sparsity_in``,
+``_work`` ...).  All inputs and outputs are dense, column-major.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import casadi as ca
+
+#: What each model function computes, for the generated header.
+DESCRIPTIONS = {
+    "fk": "section end points X = [X_1; ...; X_n] [m]",
+    "jacobian": "task Jacobian J = dX/dq [m/rad]",
+    "jacobian_dot": "Jdot = sum_k dJ/dq_k qd_k",
+    "ik": "inverse kinematics: q (theta_i >= 0) and per-section chord residual [m] (0 = reachable)",
+    "tendon_lengths": "secondary-backbone lengths L_ij, section-major [m]",
+    "tendon_to_tau": "generalised forces tau = -(dL/dq)^T f_tendon [N m]",
+    "backbone": "point at arc-length fraction sigma_i of every section [m]",
+    "mass_matrix": "generalised inertia M(q)",
+    "coriolis_matrix": "Christoffel Coriolis matrix C(q, qd)",
+    "coriolis": "Coriolis and centrifugal vector C(q, qd) qd",
+    "gravity": "G(q) = dPE/dq: gravity and backbone elasticity [N m]",
+    "kinetic_energy": "kinetic energy [J]",
+    "potential_energy": "potential energy, elastic plus gravitational [J]",
+    "forward_dynamics": "qdd = M^-1 (tau - C qd - G - D qd - J^T f_ext) [rad/s^2]",
+    "inverse_dynamics": "tau = M qdd + C qd + G + D qd + J^T f_ext [N m]",
+    "default_params": "the default runtime parameter vector p of the robot the library was built for",
+}
+
+#: Compiler flags.  -O1 was measured against -O2/-O3 on the generated code:
+#: nearly all of the run-time speed at a fraction of the compile time
+#: (BENCHMARKS.md, "build").  The generated code is clean under strict
+#: warnings; only CasADi's fixed calling convention leaves parameters unused.
+DEFAULT_CFLAGS = ("-O1", "-fPIC", "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror",
+                  "-Wno-unused-parameter")
+
+
+@dataclass(frozen=True)
+class GeneratedCode:
+    """C sources and header of a library, as text.
+
+    Attributes
+    ----------
+    name : str
+        Library name: symbols are ``<name>_<function>``, the file ``lib<name>.so``.
+    sources : Mapping[str, str]
+        File name -> C source, one translation unit per function.
+    header : str
+        The documented header ``<name>.h``.
+    signatures : Mapping[str, dict]
+        Per function (short name): input and output names and shapes.
+    digest : str
+        SHA-256 of the sources, header and CasADi version.
+    """
+
+    name: str
+    sources: Mapping[str, str] = field(repr=False)
+    header: str = field(repr=False)
+    signatures: Mapping[str, dict] = field(repr=False)
+    digest: str = ""
+
+
+def _signature(f: ca.Function) -> dict:
+    return {"inputs": [(f.name_in(i), list(f.size_in(i))) for i in range(f.n_in())],
+            "outputs": [(f.name_out(i), list(f.size_out(i))) for i in range(f.n_out())]}
+
+
+def _rewrap(f: ca.Function, name: str) -> ca.Function:
+    """``f`` renamed, every output densified: C callers get plain column-major arrays."""
+    if f.is_a("SXFunction"):
+        args = f.sx_in()
+    else:
+        args = f.mx_in()
+    outs = f.call(args)
+    outs = [ca.densify(o) for o in outs]
+    return ca.Function(name, args, outs, f.name_in(), f.name_out())
+
+
+def _prototypes(sym: str) -> str:
+    return f"""int {sym}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int {sym}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w);
+casadi_int {sym}_n_in(void);
+casadi_int {sym}_n_out(void);
+const char* {sym}_name_in(casadi_int i);
+const char* {sym}_name_out(casadi_int i);
+const casadi_int* {sym}_sparsity_in(casadi_int i);
+const casadi_int* {sym}_sparsity_out(casadi_int i);
+int {sym}_checkout(void);
+void {sym}_release(int mem);
+void {sym}_incref(void);
+void {sym}_decref(void);
+"""
+
+
+def generate(functions: Mapping[str, ca.Function] | Iterable[ca.Function], name: str,
+             title: str = "", descriptions: Mapping[str, str] | None = None) -> GeneratedCode:
+    """Generate C for ``functions`` as library ``name`` (pure: nothing is written).
+
+    Parameters
+    ----------
+    functions : mapping name -> Function, or iterable of Functions
+        Each becomes ``<name>_<function name>`` in its own translation unit.
+    name : str
+        Library and symbol prefix (a C identifier).
+    title : str
+        One line for the header's comment (what the library is).
+    descriptions : mapping, optional
+        Per function, one line for the header (default :data:`DESCRIPTIONS`).
+    """
+    if not name.isidentifier():
+        raise ValueError(f"name must be a C identifier, got {name!r}")
+    fmap = dict(functions) if isinstance(functions, Mapping) else \
+        {f.name(): f for f in functions}
+    descriptions = DESCRIPTIONS if descriptions is None else descriptions
+    sources, sigs, decls = {}, {}, []
+    opts = {"with_header": False, "casadi_real": "double", "casadi_int": "long long int",
+            "verbose": False}
+    for short in sorted(fmap):
+        sym = f"{name}_{short}"
+        f = _rewrap(fmap[short], sym)
+        cg = ca.CodeGenerator(f"{sym}.c", opts)
+        cg.add(f)
+        sources[f"{sym}.c"] = cg.dump()
+        sig = _signature(f)
+        sigs[short] = sig
+        ins = ", ".join(f"{n} [{r}x{c}]" for n, (r, c) in sig["inputs"]) or "none"
+        outs = ", ".join(f"{n} [{r}x{c}]" for n, (r, c) in sig["outputs"])
+        desc = descriptions.get(short, short)
+        decls.append(f"/* {sym}: {desc}\n *   inputs:  {ins}\n *   outputs: {outs}\n */\n"
+                     + _prototypes(sym))
+    guard = f"{name.upper()}_H"
+    header = f"""/* {name}.h -- {title or 'generated by contirobot_casadi'}
+ *
+ * Generated by contirobot_casadi with CasADi {ca.__version__}; do not edit.
+ *
+ * Every function follows CasADi's C calling convention:
+ *   - query the work sizes once with <f>_work(&n_arg, &n_res, &n_iw, &n_w);
+ *   - pass arg[i] = pointer to input i, res[j] = pointer to output j
+ *     (dense, column-major; a NULL output is skipped), iw and w = work arrays
+ *     of those sizes, mem = 0;
+ *   - the return value is 0 on success.
+ * <f>_name_in(i) gives the name of input i (q, qd, tau, f_ext, p, ...), so
+ * the order is discoverable at run time.  The functions are reentrant given
+ * separate work arrays.
+ */
+#ifndef {guard}
+#define {guard}
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+#ifndef casadi_real
+#define casadi_real double
+#endif
+#ifndef casadi_int
+#define casadi_int long long int
+#endif
+
+{chr(10).join(decls)}
+#ifdef __cplusplus
+}} /* extern "C" */
+#endif
+
+#endif /* {guard} */
+"""
+    h = hashlib.sha256()
+    h.update(ca.__version__.encode())
+    h.update(header.encode())
+    for fname in sorted(sources):
+        h.update(fname.encode())
+        h.update(sources[fname].encode())
+    return GeneratedCode(name=name, sources=sources, header=header, signatures=sigs,
+                         digest=h.hexdigest())
+
+
+def generate_model(model, name: str = "contirobot") -> GeneratedCode:  # noqa: ANN001 - Model
+    """Generate the C library of every function of a :class:`~contirobot_casadi.model.Model`."""
+    title = (f"PCC continuum robot model, {model.n_sections} section(s), disks "
+             f"{list(model.robot.disks)}, {model.n_quad} quadrature points per section; "
+             f"q is {model.nq}x1, X is {model.nx}x1, p is {model.np}x1")
+    return generate(model.functions, name, title)
+
+
+# --------------------------------------------------------------------------- build
+class CompilerNotFound(RuntimeError):
+    """No C compiler on this machine (set CC or install gcc/clang)."""
+
+
+def find_compiler() -> str:
+    """The C compiler to use: ``$CC``, else ``cc``, ``gcc`` or ``clang`` on PATH."""
+    env = os.environ.get("CC")
+    candidates = [env] if env else ["cc", "gcc", "clang"]
+    for c in candidates:
+        path = shutil.which(c) if c else None
+        if path:
+            return path
+    raise CompilerNotFound(
+        "no C compiler found (looked for " + (f"CC={env!r}" if env else "cc, gcc, clang")
+        + "); install gcc or clang, or set CC")
+
+
+def _compiler_id(cc: str) -> str:
+    try:
+        out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
+        return (out.stdout.splitlines() or [cc])[0]
+    except (OSError, subprocess.SubprocessError):
+        return cc
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """Where a built library is and what building it cost.
+
+    Attributes
+    ----------
+    out_dir, library, header : Path
+        The build folder, ``lib/lib<name>.so`` and ``include/<name>.h``.
+    cached : bool
+        True if an up-to-date build was found and nothing was compiled.
+    seconds : float
+        Wall time of :func:`build` [s].
+    key : str
+        The cache key (sources, compiler, flags).
+    """
+
+    out_dir: Path
+    library: Path
+    header: Path
+    cached: bool
+    seconds: float
+    key: str
+
+
+def default_cache_dir() -> Path:
+    """``$CONTIROBOT_CACHE`` or ``~/.cache/contirobot_casadi``."""
+    env = os.environ.get("CONTIROBOT_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "contirobot_casadi"
+
+
+def _sha256_file(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _atomic_write(path: Path, data: str | bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
+
+
+def _cache_valid(out: Path, name: str, key: str) -> bool:
+    manifest = out / "manifest.json"
+    lib = out / "lib" / f"lib{name}.so"
+    try:
+        info = json.loads(manifest.read_text())
+        return info.get("key") == key and lib.is_file() and _sha256_file(lib) == info.get("sha256")
+    except (OSError, ValueError):
+        return False
+
+
+def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
+          cflags: Sequence[str] = DEFAULT_CFLAGS, jobs: int | None = None,
+          force: bool = False) -> BuildResult:
+    """Write ``code`` under ``out_dir`` and compile it to ``lib/lib<name>.so``.
+
+    Parameters
+    ----------
+    code : GeneratedCode
+        From :func:`generate`.
+    out_dir : path, optional
+        Build folder (default: ``<cache dir>/<name>-<key>``).
+    cflags : sequence of str
+        Compiler flags for every translation unit.
+    jobs : int, optional
+        Parallel compiler processes (default: the number of cores).
+    force : bool
+        Rebuild even if an up-to-date build is there.
+
+    Notes
+    -----
+    The build is cached by a hash of the sources, the CasADi version, the
+    compiler and the flags; a second call is near-instant.  A build folder is
+    locked while it is built, objects are compiled in a private temporary
+    folder and every file is moved into place atomically, so concurrent
+    builds of the same library do not corrupt each other.  A manifest with
+    the library's SHA-256 detects a broken or stale cache, which is rebuilt.
+
+    Raises
+    ------
+    CompilerNotFound
+        If no C compiler is available.
+    RuntimeError
+        If compilation fails (with the compiler's message).
+    """
+    t0 = time.perf_counter()
+    cc = find_compiler()
+    h = hashlib.sha256()
+    for part in (code.digest, _compiler_id(cc), " ".join(cflags)):
+        h.update(part.encode())
+        h.update(b"\0")
+    key = h.hexdigest()
+    out = Path(out_dir) if out_dir is not None else default_cache_dir() / f"{code.name}-{key[:16]}"
+    out.mkdir(parents=True, exist_ok=True)
+    lib = out / "lib" / f"lib{code.name}.so"
+    header = out / "include" / f"{code.name}.h"
+    with open(out / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not force and _cache_valid(out, code.name, key):
+            return BuildResult(out, lib, header, True, time.perf_counter() - t0, key)
+        for fname, text in code.sources.items():
+            _atomic_write(out / "src" / fname, text)
+        _atomic_write(header, code.header)
+        with tempfile.TemporaryDirectory(dir=out, prefix=".build-") as tmp:
+            tmpd = Path(tmp)
+
+            def compile_one(fname: str) -> Path:
+                obj = tmpd / (fname[:-2] + ".o")
+                cmd = [cc, *cflags, "-c", str(out / "src" / fname), "-o", str(obj)]
+                r = subprocess.run(cmd, capture_output=True, text=True)
+                if r.returncode != 0:
+                    raise RuntimeError(f"compiling {fname} failed:\n{' '.join(cmd)}\n{r.stderr}")
+                return obj
+
+            workers = jobs or os.cpu_count() or 1
+            # Largest sources first, so the longest compile starts at once.
+            order = sorted(code.sources, key=lambda f: -len(code.sources[f]))
+            with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+                objs = list(pool.map(compile_one, order))
+            tmp_lib = tmpd / lib.name
+            cmd = [cc, "-shared", *[str(o) for o in objs], "-o", str(tmp_lib), "-lm"]
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"linking {lib.name} failed:\n{' '.join(cmd)}\n{r.stderr}")
+            lib.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(tmp_lib, lib)
+        manifest = {"key": key, "sha256": _sha256_file(lib), "name": code.name,
+                    "casadi": ca.__version__, "compiler": _compiler_id(cc),
+                    "cflags": list(cflags), "functions": dict(code.signatures)}
+        _atomic_write(out / "manifest.json", json.dumps(manifest, indent=1))
+    return BuildResult(out, lib, header, False, time.perf_counter() - t0, key)
