@@ -1,0 +1,137 @@
+"""Fixed-step integrators as CasADi functions, for code generation.
+
+Each builder turns a right-hand side ``F(t, s, u, P) -> ds/dt`` (``u`` an input
+held over the step, ``P`` parameters) into a step function on the augmented
+state ``ts = [t; s]``::
+
+    step(ts, u, P, h) -> ts_next
+
+built from MX calls to ``F`` (and to its Jacobian), so the generated C calls
+the right-hand side as a function instead of inlining it at every stage.
+:func:`multistep` then folds many steps into one function (a C loop).
+
+Methods
+-------
+``rk4``
+    Classical explicit Runge-Kutta, order 4.  Stable only for ``h |lambda| < 2.8``:
+    the paper's compliance loop needs ``h < ~8e-5 s``.
+``sdirk3``
+    Alexander's 3-stage, order-3, L-stable, stiffly accurate SDIRK.  Each
+    stage is solved by simplified Newton iterations on ``I - h gamma dF/ds``
+    evaluated once per step (the CasADi-derived Jacobian) and inverted once
+    per step by a QR factorisation; ``newton_iters`` iterations per stage.
+``euler``
+    Implicit (backward) Euler, order 1, L-stable; the same Newton machinery.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+
+# Alexander (1977): gamma is the root of x^3 - 3x^2 + 3x/2 - 1/6 in (1/6, 1/2).
+_G = 0.43586652150845899942
+_SDIRK3_A = ((_G, 0.0, 0.0),
+             ((1 - _G) / 2, _G, 0.0),
+             (-(6 * _G ** 2 - 16 * _G + 1) / 4, (6 * _G ** 2 - 20 * _G + 5) / 4, _G))
+_SDIRK3_C = (_G, (1 + _G) / 2, 1.0)
+
+#: Integrators by name, with their order.
+METHODS = {"rk4": 4, "sdirk3": 3, "euler": 1}
+
+
+def _check(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"unknown integrator {method!r}; choose one of {sorted(METHODS)}")
+
+
+def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 2,
+                  name: str = "step") -> ca.Function:
+    """One fixed step of ``method`` for ``rhs(t, s, u, P)``.
+
+    Parameters
+    ----------
+    rhs : casadi.Function
+        ``(t, s, u, P) -> sdot``.
+    method : str
+        One of :data:`METHODS`.
+    newton_iters : int
+        Simplified-Newton iterations per implicit stage (>= 1).
+
+    Returns
+    -------
+    casadi.Function
+        ``step(ts, u, P, h) -> ts_next`` with ``ts = [t; s]``.
+    """
+    _check(method)
+    if isinstance(newton_iters, bool) or not isinstance(newton_iters, int) or newton_iters < 1:
+        raise ValueError(f"newton_iters must be an integer >= 1, got {newton_iters!r}")
+    ns = rhs.size1_in(1)
+    ts = ca.MX.sym("ts", ns + 1)
+    u = ca.MX.sym("u", rhs.sparsity_in(2))
+    prm = ca.MX.sym("P", rhs.sparsity_in(3))
+    h = ca.MX.sym("h")
+    t, s = ts[0], ts[1:]
+
+    def f(ti: ca.MX, si: ca.MX) -> ca.MX:
+        return rhs(ti, si, u, prm)
+
+    if method == "rk4":
+        k1 = f(t, s)
+        k2 = f(t + h / 2, s + h / 2 * k1)
+        k3 = f(t + h / 2, s + h / 2 * k2)
+        k4 = f(t + h, s + h * k3)
+        s_next = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    else:
+        a_tab, c_tab = ((_SDIRK3_A, _SDIRK3_C) if method == "sdirk3" else (((1.0,),), (1.0,)))
+        gamma = a_tab[0][0]
+        t_s, s_s, u_s, p_s = (ca.SX.sym("t"), ca.SX.sym("s", ns),
+                              ca.SX.sym("u", rhs.sparsity_in(2)),
+                              ca.SX.sym("P", rhs.sparsity_in(3)))
+        jac = ca.Function("rhs_jac", [t_s, s_s, u_s, p_s],
+                          [ca.cse(ca.jacobian(rhs(t_s, s_s, u_s, p_s), s_s))])
+        w = ca.MX.eye(ns) - h * gamma * jac(t, s, u, prm)
+        w_inv = ca.solve(w, ca.MX.eye(ns), "qr")  # one factorisation per step
+        ks: list[ca.MX] = []
+        for i, row in enumerate(a_tab):
+            base = s
+            for j in range(i):
+                base = base + h * row[j] * ks[j]
+            ti = t + c_tab[i] * h
+            # Predictor: the explicit part alone.  Extrapolating a stiff slope
+            # (h * f with |f| ~ 1e4) throws Newton far off at large steps.
+            y = base
+            for _ in range(newton_iters):
+                y = y - ca.mtimes(w_inv, y - base - h * gamma * f(ti, y))
+            k_i = (y - base) / (h * gamma)  # the stage slope consistent with y
+            ks.append(k_i)
+        s_next = s
+        for bj, kj in zip(a_tab[-1], ks):  # stiffly accurate: b = last row of A
+            s_next = s_next + h * bj * kj
+    # The next time is re-quantised to the step grid, so that thousands of steps do
+    # not drift off it (a wall that moves at t = 50 s moves at step 50 000 exactly).
+    t_next = (ca.floor(t / h + 0.5) + 1) * h
+    return ca.Function(name, [ts, u, prm, h], [ca.vertcat(t_next, s_next)],
+                       ["ts", "u", "P", "h"], ["ts_next"])
+
+
+def multistep(step: ca.Function, n_steps: int, name: str = "multistep") -> ca.Function:
+    """``n_steps`` steps of ``step`` in one function (a loop in the generated C).
+
+    Returns ``(ts, u, P, h) -> ts_next`` after ``n_steps`` steps.
+    """
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+        raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+    if n_steps == 1:
+        return step
+    ts, u, prm, h = (ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(4))
+    folded = step.fold(n_steps)
+    out = folded(ts, ca.repmat(u, 1, n_steps), ca.repmat(prm, 1, n_steps),
+                 ca.repmat(h, 1, n_steps))
+    return ca.Function(name, [ts, u, prm, h], [out], ["ts", "u", "P", "h"], ["ts_next"])
+
+
+def stability_limit_rk4(lam_max: float) -> float:
+    """Largest stable RK4 step [s] for the fastest real eigenvalue ``-lam_max`` [1/s]."""
+    return 2.785293563405282 / abs(lam_max) if lam_max else math.inf

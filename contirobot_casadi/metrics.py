@@ -1,0 +1,78 @@
+"""Performance metrics of a closed-loop run (SPEC, "Metrics to report for every run").
+
+Undefined metrics are ``None`` (``null`` in JSON), never a made-up number:
+without a desired force (experiment A) there is no overshoot, settling time or
+steady-state force error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: The settling band, relative to the target force.
+SETTLING_BAND = 0.02
+
+
+def settling_time(t: np.ndarray, y: np.ndarray, target: float, band: float = SETTLING_BAND
+                  ) -> float | None:
+    """First time after which ``y`` stays within ``band * |target|`` of ``target``.
+
+    ``None`` if it is outside the band at the last sample (it never settled).
+    """
+    outside = np.abs(y - target) > band * abs(target)
+    if outside[-1]:
+        return None
+    if not outside.any():
+        return float(t[0])
+    last = int(np.flatnonzero(outside)[-1])
+    return float(t[last + 1])
+
+
+def overshoot_pct(y: np.ndarray, target: float) -> float:
+    """``100 (max y - target) / target``, 0 if ``y`` never exceeds the target."""
+    return float(max(0.0, 100.0 * (np.max(y) - target) / target))
+
+
+def rms(v: np.ndarray) -> float:
+    """Root mean square over time of the Euclidean norm of the rows of ``v``."""
+    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else float("nan")
+
+
+def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
+    """Metrics of ``res`` for experiment ``exp``.
+
+    Keys: ``peak_force_N``, ``final_force_N`` (on ``exp.force_component``),
+    ``overshoot_pct`` and ``settling_time_s`` (2 % band) and ``ss_force_error_N``
+    (``F_d - F_final``) when there is a desired force; ``ss_position_error_m``
+    (B: contact-component position minus ``x_e + F_d/k_e``; A: final
+    ``|x - x_d|``); ``rms_path_error_m`` (RMS of ``|x - x_d|`` over the run, and
+    per phase); ``first_contact_s`` (first sample with any wall force > 0).
+    """
+    t, c = res.t, exp.force_component
+    f = res.f_ext[:, c]
+    err = res.x - res.x_d
+    m: dict = {"peak_force_N": float(np.max(f)), "final_force_N": float(f[-1])}
+    target = exp.force_target
+    if target is not None:
+        m["overshoot_pct"] = overshoot_pct(f, target)
+        m["settling_time_s"] = settling_time(t, f, target)
+        m["ss_force_error_N"] = float(target - f[-1])
+        wall = next(w for w in exp.walls if w.component == c)
+        x_goal = wall.position_at(t[-1]) + target / wall.stiffness
+        m["ss_position_error_m"] = float(res.x[-1, c] - x_goal)
+    else:
+        m["overshoot_pct"] = None
+        m["settling_time_s"] = None
+        m["ss_force_error_N"] = None
+        m["ss_position_error_m"] = float(np.linalg.norm(err[-1]))
+    m["rms_path_error_m"] = rms(err)
+    edges = [t[0], *exp.phases, t[-1] + 1e-9]
+    if exp.phases:
+        for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+            sel = (t >= a) & (t < b)
+            m[f"rms_path_error_phase{k + 1}_m"] = rms(err[sel])
+    for w in exp.walls:
+        m[f"peak_force_component{w.component}_N"] = float(np.max(res.f_ext[:, w.component]))
+    contact = np.flatnonzero(np.any(res.f_ext[:, [w.component for w in exp.walls]] > 0, axis=1))
+    m["first_contact_s"] = float(t[contact[0]]) if contact.size else None
+    return m
