@@ -46,7 +46,8 @@ def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
     (``F_d - F_final``) when there is a desired force; ``ss_position_error_m``
     (B: contact-component position minus ``x_e + F_d/k_e``; A: final
     ``|x - x_d|``); ``rms_path_error_m`` (RMS of ``|x - x_d|`` over the run, and
-    per phase); ``first_contact_s`` (first sample with any wall force > 0).
+    per phase); ``first_contact_s`` (first sample with any wall force > 0);
+    ``contact_spike_N`` (:func:`contact_spike`).
     """
     t, c = res.t, exp.force_component
     f = res.f_ext[:, c]
@@ -75,4 +76,25 @@ def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
         m[f"peak_force_component{w.component}_N"] = float(np.max(res.f_ext[:, w.component]))
     contact = np.flatnonzero(np.any(res.f_ext[:, [w.component for w in exp.walls]] > 0, axis=1))
     m["first_contact_s"] = float(t[contact[0]]) if contact.size else None
+    m["contact_spike_N"] = contact_spike(t, f)
     return m
+
+
+#: Window after the first contact in which a force spike is looked for [s].
+SPIKE_WINDOW = 1.0
+
+
+def contact_spike(t: np.ndarray, f: np.ndarray, window: float = SPIKE_WINDOW) -> float | None:
+    """How far the force rises above where it is ``window`` s after first contact [N].
+
+    ``max(F on [t_c, t_c + window]) - F(t_c + window)``, ``t_c`` the first
+    sample with ``F > 0``; 0 for a force that only grows, ``None`` without contact.
+    """
+    on = np.flatnonzero(f > 0)
+    if on.size == 0:
+        return None
+    i0 = int(on[0])
+    i1 = int(np.searchsorted(t, t[i0] + window))
+    if i1 >= len(t):
+        return None
+    return float(max(0.0, np.max(f[i0:i1 + 1]) - f[i1]))

@@ -34,32 +34,44 @@ from .model import Model, as_vector
 
 @dataclass(frozen=True)
 class Reference:
-    """Desired task-space path ``x_d(t) = X(q_start + q_rate t)``.
+    """Desired task-space path ``x_d(t) = X(q_start + q_rate t) + offset``.
 
     Parameters
     ----------
     q_start : array (2n,)
         Configuration of the path at t = 0 [rad].
     q_rate : array (2n,)
-        Its rate [rad/s] (zeros: a fixed target).
+        Its rate [rad/s] (default zeros: a fixed target).
+    offset : array (3n,)
+        Added to the path [m] (default zeros); a nonzero offset puts the
+        target off the robot's reachable set, as a compliance set-point
+        behind a wall is.
     """
 
     q_start: tuple[float, ...]
     q_rate: tuple[float, ...] | None = None
+    offset: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         qs = np.asarray(self.q_start, dtype=float).ravel()
         rate = np.zeros_like(qs) if self.q_rate is None else \
             np.asarray(self.q_rate, dtype=float).ravel()
+        off = np.zeros(qs.size // 2 * 3) if self.offset is None else \
+            np.asarray(self.offset, dtype=float).ravel()
         if rate.shape != qs.shape:
             raise ValueError(f"Reference.q_rate must have {qs.size} entries, got {rate.size}")
-        if not (np.all(np.isfinite(qs)) and np.all(np.isfinite(rate))):
-            raise ValueError("Reference.q_start and q_rate must be finite")
+        if off.size != qs.size // 2 * 3:
+            raise ValueError(f"Reference.offset must have {qs.size // 2 * 3} entries, "
+                             f"got {off.size}")
+        if not (np.all(np.isfinite(qs)) and np.all(np.isfinite(rate))
+                and np.all(np.isfinite(off))):
+            raise ValueError("Reference.q_start, q_rate and offset must be finite")
         object.__setattr__(self, "q_start", tuple(qs.tolist()))
         object.__setattr__(self, "q_rate", tuple(rate.tolist()))
+        object.__setattr__(self, "offset", tuple(off.tolist()))
 
     def param_vector(self) -> np.ndarray:
-        return np.array(self.q_start + self.q_rate)
+        return np.array(self.q_start + self.q_rate + self.offset)
 
 
 @dataclass(frozen=True)
@@ -149,15 +161,15 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     t = ca.SX.sym("t")
     s = ca.SX.sym("s", 2 * nq + nz)
     q, qd, z = s[:nq], s[nq:2 * nq], s[2 * nq:]
-    sizes = [model.np, n_env, 2 * nq] + [gains[k].size for k in gains]
+    sizes = [model.np, n_env, 2 * nq + nx] + [gains[k].size for k in gains]
     prm = ca.SX.sym("P", int(sum(sizes)))
     parts = ca.vertsplit(prm, list(np.concatenate([[0], np.cumsum(sizes)]).astype(int)))
     p, env_p, ref_p = parts[0], parts[1], parts[2]
     g_sym = dict(zip(gains, parts[3:]))
 
     f_fun = model.functions["fk"]
-    q_path = ref_p[:nq] + ref_p[nq:] * t
-    x_d = f_fun(q_path, p)
+    q_path = ref_p[:nq] + ref_p[nq:2 * nq] * t
+    x_d = f_fun(q_path, p) + ref_p[2 * nq:]
     x = f_fun(q, p)
     f_ext = environment.force(x, t, env_p)
     ctx = ControlContext(model=model, t=t, q=q, qd=qd, z=z, p=p, f_ext=f_ext,
@@ -432,6 +444,9 @@ class SimulationDiverged(RuntimeError):
 
 
 def _progress(label: str, frac: float, t0: float, stream=sys.stderr) -> None:  # noqa: ANN001
+    """A bar redrawn in place on a terminal; elsewhere (logs, CI) one line at the end."""
+    if not (hasattr(stream, "isatty") and stream.isatty()) and frac < 1:
+        return
     width = 30
     done = int(width * frac)
     el = time.perf_counter() - t0

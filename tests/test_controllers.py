@@ -1,0 +1,104 @@
+"""Each controller against what its theory predicts."""
+import numpy as np
+import pytest
+from tolerances import assert_close
+
+from contirobot_casadi.analytic import compliance_steady_state
+from contirobot_casadi.controllers import (Admittance, Compliance, Impedance, ImpedanceForce,
+                                           PositionControl)
+from contirobot_casadi.environment import Environment, Wall
+from contirobot_casadi.experiments import default_model, run_experiment
+from contirobot_casadi.simulation import (Reference, SimOptions, build_loop, compile_loop,
+                                          simulate)
+
+
+def _run(controller, env, ref, q0, t_final, options=SimOptions(dt=2e-3, log_dt=0.05)):
+    loop = build_loop(default_model(), controller, env, ref)
+    return simulate(compile_loop(loop, options), t_final, loop.initial_state(q0))
+
+
+def test_compliance_rest_against_a_wall_matches_eqs_13_14():
+    # Build a set-point whose equilibrium is exact: at q_ss the desired point sits
+    # F/k_p behind the tip along x and the wall F/k_e in front of it, so that
+    # k_p (x_d - x) = F_e componentwise; then SPEC's x_ss and F_ss must hold.
+    model = default_model()
+    q_ss = np.radians([25.0, 30.0, 35.0, 20.0])
+    x_ss = model.fk(q_ss)
+    k_p, k_e, force, c = 40.0, 1e4, 0.2, 3
+    offset = np.zeros(6)
+    offset[c] = force / k_p
+    x_e = x_ss[c] - force / k_e
+    env = Environment((Wall(c, (x_e,), stiffness=k_e),))
+    ref = Reference(q_start=q_ss, offset=offset)
+    res = _run(Compliance(Kp=k_p, Kv=20.0), env, ref, q_ss + [0.02, -0.02, 0.01, 0.02], 15.0)
+    x_pred, f_pred = compliance_steady_state(k_p, k_e, x_ss[c] + offset[c], x_e)
+    assert abs(res.qd[-1]).max() < 1e-6  # at rest
+    assert res.x[-1, c] == pytest.approx(x_pred, abs=1e-9)
+    assert res.f_ext[-1, c] == pytest.approx(f_pred, rel=1e-5)
+    assert_close(res.x[-1], x_ss, 1e-6, "x at rest")
+
+
+def test_impedance_tracks_in_free_motion():
+    target = np.radians([30.0, 20.0, 40.0, -30.0])
+    res = _run(Impedance(Kd=50.0, Dd=150.0, Md=10.0), Environment(),
+               Reference(q_start=target), np.radians([10.0, 0.0, 20.0, 0.0]), 30.0)
+    x_d = default_model().fk(target)
+    err = np.linalg.norm(res.x - x_d, axis=1)
+    assert err[0] > 1e-2 and err[-1] < 1e-5  # from 3 cm away to the target
+    # In free motion the task error obeys the target impedance M_d e'' + D_d e' + K_d e = 0:
+    # its slow pole, (-D_d + sqrt(D_d^2 - 4 M_d K_d)) / (2 M_d), sets the late decay rate.
+    slow = (-150.0 + np.sqrt(150.0 ** 2 - 4 * 10.0 * 50.0)) / (2 * 10.0)
+    i20, i30 = np.searchsorted(res.t, 20.0), np.searchsorted(res.t, 30.0)
+    rate = np.log(err[i30] / err[i20]) / (res.t[i30] - res.t[i20])
+    assert rate == pytest.approx(slow, rel=0.02)
+    assert np.all(res.f_ext == 0)
+
+
+def test_position_control_tracks_in_free_motion():
+    target = np.radians([40.0, 10.0, 30.0, 60.0])
+    res = _run(PositionControl(Kp=100.0, Kv=20.0), Environment(), Reference(q_start=target),
+               np.radians([20.0, 0.0, 20.0, 0.0]), 5.0)
+    assert np.linalg.norm(res.x[-1] - default_model().fk(target)) < 1e-8
+
+
+def test_explicit_impedance_force_settles_on_the_desired_force():
+    res = run_experiment("B", "impedance_force")
+    assert res.f_ext[-1, 3] == pytest.approx(0.5, rel=0.02)  # in the 2 % band, no integrator
+    assert res.metrics["settling_time_s"] < 2.0
+
+
+@pytest.mark.slow
+def test_admittance_has_no_steady_state_error():
+    res = run_experiment("B", "admittance", duration=150.0, log_dt=0.1)
+    assert res.f_ext[-1, 3] == pytest.approx(0.5, abs=1e-4)
+    assert res.z[-1, 0] > 0  # the integral carries the force
+
+
+def test_admittance_composes_any_inner_controller():
+    adm = Admittance(inner=PositionControl(Kp=100.0, Kv=20.0))
+    assert "inner.Kp" in adm.gains(6) and adm.n_states == 2
+    res = run_experiment("B", adm, duration=3.0)
+    assert res.metrics["first_contact_s"] is not None and res.f_ext[-1, 3] > 0.1
+    with pytest.raises(ValueError, match="stateless"):
+        Admittance(inner=Admittance())
+
+
+@pytest.mark.parametrize("ctrl,msg", [
+    (Compliance(Kp=[1.0, 2.0]), "gain Kp must be a scalar, a vector of 6"),
+    (Compliance(Kv=-1.0), "gain Kv must be finite and >= 0"),
+    (Impedance(Md=0.0), "gain Md must be > 0"),
+    (Impedance(Kd=np.ones((6, 6))), "diagonal 6x6"),
+    (ImpedanceForce(force=float("nan")), "force must be a finite number"),
+])
+def test_bad_gains(ctrl, msg):
+    with pytest.raises(ValueError, match=msg):
+        ctrl.gains(6)
+
+
+def test_force_controller_needs_a_wall_on_its_component():
+    with pytest.raises(ValueError, match="needs a wall on component 3"):
+        build_loop(default_model(), ImpedanceForce(), Environment((Wall(0, (0.01,)),)),
+                   Reference(q_start=np.zeros(4)))
+    with pytest.raises(ValueError, match="component = 7, but the task space has 6"):
+        build_loop(default_model(), ImpedanceForce(component=7), Environment(),
+                   Reference(q_start=np.zeros(4)))

@@ -1,0 +1,132 @@
+"""The compiled fixed-step loop against CVODES, divergence, options, results."""
+import numpy as np
+import pytest
+from tolerances import SIM_FORCE, SIM_POSITION
+
+from contirobot_casadi.experiments import PAPER_RUNS, run_experiment, setup
+from contirobot_casadi.simulation import (SimOptions, SimResult, SimulationDiverged,
+                                          compile_loop, reference_solution, simulate)
+
+ALL_RUNS = [(e, c) for e, cs in PAPER_RUNS.items() for c in cs]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("exp,ctrl", ALL_RUNS)
+def test_default_settings_match_tight_cvodes(exp, ctrl):
+    res = run_experiment(exp, ctrl)
+    e, loop, opt, _ = setup(exp, ctrl)
+    ref = reference_solution(loop, e.duration, loop.initial_state(e.q0), opt.log_dt, tol=1e-10)
+    assert ref.t.shape == res.t.shape and np.allclose(ref.t, res.t, atol=1e-9)
+    dx = np.abs(ref.x - res.x).max()
+    df = np.abs(ref.f_ext - res.f_ext).max()
+    print(f"\n{exp} {ctrl}: max |dx| = {dx:.2e} m, max |dF| = {df:.2e} N "
+          f"({res.meta['method']}, dt = {res.meta['dt']})")
+    assert dx < SIM_POSITION and df < SIM_FORCE
+
+
+def test_walls_of_experiment_a_met_and_left_at_the_right_times():
+    res = run_experiment("A", "compliance")
+    e, *_ = setup("A", "compliance")
+    for w in e.walls:
+        c = w.component
+        x_e = np.array([w.position_at(t) for t in res.t])
+        touching = res.f_ext[:, c] > 0
+        assert np.array_equal(touching, res.x[:, c] > x_e)  # force exactly where it presses
+        before = (res.t > 45) & (res.t < 50)
+        after = (res.t >= 50) & (res.t < 60)
+        assert touching[before].all() and not touching[after].any()  # left at 50 s
+        assert touching[res.t > 90].all()  # met again by the moved wall
+        first = res.t[np.argmax(touching)]
+        assert 20 < first < 35
+
+
+def test_diverging_run_reports_time_state_and_keeps_partial_result():
+    with pytest.raises(SimulationDiverged) as info:
+        run_experiment("A", "compliance", method="rk4", dt=1e-3, duration=5.0, log_dt=0.01)
+    err = info.value
+    assert "diverged after t =" in str(err) and "rk4" in str(err)
+    assert np.isfinite(err.state).all() and err.time < 5.0
+    part = err.partial
+    assert isinstance(part, SimResult) and part.t[-1] == pytest.approx(err.time)
+    assert np.isfinite(part.q).all() and len(part.t) >= 1
+
+
+def test_rk4_below_its_stability_limit_agrees_with_sdirk3():
+    a = run_experiment("B", "impedance_force", method="rk4", dt=2e-5, duration=0.3)
+    b = run_experiment("B", "impedance_force", duration=0.3)
+    assert np.abs(a.x - b.x).max() < 1e-6
+
+
+def test_compiled_and_virtual_machine_agree():
+    a = run_experiment("B", "admittance", duration=0.3)
+    b = run_experiment("B", "admittance", duration=0.3, compiled=False)
+    assert not b.meta["compiled"] and a.meta["compiled"]
+    assert np.allclose(a.x, b.x, rtol=1e-10, atol=1e-14)
+    assert np.allclose(a.z, b.z, rtol=1e-10, atol=1e-14)
+
+
+def test_gain_change_needs_no_rebuild():
+    a = run_experiment("B", "impedance_force", duration=0.5)
+    b = run_experiment("B", "impedance_force", duration=0.5, Dd=20.0)
+    assert not np.allclose(a.x, b.x)
+    assert b.meta["gains"]["Dd"] == [20.0] * 6
+    e, loop, opt, _ = setup("B", "impedance_force", Dd=20.0)
+    assert compile_loop(loop, opt).build.cached  # the same library serves both
+
+
+def test_sampled_data_control():
+    # Zero-order hold at 5 kHz stays close to continuous-time control; at 1 kHz the
+    # hold destabilises the inner compliance loop, whose fastest closed-loop mode is
+    # a few thousand 1/s on this robot (the bending-plane inertia is tiny near the
+    # straight pose).  Both are what a real digital controller would see.
+    kw = dict(duration=1.0, dt=1e-4)
+    cont = run_experiment("B", "admittance", **kw)
+    fast = run_experiment("B", "admittance", control_rate=5000.0, **kw)
+    assert fast.meta["control_rate"] == 5000.0
+    assert np.abs(fast.f_ext[:, 3] - cont.f_ext[:, 3]).max() < 1e-3
+    assert 0 < np.abs(fast.x - cont.x).max() < 1e-4
+    with pytest.raises(SimulationDiverged, match="admittance"):
+        run_experiment("B", "admittance", control_rate=1000.0, **kw)
+
+
+@pytest.mark.parametrize("kw,msg", [
+    ({"dt": 0.0}, "dt must be > 0"),
+    ({"dt": -1e-3}, "dt must be > 0"),
+    ({"method": "rk45"}, "unknown integrator 'rk45'"),
+    ({"log_dt": 1.25e-3}, "log_dt = 0.00125 s must be a whole multiple"),
+    ({"control_rate": 3000.0}, "must be a whole multiple"),
+    ({"duration": -1.0}, "t_final must be > 0"),
+    ({"Kq": 3.0}, "unknown override 'Kq'"),
+])
+def test_bad_run_arguments(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        run_experiment("B", "impedance_force", **kw)
+
+
+def test_unknown_controller_and_experiment():
+    with pytest.raises(ValueError, match="unknown controller 'pid'"):
+        run_experiment("B", "pid")
+    with pytest.raises(ValueError, match="unknown experiment 'C'"):
+        run_experiment("C", "compliance")
+
+
+def test_result_files_roundtrip(tmp_path):
+    res = run_experiment("B", "impedance_force", duration=0.2)
+    back = SimResult.load_npz(res.save_npz(tmp_path / "r.npz"))
+    for k in SimResult.SERIES:
+        assert np.array_equal(getattr(back, k), getattr(res, k))
+    assert back.metrics == res.metrics and back.meta["controller"] == "impedance_force"
+    lines = res.save_csv(tmp_path / "r.csv").read_text().splitlines()
+    assert lines[0].startswith("t,q_0,q_1,q_2,q_3,qd_0") and len(lines) == len(res.t) + 1
+    fig = res.plot()
+    assert fig.axes[0].get_ylabel() == "position [mm]"
+    assert fig.axes[1].get_ylabel() == "contact force [N]"
+
+
+def test_simulate_checks_its_inputs():
+    e, loop, opt, _ = setup("B", "impedance_force")
+    cl = compile_loop(loop, opt)
+    with pytest.raises(ValueError, match=r"s0 must have shape \(8,\)"):
+        simulate(cl, 0.1, np.zeros(5))
+    with pytest.raises(ValueError, match="params must have"):
+        simulate(cl, 0.1, loop.initial_state(e.q0), np.zeros(3))
