@@ -36,19 +36,33 @@ def _series(u: ca.SX, first_factorial: int) -> ca.SX:
     return acc
 
 
+def arc_factors(u: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``(1 - cos u)/u``, ``sin(u)/u``, ``cos u`` and ``sin u``, smooth at u = 0.
+
+    All four come from one sine and one cosine of ``u/2`` (which the compiler
+    can fuse into one ``sincos``): ``1 - cos u = 2 sin^2(u/2)`` (no cancellation)
+    and ``sin u = 2 sin(u/2) cos(u/2)``.  Below :data:`SERIES_THRESHOLD` the
+    two ratios use their Taylor series, and the closed form is fed a safe
+    argument so that it never divides by zero (CasADi's ``if_else`` evaluates
+    both branches).
+    """
+    sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
+    sin_u, cos_u = 2.0 * sh * ch, 1.0 - 2.0 * sh * sh
+    small = ca.fabs(u) < SERIES_THRESHOLD
+    u_safe = ca.if_else(small, 1.0, u)
+    versine = ca.if_else(small, u * _series(u, 2), 2.0 * sh * sh / u_safe)
+    sinc_u = ca.if_else(small, _series(u, 1), sin_u / u_safe)
+    return versine, sinc_u, cos_u, sin_u
+
+
 def versine_over(u: ca.SX) -> ca.SX:
     """(1 - cos u) / u, smooth and exact at u = 0 (where it is 0)."""
-    small = ca.fabs(u) < SERIES_THRESHOLD
-    u_safe = ca.if_else(small, 1.0, u)  # the closed form never sees u = 0
-    closed = 2.0 * ca.sin(0.5 * u_safe) ** 2 / u_safe
-    return ca.if_else(small, u * _series(u, 2), closed)
+    return arc_factors(u)[0]
 
 
 def sinc(u: ca.SX) -> ca.SX:
     """sin(u) / u, smooth and exact at u = 0 (where it is 1)."""
-    small = ca.fabs(u) < SERIES_THRESHOLD
-    u_safe = ca.if_else(small, 1.0, u)
-    return ca.if_else(small, _series(u, 1), ca.sin(u_safe) / u_safe)
+    return arc_factors(u)[1]
 
 
 def rot_y(a: ca.SX) -> ca.SX:
@@ -86,8 +100,10 @@ def section_transform(theta: ca.SX, phi: ca.SX, length: ca.SX, s: ca.SX | float 
     s = length if s is None else s
     u = theta * s / length
     rz = rot_z(phi)
-    local = ca.vertcat(s * versine_over(u), 0, s * sinc(u))
-    return ca.mtimes(rz, rot_y(u)), ca.mtimes(rz, local)
+    f1, f2, c, sn = arc_factors(u)
+    local = ca.vertcat(s * f1, 0, s * f2)
+    ry = ca.vertcat(ca.horzcat(c, 0, sn), ca.horzcat(0, 1, 0), ca.horzcat(-sn, 0, c))
+    return ca.mtimes(rz, ry), ca.mtimes(rz, local)
 
 
 def section_frames(q: ca.SX, pv: SymbolicParams) -> list[tuple[ca.SX, ca.SX]]:

@@ -11,11 +11,17 @@ CC ?= cc
 CFLAGS ?= -O2 -Wall -Wextra -Werror -std=c99 -D_POSIX_C_SOURCE=199309L
 LDFLAGS ?=
 
+all: forward_dynamics_demo bench
+
 forward_dynamics_demo: forward_dynamics_demo.c $(BUILD)/include/contirobot.h
 	$(CC) $(CFLAGS) -I$(BUILD)/include $< -o $@ -L$(BUILD)/lib -lcontirobot \
 		-Wl,-rpath,$(abspath $(BUILD))/lib -lm $(LDFLAGS)
 
 clean:
-	rm -f forward_dynamics_demo
+	rm -f forward_dynamics_demo bench
 
 .PHONY: clean
+
+# The timing harness loads any generated library at run time (no header needed).
+bench: bench.c
+	$(CC) $(CFLAGS) $< -o $@ -ldl $(LDFLAGS)
