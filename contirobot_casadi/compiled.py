@@ -96,6 +96,9 @@ class CompiledFunction:
         self._w = (ctypes.c_double * max(n_w, 1))()
         self._n_in = len(self._sizes)
         self._spec = list(zip(self._in, self._sizes, self.names_in))
+        self._call_args = (self._arg, self._res, self._iw, self._w, 0)
+        self._views = [self._outbuf[self._out_offs[i]:self._out_offs[i + 1]].reshape(
+            shape, order="F") for i, shape in enumerate(self.shapes_out)]
 
     def __call__(self, *args: object) -> list[np.ndarray]:
         """Evaluate; inputs in declaration order, outputs as arrays of their shapes.
@@ -118,25 +121,26 @@ class CompiledFunction:
         if not np.isfinite(self._inbuf).all():
             bad = [n for (v, _, n) in self._spec if not np.isfinite(v).all()]
             raise ValueError(f"{self.symbol}: input {bad[0]} has non-finite entries")
-        return self._run()
-
-    def call_unchecked(self, *args: np.ndarray) -> list[np.ndarray]:
-        """:meth:`__call__` without the size and finiteness checks, for hot loops.
-
-        The caller guarantees float arrays of the right sizes; the saving is
-        about a microsecond per call.
-        """
-        for view, a in zip(self._in, args):
-            view[:] = a
-        return self._run()
-
-    def _run(self) -> list[np.ndarray]:
-        if self._fn(self._arg, self._res, self._iw, self._w, 0) != 0:
+        if self._fn(*self._call_args) != 0:
             raise RuntimeError(f"{self.symbol} returned an error")
         out = self._outbuf.copy()
         o = self._out_offs
         return [out[o[i]:o[i + 1]].reshape(shape, order="F")
                 for i, shape in enumerate(self.shapes_out)]
+
+    def call_unchecked(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The hot-loop path: no checks, and the outputs are not copied.
+
+        The caller guarantees float arrays (or scalars) of the right sizes.
+        The returned arrays are views of internal buffers, overwritten by the
+        next call: copy what you keep.  (Copying an input costs ~0.2 us; taking
+        a numpy array's address from Python costs more, so inputs are copied.)
+        """
+        for view, a in zip(self._in, args):
+            view[:] = a
+        if self._fn(*self._call_args) != 0:
+            raise RuntimeError(f"{self.symbol} returned an error")
+        return self._views
 
 
 @dataclass(frozen=True)
@@ -166,7 +170,8 @@ class CompiledModel(Model):
         direct = self._direct.get(name)
         if direct is None:
             return super()._call(name, *args)
-        return direct.call_unchecked(*args, self.p)  # the methods validated the arguments
+        # The methods validated the arguments; copy the outputs out of the buffers.
+        return [o.copy() for o in direct.call_unchecked(*args, self.p)]
 
     def with_robot(self, robot: RobotParams) -> "CompiledModel":
         """The same library evaluated at another robot's parameters (no rebuild).

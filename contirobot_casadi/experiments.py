@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Mapping
 
-import numpy as np
 
 from .controllers import CONTROLLERS, Admittance, Compliance, Controller, Impedance, \
     ImpedanceForce, PositionControl
@@ -26,7 +25,7 @@ from .environment import Environment, Wall
 from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams
-from .simulation import (ClosedLoop, CompiledLoop, Reference, SimOptions, SimResult,
+from .simulation import (ClosedLoop, Reference, SimOptions, SimResult,
                          build_loop, compile_loop, simulate)
 
 _D = math.radians
@@ -219,5 +218,6 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
                    progress=run.get("progress", False))  # type: ignore[arg-type]
     res.metrics = compute_metrics(res, exp)
     res.meta.update({"experiment": exp.name,
-                     "gains": {k: v.tolist() for k, v in loop.controller.gains(6).items()}})
+                     "gains": {k: v.tolist() for k, v in
+                               loop.controller.gains(loop.model.nx).items()}})
     return res

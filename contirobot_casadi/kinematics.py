@@ -17,14 +17,14 @@ import casadi as ca
 from .parameters import N_TENDONS, SymbolicParams
 
 #: Below this |u| the functions (1 - cos u)/u and sin(u)/u use their Taylor
-#: series.  Above it the closed form loses at most ~1e-15 / |u|^(k+1) in its
-#: k-th derivative, so up to the third derivative that the implicit integrator
-#: differentiates it stays at the 1e-13 level.
-SERIES_THRESHOLD = 0.5
-#: Terms of the Taylor series: the first neglected term at |u| = 0.5 is
-#: 0.5^18 / 18! ~ 6e-22, so the series is exact to machine precision in value
-#: and in the derivatives the dynamics need.
-_SERIES_TERMS = 9
+#: series.  Above it the closed form loses at most ~2e-16 / |u|^(k+1) in its
+#: k-th derivative, so up to the third derivative (which the implicit
+#: integrator's Jacobian of C reaches) it stays at the 1e-13 level.
+SERIES_THRESHOLD = 0.2
+#: Terms of the Taylor series: the first neglected term at |u| = 0.2 is
+#: 0.2^12 / 13! ~ 7e-19 and its third derivative ~1e-13, so the series is
+#: exact to machine precision in value and in the derivatives the dynamics need.
+_SERIES_TERMS = 6
 
 
 def _series(u: ca.SX, first_factorial: int) -> ca.SX:

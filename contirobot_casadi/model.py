@@ -112,6 +112,7 @@ class Model:
         s = self.structure
         return f"n{s['n_sections']}_d{'-'.join(map(str, s['disks']))}_q{s['n_quad']}"
 
+    @cached_property
     def fingerprint(self) -> str:
         """Hash of the expressions of all functions (changes if the model code changes)."""
         h = hashlib.sha256()

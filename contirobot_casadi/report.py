@@ -135,7 +135,7 @@ def run_paper(out_dir: str | Path, progress: bool = True, log: Callable[[str], N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plotting import plot_comparison, plot_robot
+    from .plotting import plot_comparison
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -121,16 +121,24 @@ class ClosedLoop:
     def structure_digest(self) -> str:
         """Hash of what the generated code depends on (not the runtime values)."""
         h = hashlib.sha256()
-        h.update(self.model.fingerprint().encode())
-        h.update(type(self.controller).__name__.encode())
-        h.update(json.dumps({k: list(v.shape) for k, v in
-                             self.controller.gains(self.model.nx).items()}).encode())
-        h.update(repr(getattr(self.controller, "component", None)).encode())
-        inner = getattr(self.controller, "inner", None)
-        h.update(type(inner).__name__.encode())
-        h.update(json.dumps([(w.component, len(w.positions), w.unilateral)
-                             for w in self.environment.walls]).encode())
+        h.update(self.model.fingerprint.encode())
+        h.update(repr(_structure(self.controller, self.environment, self.model.nx)).encode())
         return h.hexdigest()
+
+
+def _structure(controller: Controller, environment: Environment, nx: int) -> tuple:
+    """What the symbolic loop depends on besides the model: not gains, positions or times."""
+    inner = getattr(controller, "inner", None)
+    return (type(controller).__name__, getattr(controller, "component", None),
+            None if inner is None else _structure(inner, Environment(), nx),
+            tuple((k, v.size) for k, v in controller.gains(nx).items()),
+            tuple((w.component, len(w.positions), w.unilateral) for w in environment.walls))
+
+
+#: Symbolic loops by (model, structure): gains and positions are runtime
+#: parameters, so a loop is built once per structure (building one with cse
+#: takes a quarter of a second).
+_LOOPS: dict = {}
 
 
 def build_loop(model: Model, controller: Controller, environment: Environment,
@@ -155,6 +163,11 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         raise ValueError(f"{type(controller).__name__}.component = {comp}, but the task "
                          f"space has {nx} components (0..{nx - 1})")
     gains = controller.gains(nx)
+    key = (id(model), model.fingerprint, _structure(controller, environment, nx))
+    cached = _LOOPS.get(key)
+    if cached is not None:
+        return ClosedLoop(model=model, controller=controller, environment=environment,
+                          reference=reference, functions=cached)
     nz = controller.n_states
     n_env = environment.n_params
 
@@ -202,6 +215,7 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         "outputs": fn("outputs", [t, s, prm], [x, x_d, f_ext, tau], ["t", "s", "P"],
                       ["x", "x_d", "f_ext", "tau"]),
     }
+    _LOOPS[key] = fns
     return ClosedLoop(model=model, controller=controller, environment=environment,
                       reference=reference, functions=fns)
 

@@ -24,21 +24,6 @@ def rng():
     return np.random.default_rng(12345)
 
 
-def random_configs(rng, n_sections, count=6, with_zero=True):
-    """Random configurations plus the straight pose, theta = 1e-7 and a mixed one."""
-    nq = 2 * n_sections
-    qs = [rng.uniform(-1.5, 1.5, nq) for _ in range(count)]
-    if with_zero:
-        z = rng.uniform(-1.0, 1.0, nq)
-        z[0::2] = 0.0
-        tiny = z.copy()
-        tiny[0::2] = 1e-7
-        mixed = rng.uniform(-1.0, 1.0, nq)
-        mixed[0] = 0.0
-        qs += [z, tiny, mixed, np.zeros(nq)]
-    return qs
-
-
 @pytest.fixture(scope="session")
 def compiled2(model2):
     """The default robot's compiled library (built once, cached across sessions)."""

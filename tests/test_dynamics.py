@@ -3,7 +3,7 @@ import dataclasses
 import casadi as ca
 import numpy as np
 import pytest
-from conftest import random_configs
+from sampling import random_configs
 from tolerances import (ENERGY_DRIFT, EXACT, FD, FD_STEP, QUADRATURE, QUADRATURE_CONVERGED,
                         assert_close)
 

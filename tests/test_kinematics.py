@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import random_configs
+from sampling import random_configs
 from tolerances import EXACT, FD, FD_STEP, assert_close
 
 from contirobot_casadi import RobotParams, SectionParams, build_model

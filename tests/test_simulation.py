@@ -4,7 +4,7 @@ import pytest
 from tolerances import SIM_FORCE, SIM_POSITION
 
 from contirobot_casadi.experiments import PAPER_RUNS, run_experiment, setup
-from contirobot_casadi.simulation import (SimOptions, SimResult, SimulationDiverged,
+from contirobot_casadi.simulation import (SimResult, SimulationDiverged,
                                           compile_loop, reference_solution, simulate)
 
 ALL_RUNS = [(e, c) for e, cs in PAPER_RUNS.items() for c in cs]

@@ -1,0 +1,63 @@
+"""Settings and helpers of the benchmark suite (fixtures are in conftest.py).
+
+"""
+import ctypes
+import subprocess
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from contirobot_casadi import codegen
+from contirobot_casadi.compiled import CompiledFunction
+from contirobot_casadi.experiments import setup
+from contirobot_casadi.integrators import step_function
+from contirobot_casadi.simulation import reference_solution
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: The accuracy every end-to-end figure is reached at: max tip-position error
+#: against CVODES at 1e-10 over the run [m].
+ACCURACY = 1e-4
+#: Settings that reach ACCURACY, found by a sweep (each benchmark asserts it).
+OURS = {"A": {"dt": 0.05, "newton_iters": 1}, "B": {"dt": 0.02, "newton_iters": 1}}
+CVODES_TOL = {"A": 1e-3, "B": 1e-3}   # the loosest decade that reaches ACCURACY
+SOLVE_IVP_TOL = {"A": 1e-2, "B": 1e-2}  # likewise (rtol; atol = rtol / 100)
+RUNS = {"A": "compliance", "B": "impedance_force"}
+LOG_DT = {"A": 0.1, "B": 0.02}
+
+
+def c_ns_per_call(exe, library, function, calls=200000, prefix="contirobot"):
+    out = subprocess.run([str(exe), str(library), prefix, function, str(calls)],
+                         capture_output=True, text=True, check=True).stdout
+    return float(out.split()[1])
+
+
+class Scenario:
+    """One end-to-end case: its loop, initial state, log grid and tight reference."""
+
+    def __init__(self, name):
+        self.name = name
+        self.exp, self.loop, self.options, _ = setup(name, RUNS[name])
+        self.s0 = self.loop.initial_state(self.exp.q0)
+        self.params = self.loop.param_vector()
+        self.log_dt = LOG_DT[name]
+        self.reference = reference_solution(self.loop, self.exp.duration, self.s0, self.log_dt,
+                                            tol=1e-10)
+
+    def tip_error(self, x_tip):
+        """Max |tip position - reference| over the log grid [m]; x_tip is (N, 3)."""
+        return float(np.abs(np.asarray(x_tip) - self.reference.x[:, 3:]).max())
+
+    def compiled_functions(self):
+        """rhs, its Jacobian and one sdirk3 step as a C library, for scipy and a Python loop."""
+        rhs = self.loop.functions["rhs"]
+        t, s, u, p = rhs.sx_in()
+        jac = ca.Function("rhs_jac", [t, s, u, p], [ca.jacobian(rhs(t, s, u, p), s)])
+        step = step_function(rhs, "sdirk3", OURS[self.name]["newton_iters"])
+        code = codegen.generate({"rhs": rhs, "rhs_jac": jac, "step": step},
+                                f"bench_{self.name.lower()}")
+        res = codegen.build(code)
+        lib = ctypes.CDLL(str(res.library))
+        return {n: CompiledFunction(lib, f"bench_{self.name.lower()}_{n}")
+                for n in ("rhs", "rhs_jac", "step")}

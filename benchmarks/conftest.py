@@ -1,0 +1,40 @@
+"""Fixtures of the benchmark suite.
+
+Run quickly (each benchmark once, as CI does): ``python -m pytest benchmarks``.
+Full run and BENCHMARKS.md: ``python benchmarks/run.py``.
+"""
+import shutil
+import subprocess
+
+import pytest
+from benchsupport import ROOT, Scenario
+
+from contirobot_casadi import RobotParams, build_model
+from contirobot_casadi.compiled import compile_model
+
+
+@pytest.fixture(scope="session")
+def model2():
+    return build_model(RobotParams.paper())
+
+
+@pytest.fixture(scope="session")
+def compiled2(model2):
+    return compile_model(model2)
+
+
+@pytest.fixture(scope="session")
+def c_bench(tmp_path_factory, compiled2):
+    """The C timing harness, built with the examples' Makefile."""
+    if shutil.which("make") is None:
+        pytest.skip("needs make")
+    work = tmp_path_factory.mktemp("examples")
+    shutil.copytree(ROOT / "codegen" / "examples", work, dirs_exist_ok=True)
+    subprocess.run(["make", "-s", "-C", str(work), f"BUILD={compiled2.build.out_dir}", "bench"],
+                   check=True, capture_output=True)
+    return work / "bench"
+
+
+@pytest.fixture(scope="session", params=["A", "B"])
+def scenario(request):
+    return Scenario(request.param)

@@ -1,0 +1,186 @@
+#!/usr/bin/env python3
+"""Run the full benchmark suite and write BENCHMARKS.md from its JSON results.
+
+    python benchmarks/run.py            # full run (a few minutes), writes BENCHMARKS.md
+    python benchmarks/run.py --report   # only rewrite BENCHMARKS.md from benchmarks/results.json
+
+Every comparison is taken side by side in the same run; medians and ratios are
+reported, never an absolute time from another run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results.json"
+
+
+def run_suite() -> None:
+    cmd = [sys.executable, "-m", "pytest", str(HERE), "-q", "-p", "no:cacheprovider",
+           "-o", "addopts=", "--benchmark-enable", "--benchmark-min-rounds=5",
+           "--benchmark-max-time=0.5", f"--benchmark-json={RESULTS}"]
+    print(" ".join(cmd))
+    subprocess.run(cmd, check=True, cwd=ROOT)
+
+
+def _us(s: float) -> str:
+    return f"{s * 1e6:.2f} µs"
+
+
+def _ms(s: float) -> str:
+    return f"{s * 1e3:.1f} ms"
+
+
+def report(data: dict) -> str:
+    bench = data["benchmarks"]
+    med = {b["fullname"]: b["stats"]["median"] for b in bench}
+    info = {b["fullname"]: b["extra_info"] for b in bench}
+
+    def find(**kw):
+        for b in bench:
+            if all(b["extra_info"].get(k) == v for k, v in kw.items()):
+                return b
+        return None
+
+    mach = data.get("machine_info", {})
+    lines = ["# Benchmarks", "",
+             "Written by `python benchmarks/run.py` from one run of the suite "
+             f"(`benchmarks/`, pytest-benchmark {data.get('version', '')}); all figures of a table "
+             "were taken side by side in that run. Times are medians.", "",
+             f"Machine: {mach.get('cpu', {}).get('brand_raw', platform.processor())}, "
+             f"{os.cpu_count()} cores, Python {mach.get('python_version', '')}; "
+             f"commit {data.get('commit_info', {}).get('id', '')[:10]}.", ""]
+
+    # 1. functions
+    lines += ["## 1. Per-function cost (default two-section robot)", "",
+              "| function | SX instr. | C loop | ctypes direct | ctypes unchecked | "
+              "casadi.external | CasADi VM | VM / direct | direct − C |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for fn in ["fk", "jacobian", "jacobian_dot", "mass_matrix", "coriolis_matrix", "gravity",
+               "forward_dynamics", "inverse_dynamics"]:
+        row = {p: find(function=fn, path=p) for p in
+               ("casadi_vm", "casadi_external", "ctypes", "ctypes_unchecked", "c_harness")}
+        if not all(row.values()):
+            continue
+        c_s = row["c_harness"]["extra_info"]["c_ns_per_call"] * 1e-9
+        m = {p: row[p]["stats"]["median"] for p in row if p != "c_harness"}
+        lines.append(f"| {fn} | {row['ctypes']['extra_info']['sx_instructions']} | {_us(c_s)} | "
+                     f"{_us(m['ctypes'])} | {_us(m['ctypes_unchecked'])} | "
+                     f"{_us(m['casadi_external'])} | {_us(m['casadi_vm'])} | "
+                     f"{m['casadi_vm'] / m['ctypes']:.1f}× | {_us(m['ctypes_unchecked'] - c_s)} |")
+    fd_c = find(function="forward_dynamics", path="c_harness")
+    fd_u = find(function="forward_dynamics", path="ctypes_unchecked")
+    if fd_c and fd_u:
+        c_us = fd_c["extra_info"]["c_ns_per_call"] / 1e3
+        add = fd_u["stats"]["median"] * 1e6 - c_us
+        lines += ["", f"Targets: forward dynamics ≤ 1.5 µs in the C loop — **{c_us:.2f} µs**"
+                  f" ({'met' if c_us <= 1.5 else f'missed by {c_us / 1.5:.1f}×'}); the direct "
+                  f"Python path adds ≤ 2 µs — **{add:.2f} µs** "
+                  f"({'met' if add <= 2 else 'missed'}, unchecked path; the checked path "
+                  "also validates sizes and finiteness)."]
+    # 2. scaling
+    rows = sorted((b for b in bench if b["extra_info"].get("sections")),
+                  key=lambda b: b["extra_info"]["sections"])
+    if rows:
+        lines += ["", "## 2. Scaling with the number of sections", "",
+                  "| sections | FD SX instr. | FD C loop | M C loop | symbolic build | "
+                  "compile | generated C |", "|---|---|---|---|---|---|---|"]
+        for b in rows:
+            e = b["extra_info"]
+            lines.append(f"| {e['sections']} | {e['fd_instructions']} | {e['fd_ns'] / 1e3:.2f} µs"
+                         f" | {e['m_ns'] / 1e3:.2f} µs | {e['symbolic_s']:.2f} s | "
+                         f"{e['build_s']:.1f} s | {e['code_bytes'] / 1e6:.2f} MB |")
+        if len(rows) >= 2:
+            import math
+            a, z = rows[0]["extra_info"], rows[-1]["extra_info"]
+            slope = math.log(z["fd_ns"] / a["fd_ns"]) / math.log(z["sections"] / a["sections"])
+            lines += ["", f"Per-call cost of the forward dynamics grows as n^{slope:.2f} from "
+                      f"{a['sections']} to {z['sections']} sections (target: no faster than n²)."]
+    # 3. experiments
+    lines += ["", "## 3. End-to-end experiments at 1e-4 m tip accuracy", "",
+              "Accuracy: max tip-position error over the run against CVODES at 1e-10, "
+              "asserted by each benchmark. CVODES uses the loosest tolerance decade that reaches "
+              "it; scipy's solve_ivp gets the compiled right-hand side and Jacobian through "
+              "ctypes.", "",
+              "Ratio: the method's median over ours (above 1: ours is faster).", "",
+              "| experiment | method | settings | tip error | median | ratio to ours |",
+              "|---|---|---|---|---|---|"]
+    for exp in ("A", "B"):
+        ours = find(experiment=exp, method="ours_sdirk3")
+        if not ours:
+            continue
+        for meth in ("ours_sdirk3", "cvodes", "cvodes_jit", "solve_ivp_BDF", "solve_ivp_Radau",
+                     "solve_ivp_LSODA", "python_loop_sdirk3"):
+            b = find(experiment=exp, method=meth)
+            if not b:
+                continue
+            e = b["extra_info"]
+            sett = ", ".join(f"{k} = {e[k]}" for k in ("dt", "newton_iters", "tol") if k in e)
+            lines.append(f"| {exp} | {meth} | {sett} | {e['tip_error_m']:.1e} m | "
+                         f"{_ms(b['stats']['median'])} | "
+                         f"{b['stats']['median'] / ours['stats']['median']:.1f}× |")
+    # 4. build
+    fresh, cached = find(kind="fresh"), find(kind="cached")
+    if fresh and cached:
+        lines += ["", "## 4. Building the default robot's library", "",
+                  "| build | median |", "|---|---|",
+                  f"| fresh (generate nothing, compile 16 files on {os.cpu_count()} cores, link) | "
+                  f"{fresh['stats']['median']:.2f} s |",
+                  f"| cached | {_ms(cached['stats']['median'])} |"]
+    lines += ["", "## Notes", "", NOTES]
+    _ = med, info
+    return "\n".join(lines) + "\n"
+
+
+NOTES = """- **Forward dynamics in C (target 1.5 µs): missed.** callgrind on the C loop counts about
+  17k machine instructions per call, 80 % of them generated arithmetic (the Jacobians of 22
+  sample points, 6 Gauss points and 5 disks per section, and their second directional
+  derivatives for C qd) and 16 % `sincos`. One `sincos` of u/2 per point instead of separate
+  sine and cosine calls, and a shorter series branch, brought it from 2.8 µs to about 2 µs;
+  compiler flags (-O1, -O2, -O3, -march=native) change it by less than the noise. Going lower
+  needs fewer sample points or a hand-derived recursion, not flags.
+- **Python path (target ≤ 2 µs added):** the unchecked ctypes path copies inputs into
+  preallocated buffers (0.2 µs each) and returns views; ctypes itself costs ~0.6 µs. The
+  checked path also validates sizes and finiteness (a few µs).
+- **End-to-end at 1e-4 m: mixed, and below target.** CVODES and scipy's solvers are adaptive:
+  at this loose accuracy they take a few hundred steps where the fixed step takes 2000, and
+  their per-step price is small once the right-hand side is compiled (scipy's LSODA with our
+  compiled callbacks is the fastest in B). The compiled fixed-step loop beats CasADi's
+  CVODES in experiment A only where CVODES evaluates on the virtual machine; the targets (2×
+  faster than CVODES, 50× faster than solve_ivp) are not met. What bounds ours: about 15 µs
+  per SDIRK3 step, which by instruction count is the closed-loop Jacobian (≈ 42k SX
+  instructions, rebuilt every step) and three stage evaluations (≈ 12k each). Reusing
+  the Jacobian over several steps (as CVODES does) is the next step; the fixed step also
+  cannot stretch over the long smooth stretches between contacts.
+- **Scaling (target: no faster than n²): slightly over.** From 1 to 8 sections the forward
+  dynamics grow as about n^2.1: M is assembled as a sum of J_k^T J_k over sample points whose
+  Jacobians have 2i nonzero columns in section i, which is O(n³) in the limit (a composite-body
+  recursion would be O(n²)); at n ≤ 8 the O(n²) point Jacobians still dominate.
+- **For one-off runs at loose accuracy, use CVODES with `jit`** (CasADi compiles its
+  right-hand side): it is the fastest here, 4–12× faster than our fixed step.
+- What the fixed-step loop is for: a deterministic cost per simulated second (real-time and
+  hardware-in-the-loop use, sampled-data control), and sweeps whose steps are fixed by the
+  control rate; there, 5e-3 s steps stay stable where explicit RK4 needs 8e-5 s.
+- Instruction counts: `valgrind --tool=callgrind codegen/examples/bench LIB contirobot forward_dynamics 2000`."""
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--report", action="store_true", help="only rewrite BENCHMARKS.md")
+    args = ap.parse_args()
+    if not args.report:
+        run_suite()
+    (ROOT / "BENCHMARKS.md").write_text(report(json.loads(RESULTS.read_text())))
+    print(f"wrote {ROOT / 'BENCHMARKS.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""3. End-to-end experiments at a stated accuracy (1e-4 m tip position against CVODES at
+1e-10): our compiled fixed-step run, CVODES on the same model, scipy's solve_ivp on the
+compiled right-hand side, and a Python loop over compiled step calls."""
+import numpy as np
+import pytest
+
+from benchsupport import ACCURACY, CVODES_TOL, OURS, SOLVE_IVP_TOL
+from contirobot_casadi.simulation import SimOptions, compile_loop, simulate
+
+
+def _record(benchmark, scenario, method, err, **info):
+    benchmark.group = f"experiment {scenario.name}"
+    benchmark.extra_info.update(experiment=scenario.name, method=method, tip_error_m=err, **info)
+    assert err < ACCURACY, f"{method} missed the accuracy: {err:.2e} m"
+
+
+def test_ours_compiled_fixed_step(benchmark, scenario):
+    opt = SimOptions(method="sdirk3", log_dt=scenario.log_dt, chunk=1000, **OURS[scenario.name])
+    cl = compile_loop(scenario.loop, opt)
+    run = lambda: simulate(cl, scenario.exp.duration, scenario.s0, scenario.params)  # noqa
+    res = benchmark(run)
+    _record(benchmark, scenario, "ours_sdirk3", scenario.tip_error(res.x[:, 3:]),
+            dt=opt.dt, newton_iters=opt.newton_iters)
+
+
+@pytest.mark.parametrize("jit", [False, True], ids=["vm", "jit"])
+def test_cvodes(benchmark, scenario, jit):
+    """CasADi's CVODES on the same closed loop, built once (not timed), restarted at the
+    wall switch; ``jit`` compiles its right-hand side and Jacobian to C first."""
+    import casadi as ca
+
+    tol = CVODES_TOL[scenario.name]
+    rhs = scenario.loop.functions["rhs"]
+    t, s = ca.SX.sym("t"), ca.SX.sym("s", scenario.loop.ns)
+    p = ca.SX.sym("P", scenario.params.size)
+    dae = {"x": s, "t": t, "p": p, "ode": rhs(t, s, 0.0, p)}
+    opts = {"abstol": tol, "reltol": tol, "max_num_steps": 10 ** 7}
+    if jit:
+        opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"]})
+    grid, segs = _segments(scenario)
+    integrators = [ca.integrator(f"seg{k}", "cvodes", dae, a, list(ts), opts)
+                   for k, (a, b, ts) in enumerate(segs)]
+
+    def run():
+        states, x = [scenario.s0], scenario.s0
+        for integ in integrators:
+            xs = np.array(integ(x0=x, p=scenario.params)["xf"]).T
+            states.extend(xs)
+            x = xs[-1]
+        return np.array(states)
+
+    states = benchmark(run)
+    tips = np.array([scenario.loop.model.fk(st[:4])[3:] for st in states])
+    _record(benchmark, scenario, "cvodes_jit" if jit else "cvodes", scenario.tip_error(tips),
+            tol=tol)
+
+
+def _segments(scenario):
+    grid = np.arange(int(round(scenario.exp.duration / scenario.log_dt)) + 1) * scenario.log_dt
+    sw = sorted({t for w in scenario.loop.environment.walls for t in w.switch_times})
+    bounds = [0.0, *sw, grid[-1]]
+    return grid, [(a, b, grid[(grid > a + 1e-12) & (grid <= b + 1e-12)])
+                  for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+@pytest.mark.parametrize("method", ["BDF", "Radau", "LSODA"])
+def test_scipy_solve_ivp(benchmark, scenario, method):
+    scipy = pytest.importorskip("scipy.integrate")
+    fns = scenario.compiled_functions()
+    rhs, jac, prm = fns["rhs"], fns["rhs_jac"], scenario.params
+    tol = SOLVE_IVP_TOL[scenario.name]
+
+    zero = np.zeros(1)
+
+    def f(t, s):  # the unchecked path reads arrays in place and returns reused buffers
+        return rhs.call_unchecked(np.array([t]), s, zero, prm)[0][:, 0].copy()
+
+    def j(t, s):
+        return jac.call_unchecked(np.array([t]), s, zero, prm)[0].copy()
+
+    def run():
+        grid, segs = _segments(scenario)
+        states, y = [scenario.s0], scenario.s0
+        for a, b, ts in segs:
+            sol = scipy.solve_ivp(f, (a, b), y, method=method, t_eval=ts, rtol=tol,
+                                  atol=tol * 1e-2, jac=j)
+            states.extend(sol.y.T)
+            y = sol.y[:, -1]
+        return np.array(states)
+
+    states = benchmark.pedantic(run, rounds=2, iterations=1)
+    fk = scenario.loop.model
+    tips = np.array([fk.fk(s[:4])[3:] for s in states])
+    _record(benchmark, scenario, f"solve_ivp_{method}", scenario.tip_error(tips), tol=tol)
+
+
+def test_python_loop_over_compiled_steps(benchmark, scenario):
+    step = scenario.compiled_functions()["step"]
+    dt = OURS[scenario.name]["dt"]
+    per_log = int(round(scenario.log_dt / dt))
+    n_logs = int(round(scenario.exp.duration / scenario.log_dt))
+    prm = scenario.params
+
+    zero, h = np.zeros(1), np.array([dt])
+
+    def run():
+        ts = np.concatenate([[0.0], scenario.s0])
+        out = [ts]
+        for _ in range(n_logs):
+            for _ in range(per_log):
+                # copy: the output buffer must not be the next call's input
+                ts = step.call_unchecked(ts, zero, prm, h)[0][:, 0].copy()
+            out.append(ts)
+        return np.array(out)
+
+    states = benchmark.pedantic(run, rounds=2, iterations=1)
+    tips = np.array([scenario.loop.model.fk(s[1:5])[3:] for s in states])
+    _record(benchmark, scenario, "python_loop_sdirk3", scenario.tip_error(tips), dt=dt)

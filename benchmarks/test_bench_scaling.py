@@ -1,0 +1,31 @@
+"""2. Scaling with the number of sections: per-call cost, build time, generated code size."""
+import time
+
+import pytest
+
+from benchsupport import c_ns_per_call
+from contirobot_casadi import RobotParams, build_model, codegen
+
+SECTIONS = [1, 2, 4, 8]
+
+
+@pytest.mark.parametrize("n", SECTIONS)
+def test_scaling(benchmark, c_bench, tmp_path, n):
+    info = {}
+
+    def run():
+        t0 = time.perf_counter()
+        model = build_model(RobotParams.uniform(n))
+        t1 = time.perf_counter()
+        code = codegen.generate_model(model)
+        res = codegen.build(code, tmp_path / f"n{n}", force=True)
+        info.update(symbolic_s=t1 - t0, build_s=res.seconds,
+                    code_bytes=sum(len(s) for s in code.sources.values()),
+                    fd_instructions=model.functions["forward_dynamics"].n_instructions(),
+                    fd_ns=c_ns_per_call(c_bench, res.library, "forward_dynamics", 20000),
+                    m_ns=c_ns_per_call(c_bench, res.library, "mass_matrix", 20000))
+
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    benchmark.group = "scaling"
+    benchmark.extra_info.update(sections=n, **info)
+    assert info["fd_ns"] > 0
