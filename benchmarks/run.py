@@ -131,7 +131,8 @@ def report(data: dict) -> str:
     if fresh and cached:
         lines += ["", "## 4. Building the default robot's library", "",
                   "| build | median |", "|---|---|",
-                  f"| fresh (generate nothing, compile 16 files on {os.cpu_count()} cores, link) | "
+                  f"| fresh: compile the 16 generated files in parallel on {os.cpu_count()} cores, "
+                  f"link (generation not included) | "
                   f"{fresh['stats']['median']:.2f} s |",
                   f"| cached | {_ms(cached['stats']['median'])} |"]
     lines += ["", "## Notes", "", NOTES]

@@ -118,8 +118,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="contirobot",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Multi-section tendon-driven continuum robots (PCC) in CasADi: compiled "
-        "kinematics and dynamics, and the force-control comparison of Mira et al.")
+        "kinematics and dynamics, and the force-control comparison of Mira et al.",
+        epilog="""examples:
+  contirobot paper --out out/paper          both experiments, all four controllers:
+                                            metrics.json, metrics.md, figures
+  contirobot simulate -e A -c impedance -g Kd=80 --dt 2e-3 --out out/a
+  contirobot simulate -e B -c admittance -g k_ai=2 --duration 30
+  contirobot simulate -e B -c impedance_force --control-rate 5000 --dt 1e-4
+  contirobot build --out build/contirobot   the C library: include/, lib/, src/
+
+Experiments: A (compliance vs impedance, walls that move at 50 s, 100 s) and
+B (explicit impedance force vs admittance, 0.5 N on a wall, 20 s).
+Controllers: compliance, impedance, impedance_force, admittance, position.
+Units: SI (m, rad, s, N); 'contirobot <command> --help' for each command.""")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("paper", help="run both experiments with all four controllers and "
                        "write metrics.json, metrics.md and figures",

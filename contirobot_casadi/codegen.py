@@ -50,10 +50,11 @@ DESCRIPTIONS = {
     "default_params": "the default runtime parameter vector p of the robot the library was built for",
 }
 
-#: Compiler flags.  -O1 was measured against -O2/-O3 on the generated code:
-#: nearly all of the run-time speed at a fraction of the compile time
-#: (BENCHMARKS.md, "build").  The generated code is clean under strict
-#: warnings; only CasADi's fixed calling convention leaves parameters unused.
+#: Compiler flags.  Measured side by side on the default robot's library:
+#: -O2 and -O3 took 1.5x and 2.5x the compile time of -O1 for forward
+#: dynamics within 5 % of its run time, so -O1.  The generated code is clean
+#: under strict warnings; only CasADi's fixed calling convention leaves
+#: parameters unused.
 DEFAULT_CFLAGS = ("-O1", "-fPIC", "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror",
                   "-Wno-unused-parameter")
 

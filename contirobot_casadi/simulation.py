@@ -13,10 +13,12 @@ so none of those needs a rebuild; the step size ``h`` is an input too.
 from __future__ import annotations
 
 import csv
+import ctypes
 import hashlib
 import json
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -300,7 +302,6 @@ class CompiledLoop:
     options: SimOptions
     chunk: Callable[..., list[np.ndarray]]
     build: codegen.BuildResult | None
-    structure: dict
 
 
 def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
@@ -345,10 +346,6 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
     virtual machine: the same numbers, slower.
     """
     fn = chunk_function(loop, options)
-    structure = {"digest": loop.structure_digest(), "method": options.method,
-                 "newton_iters": options.newton_iters, "ticks_per_log": options.ticks_per_log,
-                 "substeps": options.substeps, "sampled": options.control_rate is not None,
-                 "chunk": options.chunk}
     if compiled:
         name = f"contirobot_{loop.controller.kind}_{options.method}"
         try:
@@ -357,20 +354,16 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
                                     {"chunk": "advance the closed loop by chunk log samples"})
             res = codegen.build(code, build_dir)
         except codegen.CompilerNotFound as exc:
-            import warnings
-
             warnings.warn(f"{exc}; simulating on CasADi's virtual machine", RuntimeWarning,
                           stacklevel=2)
         else:
-            import ctypes
-
             direct = CompiledFunction(ctypes.CDLL(str(res.library)), f"{name}_chunk")
-            return CompiledLoop(loop, options, direct, res, structure)
+            return CompiledLoop(loop, options, direct, res)
 
     def vm(ts0, prm, h):  # noqa: ANN001
         return [np.array(o) for o in fn.call([ts0, prm, h])]
 
-    return CompiledLoop(loop, options, vm, None, structure)
+    return CompiledLoop(loop, options, vm, None)
 
 
 # ----------------------------------------------------------------------------- results
