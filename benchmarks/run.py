@@ -158,8 +158,11 @@ NOTES = """- **Forward dynamics in C (target 1.5 µs): missed.** callgrind on th
   faster than CVODES, 50× faster than solve_ivp) are not met. What bounds ours: about 15 µs
   per SDIRK3 step, which by instruction count is the closed-loop Jacobian (≈ 42k SX
   instructions, rebuilt every step) and three stage evaluations (≈ 12k each). Reusing
-  the Jacobian over several steps (as CVODES does) is the next step; the fixed step also
-  cannot stretch over the long smooth stretches between contacts.
+  the Newton matrix over several steps, as CVODES does, was tried and dropped: in A at
+  dt = 0.05 s, two steps per matrix cost 40 % less but missed the accuracy (2.1e-4 m), and at
+  dt = 0.025 s with four steps per matrix the run was slower than the baseline: the closed
+  loop's stiff modes change too fast along the path for a stale matrix and one Newton
+  iteration. The fixed step also cannot stretch over the smooth stretches between contacts.
 - **Scaling (target: no faster than n²): slightly over.** From 1 to 8 sections the forward
   dynamics grow as about n^2.1: M is assembled as a sum of J_k^T J_k over sample points whose
   Jacobians have 2i nonzero columns in section i, which is O(n³) in the limit (a composite-body
