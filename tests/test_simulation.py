@@ -130,3 +130,25 @@ def test_simulate_checks_its_inputs():
         simulate(cl, 0.1, np.zeros(5))
     with pytest.raises(ValueError, match="params must have"):
         simulate(cl, 0.1, loop.initial_state(e.q0), np.zeros(3))
+
+
+def test_loop_construction_errors():
+    from contirobot_casadi.controllers import Compliance
+    from contirobot_casadi.environment import Environment, Wall
+    from contirobot_casadi.experiments import default_model
+    from contirobot_casadi.simulation import Reference, build_loop
+
+    model = default_model()
+    with pytest.raises(ValueError, match="wall on component 6, but the task space has 6"):
+        build_loop(model, Compliance(), Environment((Wall(6, (0.01,)),)),
+                   Reference(q_start=np.zeros(4)))
+    with pytest.raises(ValueError, match="Reference.q_start must have 4 entries"):
+        build_loop(model, Compliance(), Environment(), Reference(q_start=np.zeros(6)))
+    with pytest.raises(ValueError, match="controller must be a Controller"):
+        build_loop(model, "compliance", Environment(), Reference(q_start=np.zeros(4)))
+    with pytest.raises(ValueError, match="Reference.q_rate must have 4 entries"):
+        Reference(q_start=np.zeros(4), q_rate=np.zeros(3))
+    with pytest.raises(ValueError, match="Reference.offset must have 6 entries"):
+        Reference(q_start=np.zeros(4), offset=np.zeros(4))
+    with pytest.raises(ValueError, match="must be finite"):
+        Reference(q_start=[0.0, np.nan, 0.0, 0.0])
