@@ -80,11 +80,14 @@ def report(data: dict) -> str:
     if fd_c and fd_u:
         c_us = fd_c["extra_info"]["c_ns_per_call"] / 1e3
         add = fd_u["stats"]["median"] * 1e6 - c_us
+        add_min = fd_u["stats"]["min"] * 1e6 - c_us
         lines += ["", f"Targets: forward dynamics ≤ 1.5 µs in the C loop — **{c_us:.2f} µs**"
                   f" ({'met' if c_us <= 1.5 else f'missed by {c_us / 1.5:.1f}×'}); the direct "
-                  f"Python path adds ≤ 2 µs — **{add:.2f} µs** "
-                  f"({'met' if add <= 2 else 'missed'}, unchecked path; the checked path "
-                  "also validates sizes and finiteness)."]
+                  f"Python path adds ≤ 2 µs — **{add:.2f} µs** at the median "
+                  f"({'met' if add <= 2 else 'missed'}; {add_min:.2f} µs at the fastest round; "
+                  "unchecked path — the checked one also validates sizes and finiteness). "
+                  "The C loop and the Python paths are separate measurements, so their "
+                  "difference carries the machine's noise."]
     # 2. scaling
     rows = sorted((b for b in bench if b["extra_info"].get("sections")),
                   key=lambda b: b["extra_info"]["sections"])

@@ -109,7 +109,7 @@ def single_section_gravity(sec: SectionParams, gravity: np.ndarray, theta: float
 
 def compliance_steady_state(k_p: float, k_e: float, x_d: float, x_e: float
                             ) -> tuple[float, float]:
-    """Compliance control at rest against a wall (SPEC eqs. 13-14).
+    """Compliance control at rest against a wall (paper eqs. 13-14).
 
     Returns ``(x_ss, F_ss)`` with ``x_ss = (k_p x_d + k_e x_e)/(k_p + k_e)`` [m]
     and ``F_ss = k_p k_e/(k_p + k_e) (x_d - x_e)`` [N].

@@ -1,4 +1,4 @@
-"""Force and position controllers as composable, symbolic control laws (SPEC, "Controllers").
+"""Force and position controllers as composable, symbolic control laws (docs/MODEL.md, "Environment and controllers").
 
 A controller is a frozen dataclass of gains.  ``law(ctx, gains, x_ref)``
 returns the generalised force ``tau`` (2n,) and the derivative of the
@@ -170,7 +170,7 @@ def _positive_scalar(owner: str, name: str, value: float) -> None:
 
 @dataclass(frozen=True)
 class Compliance(Controller):
-    """Compliance (stiffness) control: PD plus gravity compensation (SPEC eq. 12).
+    """Compliance (stiffness) control: PD plus gravity compensation (paper eq. 12).
 
     ``tau = J^T (K_p (x_ref - x) - K_v xdot) + G(q)``.
 
@@ -194,7 +194,7 @@ class Compliance(Controller):
 
 @dataclass(frozen=True)
 class Impedance(Controller):
-    """Impedance control by inverse dynamics (SPEC eqs. 15-16).
+    """Impedance control by inverse dynamics (paper eqs. 15-16).
 
     Target ``M_d e'' + D_d e' + K_d e = -F_e`` with ``e = x - x_ref``:
     ``a = M_d^-1 (-D_d xdot + K_d (x_ref - x) - F_e)``,
@@ -237,7 +237,7 @@ class Impedance(Controller):
 
 @dataclass(frozen=True)
 class ImpedanceForce(Impedance):
-    """Explicit impedance force control (SPEC eq. 17).
+    """Explicit impedance force control (paper eq. 17).
 
     The impedance controller with the contact component ``c`` of the reference
     set to ``x_e + F_d / k_eq``, ``k_eq = k_d k_e / (k_d + k_e)`` (``k_d = Kd[c]``,
@@ -300,7 +300,7 @@ class PositionControl(Controller):
 
 @dataclass(frozen=True)
 class Admittance(Controller):
-    """Admittance control (SPEC eq. 18): a PID force loop around an inner position loop.
+    """Admittance control (paper eq. 18): a PID force loop around an inner position loop.
 
     ``e_F = F_d - F_e[c]``; ``x_c = k_ap e_F + k_ai int e_F dt + k_ad de_F/dt`` (the
     derivative through a first-order filter of time constant ``filter_time``);

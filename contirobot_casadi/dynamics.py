@@ -1,4 +1,4 @@
-"""Symbolic Euler-Lagrange dynamics: energies, M, C, G (SPEC, paper eqs. 7-10 corrected).
+"""Symbolic Euler-Lagrange dynamics: energies, M, C, G (paper eqs. 7-10, corrected: docs/MODEL.md).
 
 ``M(q) qdd + C(q, qd) qd + G(q) + D qd = tau - J(q)^T F_e``.
 
@@ -146,7 +146,7 @@ def gravity_vector(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX
 
 
 def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> ca.SX:
-    """Kinetic energy (scalar) [J], from point velocities as in SPEC's eq. 9."""
+    """Kinetic energy (scalar) [J], from point velocities as in paper eq. 9, corrected."""
     n = pv.n_sections
     frames = kin.section_frames(q, pv)
     ldot = ca.jtimes(kin.tendon_lengths(q, pv), q, qd)
@@ -171,7 +171,7 @@ def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples)
 
 
 def potential_energy(q: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> ca.SX:
-    """Potential energy (scalar) [J]: bending of all backbones and gravity (SPEC eq. 10)."""
+    """Potential energy (scalar) [J]: bending of all backbones and gravity (paper eq. 10)."""
     frames = kin.section_frames(q, pv)
     g = pv.gravity
     pe = ca.SX(0)

@@ -1,4 +1,4 @@
-"""The paper's two experiments (SPEC), runnable with any controller and overrides.
+"""The paper's two experiments, runnable with any controller and overrides.
 
 >>> from contirobot_casadi.experiments import run_experiment
 >>> res = run_experiment("B", "admittance", duration=2.0)      # doctest: +SKIP
@@ -87,8 +87,8 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
         raise ValueError(f"the paper's experiments are defined for two sections, the model "
                          f"has {model.n_sections}")
     if name == "A":
-        # SPEC erratum 4: phi_1 = 45 deg, theta_2 = 40 deg for both path and walls;
-        # erratum 5: the walls are computed from the angles.
+        # docs/MODEL.md, correction 4: phi_1 = 45 deg, theta_2 = 40 deg for both path and walls;
+        # correction 5: the walls are computed from the angles.
         x1 = model.fk([_D(23), _D(45), _D(40), _D(23)])
         x2 = model.fk([_D(72), _D(45), _D(40), _D(72)])
         walls = tuple(Wall(component=c, positions=(float(x1[c]), float(x2[c])),

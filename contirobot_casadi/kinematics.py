@@ -3,7 +3,7 @@
 All functions take and return CasADi ``SX`` expressions; :mod:`contirobot_casadi.model`
 wraps them into named ``casadi.Function`` objects.
 
-Conventions (SPEC): ``q = [theta_1, phi_1, ..., theta_n, phi_n]``; the transform of
+Conventions (docs/MODEL.md): ``q = [theta_1, phi_1, ..., theta_n, phi_n]``; the transform of
 section ``i`` is ``[Rz(phi_i) 0; 0 1] [Ry(theta_i) P_i; 0 1]`` with
 ``P_i = L_i [(1 - cos theta_i)/theta_i, 0, sin theta_i / theta_i]``.
 """
@@ -134,7 +134,7 @@ def forward_kinematics(q: ca.SX, pv: SymbolicParams) -> ca.SX:
 
 
 def tendon_lengths(q: ca.SX, pv: SymbolicParams) -> ca.SX:
-    """Secondary-backbone lengths (3n,) [m], SPEC eq. 6.
+    """Secondary-backbone lengths (3n,) [m], paper eq. 6.
 
     ``L_ij = L_i - r_d theta_i cos(sum_{k<=i} phi_k + (j - 1) beta)``.
     """
@@ -150,7 +150,7 @@ def tendon_lengths(q: ca.SX, pv: SymbolicParams) -> ca.SX:
 
 
 def inverse_kinematics(x: ca.SX, pv: SymbolicParams) -> tuple[ca.SX, ca.SX]:
-    """Configuration from section end points, SPEC eq. 4 (corrected).
+    """Configuration from section end points, paper eq. 4 (corrected).
 
     Each end point is expressed in the frame at the end of the previous section,
     then ``phi = atan2(y, x)``, ``theta = 2 atan2(sqrt(x^2 + y^2), z)``

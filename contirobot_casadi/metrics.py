@@ -1,4 +1,4 @@
-"""Performance metrics of a closed-loop run (SPEC, "Metrics to report for every run").
+"""Performance metrics of a closed-loop run (the metrics the paper's comparison needs).
 
 Undefined metrics are ``None`` (``null`` in JSON), never a made-up number:
 without a desired force (experiment A) there is no overshoot, settling time or

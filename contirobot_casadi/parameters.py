@@ -43,7 +43,7 @@ def _check_real(owner: str, name: str, value: object, *, positive: bool = False,
 class SectionParams:
     """One constant-curvature section.
 
-    The defaults are the project's default section (see SPEC: the paper gives
+    The defaults are the project's default section (docs/MODEL.md: the paper gives
     no physical parameters): a 5 cm section of four NiTi backbones of 0.6 mm
     diameter and five 2 g disks.
 
@@ -166,7 +166,7 @@ class RobotParams:
 
     @classmethod
     def paper(cls) -> "RobotParams":
-        """The default two-section robot of SPEC (our parameters; the paper gives none)."""
+        """The default two-section robot (our parameters, docs/MODEL.md; the paper gives none)."""
         return cls()
 
     @classmethod

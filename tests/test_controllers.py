@@ -20,7 +20,7 @@ def _run(controller, env, ref, q0, t_final, options=SimOptions(dt=2e-3, log_dt=0
 def test_compliance_rest_against_a_wall_matches_eqs_13_14():
     # Build a set-point whose equilibrium is exact: at q_ss the desired point sits
     # F/k_p behind the tip along x and the wall F/k_e in front of it, so that
-    # k_p (x_d - x) = F_e componentwise; then SPEC's x_ss and F_ss must hold.
+    # k_p (x_d - x) = F_e componentwise; then the paper's x_ss and F_ss (eqs. 13-14) must hold.
     model = default_model()
     q_ss = np.radians([25.0, 30.0, 35.0, 20.0])
     x_ss = model.fk(q_ss)

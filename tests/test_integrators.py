@@ -30,7 +30,7 @@ def test_order_of_accuracy(method):
 
 
 def test_stiff_decay_l_stability():
-    lam = -3.6e4  # the fastest mode of the paper's compliance loop (SPEC)
+    lam = -3.6e4  # the fastest mode of the paper's compliance loop (docs/MODEL.md)
     h = 1e-2
     for method in ("sdirk3", "euler"):
         ts = _run(step_function(_scalar_rhs(lam), method, 1), 3.0, h, 20)

@@ -29,10 +29,10 @@ def test_single_section_closed_form():
 
 
 def test_paper_points(model2):
-    # SPEC experiment B: x_d = X(20, 0, 40, 0 deg) = [0.0086, 0, 0.0490, 0.0401, 0, 0.0865] m.
+    # Experiment B: x_d = X(20, 0, 40, 0 deg) = [0.0086, 0, 0.0490, 0.0401, 0, 0.0865] m.
     x = model2.fk(np.radians([20, 0, 40, 0]))
     assert np.allclose(x, [0.0086, 0, 0.0490, 0.0401, 0, 0.0865], atol=5e-5)
-    # SPEC experiment A, first wall (paper, in cm: [0.69, 0.69, 4.86, 2.51, 3.43, 8.5]).
+    # Experiment A, first wall (paper, in cm: [0.69, 0.69, 4.86, 2.51, 3.43, 8.5]).
     # The paper truncates to 0.01 cm (3.4390 is printed 3.43); 0.69 against our 0.7001
     # is its one entry off by more than that.
     x = model2.fk(np.radians([23, 45, 40, 23])) * 100
@@ -97,7 +97,7 @@ def test_ik_straight_returns_phi_zero(model2):
 
 
 def test_ik_unreachable_is_an_error(model2):
-    # SPEC erratum 5: the paper's second wall vector is not reachable.
+    # docs/MODEL.md, correction 5: the paper's second wall vector is not reachable.
     x = np.array([1.93, 1.93, 3.79, 4.6, 2.7, 4.74]) * 1e-2
     q, res = model2.ik_residual(x)
     assert abs(res[1]) > 1e-2  # section 2: a 2.9 cm chord where 4.9 cm is needed

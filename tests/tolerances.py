@@ -13,7 +13,7 @@ FD = 1e-6
 #: Gauss-Legendre quadrature of the default order against a closed form at
 #: bends up to ~115 deg (its error there is ~1e-9), relative.
 QUADRATURE = 1e-8
-#: Convergence criterion for the default quadrature order (SPEC).
+#: Convergence criterion for the default quadrature order (docs/MODEL.md).
 QUADRATURE_CONVERGED = 1e-9
 #: Relative drift of total energy allowed in a 1e-12-tolerance CVODES run.
 ENERGY_DRIFT = 1e-7
