@@ -143,13 +143,16 @@ def report(data: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-NOTES = """- **Forward dynamics in C (target 1.5 µs): missed.** callgrind on the C loop counts about
-  17k machine instructions per call, 80 % of them generated arithmetic (the Jacobians of 22
-  sample points, 6 Gauss points and 5 disks per section, and their second directional
-  derivatives for C qd) and 16 % `sincos`. One `sincos` of u/2 per point instead of separate
-  sine and cosine calls, and a shorter series branch, brought it from 2.8 µs to about 2 µs;
-  compiler flags (-O1, -O2, -O3, -march=native) change it by less than the noise. Going lower
-  needs fewer sample points or a hand-derived recursion, not flags.
+NOTES = """- **Forward dynamics in C (target 1.5 µs).** callgrind on the C loop counts about 17k
+  machine instructions per call: the generated arithmetic (Jacobians of 22 sample points —
+  6 Gauss points and 5 disks per section — and their second directional derivatives for
+  C qd) and one `sincos` per point. Three changes, each measured side by side, brought it from
+  2.8 µs: one `sincos` of u/2 per point instead of separate sine and cosine calls; a shorter
+  series branch (|u| < 0.2, 6 terms); and letting GCC inline CasADi's helper functions
+  (`-fno-semantic-interposition -finline-small-functions`: at -O1 in position-independent
+  code GCC called `casadi_sq` and `casadi_fabs` ~60 times per evaluation; −15 %). -O2, -O3
+  and -march=native change it by less than the noise at up to 2.5× the compile time. The
+  figure above sits close to the target, so a noisy run can land on either side of it.
 - **Python path (target ≤ 2 µs added):** the unchecked ctypes path copies inputs into
   preallocated buffers (0.2 µs each) and returns views; ctypes itself costs ~0.6 µs. The
   checked path also validates sizes and finiteness (a few µs).
@@ -167,7 +170,7 @@ NOTES = """- **Forward dynamics in C (target 1.5 µs): missed.** callgrind on th
   loop's stiff modes change too fast along the path for a stale matrix and one Newton
   iteration. The fixed step also cannot stretch over the smooth stretches between contacts.
 - **Scaling (target: no faster than n²): slightly over.** From 1 to 8 sections the forward
-  dynamics grow as about n^2.1: M is assembled as a sum of J_k^T J_k over sample points whose
+  dynamics grow as n^2.1 to n^2.2 (run to run): M is assembled as a sum of J_k^T J_k over sample points whose
   Jacobians have 2i nonzero columns in section i, which is O(n³) in the limit (a composite-body
   recursion would be O(n²)); at n ≤ 8 the O(n²) point Jacobians still dominate.
 - **For one-off runs at loose accuracy, use CVODES with `jit`** (CasADi compiles its

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -57,6 +58,29 @@ DESCRIPTIONS = {
 #: parameters unused.
 DEFAULT_CFLAGS = ("-O1", "-fPIC", "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror",
                   "-Wno-unused-parameter")
+#: Added for GCC: at -O1 in position-independent code it calls CasADi's small
+#: helpers (casadi_sq, casadi_fabs: ~60 calls per forward dynamics) instead of
+#: inlining them; allowing it makes the forward dynamics 15 % faster at the same
+#: compile time.  Clang inlines them at -O1 already (and rejects the second flag).
+GCC_CFLAGS = ("-fno-semantic-interposition", "-finline-small-functions")
+
+
+def default_cflags(cc: str) -> tuple[str, ...]:
+    """:data:`DEFAULT_CFLAGS`, plus :data:`GCC_CFLAGS` when ``cc`` is GCC."""
+    return DEFAULT_CFLAGS + (GCC_CFLAGS if compiler_family(cc) == "gcc" else ())
+
+
+@functools.lru_cache(maxsize=None)
+def compiler_family(cc: str) -> str:
+    """``"clang"``, ``"gcc"`` or ``"other"``, from the compiler's predefined macros."""
+    try:
+        out = subprocess.run([cc, "-dM", "-E", "-x", "c", os.devnull], capture_output=True,
+                             text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "other"
+    if "__clang__" in out:  # clang defines __GNUC__ too
+        return "clang"
+    return "gcc" if "__GNUC__" in out else "other"
 
 
 @dataclass(frozen=True)
@@ -285,7 +309,7 @@ def _cache_valid(out: Path, name: str, key: str) -> bool:
 
 
 def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
-          cflags: Sequence[str] = DEFAULT_CFLAGS, jobs: int | None = None,
+          cflags: Sequence[str] | None = None, jobs: int | None = None,
           force: bool = False) -> BuildResult:
     """Write ``code`` under ``out_dir`` and compile it to ``lib/lib<name>.so``.
 
@@ -295,8 +319,8 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
         From :func:`generate`.
     out_dir : path, optional
         Build folder (default: ``<cache dir>/<name>-<key>``).
-    cflags : sequence of str
-        Compiler flags for every translation unit.
+    cflags : sequence of str, optional
+        Compiler flags for every translation unit (default :func:`default_cflags`).
     jobs : int, optional
         Parallel compiler processes (default: the number of cores).
     force : bool
@@ -320,6 +344,7 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
     """
     t0 = time.perf_counter()
     cc = find_compiler()
+    cflags = default_cflags(cc) if cflags is None else tuple(cflags)
     h = hashlib.sha256()
     for part in (code.digest, _compiler_id(cc), " ".join(cflags)):
         h.update(part.encode())
