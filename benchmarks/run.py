@@ -40,8 +40,6 @@ def _ms(s: float) -> str:
 
 def report(data: dict) -> str:
     bench = data["benchmarks"]
-    med = {b["fullname"]: b["stats"]["median"] for b in bench}
-    info = {b["fullname"]: b["extra_info"] for b in bench}
 
     def find(**kw):
         for b in bench:
@@ -139,7 +137,6 @@ def report(data: dict) -> str:
                   f"{fresh['stats']['median']:.2f} s |",
                   f"| cached | {_ms(cached['stats']['median'])} |"]
     lines += ["", "## Notes", "", NOTES]
-    _ = med, info
     return "\n".join(lines) + "\n"
 
 
