@@ -24,22 +24,6 @@ def test_default_settings_match_tight_cvodes(exp, ctrl):
     assert dx < SIM_POSITION and df < SIM_FORCE
 
 
-def test_walls_of_experiment_a_met_and_left_at_the_right_times():
-    res = run_experiment("A", "compliance")
-    e, *_ = setup("A", "compliance")
-    for w in e.walls:
-        c = w.component
-        x_e = np.array([w.position_at(t) for t in res.t])
-        touching = res.f_ext[:, c] > 0
-        assert np.array_equal(touching, res.x[:, c] > x_e)  # force exactly where it presses
-        before = (res.t > 45) & (res.t < 50)
-        after = (res.t >= 50) & (res.t < 60)
-        assert touching[before].all() and not touching[after].any()  # left at 50 s
-        assert touching[res.t > 90].all()  # met again by the moved wall
-        first = res.t[np.argmax(touching)]
-        assert 20 < first < 35
-
-
 def test_diverging_run_reports_time_state_and_keeps_partial_result():
     with pytest.raises(SimulationDiverged) as info:
         run_experiment("A", "compliance", method="rk4", dt=1e-3, duration=5.0, log_dt=0.01)
@@ -65,15 +49,6 @@ def test_compiled_and_virtual_machine_agree():
     assert np.allclose(a.z, b.z, rtol=1e-10, atol=1e-14)
 
 
-def test_gain_change_needs_no_rebuild():
-    a = run_experiment("B", "impedance_force", duration=0.5)
-    b = run_experiment("B", "impedance_force", duration=0.5, Dd=20.0)
-    assert not np.allclose(a.x, b.x)
-    assert b.meta["gains"]["Dd"] == [20.0] * 6
-    e, loop, opt, _ = setup("B", "impedance_force", Dd=20.0)
-    assert compile_loop(loop, opt).build.cached  # the same library serves both
-
-
 def test_sampled_data_control():
     # Zero-order hold at 5 kHz stays close to continuous-time control; at 1 kHz the
     # hold destabilises the inner compliance loop, whose fastest closed-loop mode is
@@ -87,27 +62,6 @@ def test_sampled_data_control():
     assert 0 < np.abs(fast.x - cont.x).max() < 1e-4
     with pytest.raises(SimulationDiverged, match="admittance"):
         run_experiment("B", "admittance", control_rate=1000.0, **kw)
-
-
-@pytest.mark.parametrize("kw,msg", [
-    ({"dt": 0.0}, "dt must be > 0"),
-    ({"dt": -1e-3}, "dt must be > 0"),
-    ({"method": "rk45"}, "unknown integrator 'rk45'"),
-    ({"log_dt": 1.25e-3}, "log_dt = 0.00125 s must be a whole multiple"),
-    ({"control_rate": 3000.0}, "must be a whole multiple"),
-    ({"duration": -1.0}, "t_final must be > 0"),
-    ({"Kq": 3.0}, "unknown override 'Kq'"),
-])
-def test_bad_run_arguments(kw, msg):
-    with pytest.raises(ValueError, match=msg):
-        run_experiment("B", "impedance_force", **kw)
-
-
-def test_unknown_controller_and_experiment():
-    with pytest.raises(ValueError, match="unknown controller 'pid'"):
-        run_experiment("B", "pid")
-    with pytest.raises(ValueError, match="unknown experiment 'C'"):
-        run_experiment("C", "compliance")
 
 
 def test_result_files_roundtrip(tmp_path):

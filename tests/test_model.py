@@ -1,0 +1,45 @@
+"""The Model as data: named functions with named inputs, identity, read-only parameters."""
+import numpy as np
+import pytest
+
+from contirobot_casadi import RobotParams, SectionParams, build_model
+from contirobot_casadi.parameters import n_params
+
+INPUTS = {"fk": ["q", "p"], "jacobian": ["q", "p"], "jacobian_dot": ["q", "qd", "p"],
+          "ik": ["x", "p"], "tendon_lengths": ["q", "p"], "tendon_to_tau": ["q", "f_tendon", "p"],
+          "mass_matrix": ["q", "p"], "coriolis_matrix": ["q", "qd", "p"], "gravity": ["q", "p"],
+          "kinetic_energy": ["q", "qd", "p"], "potential_energy": ["q", "p"],
+          "forward_dynamics": ["q", "qd", "tau", "f_ext", "p"],
+          "inverse_dynamics": ["q", "qd", "qdd", "f_ext", "p"], "default_params": []}
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_functions_and_input_names(n):
+    model = build_model(RobotParams.uniform(n))
+    for name, inputs in INPUTS.items():
+        f = model.functions[name]
+        assert f.name_in() == inputs, name
+        for i, arg in enumerate(inputs):
+            size = {"q": 2 * n, "qd": 2 * n, "qdd": 2 * n, "tau": 2 * n, "x": 3 * n,
+                    "f_ext": 3 * n, "f_tendon": 3 * n, "p": n_params(n)}[arg]
+            assert f.numel_in(i) == size, (name, arg)
+    assert np.array_equal(np.array(model.functions["default_params"]()["p"]).ravel(), model.p)
+
+
+def test_model_is_immutable_data(model2):
+    with pytest.raises(Exception):
+        model2.robot = RobotParams.uniform(1)
+    with pytest.raises(TypeError):
+        model2.functions["fk"] = None
+    with pytest.raises(ValueError):
+        model2.p[0] = 1.0  # read-only: the robot is the source of truth
+    assert model2.structure_id == "n2_d5-5_q6"
+    assert model2.fingerprint == build_model(RobotParams.paper()).fingerprint
+
+
+def test_structure_is_part_of_the_identity():
+    a = build_model(RobotParams.paper())
+    b = build_model(RobotParams(sections=(SectionParams(n_disks=4), SectionParams())))
+    c = build_model(RobotParams.paper(), n_quad=8)
+    assert len({a.structure_id, b.structure_id, c.structure_id}) == 3
+    assert len({a.fingerprint, b.fingerprint, c.fingerprint}) == 3
