@@ -166,10 +166,12 @@ NOTES = """- **Forward dynamics in C (target 1.5 µs).** callgrind on the C loop
   dt = 0.025 s with four steps per matrix the run was slower than the baseline: the closed
   loop's stiff modes change too fast along the path for a stale matrix and one Newton
   iteration. The fixed step also cannot stretch over the smooth stretches between contacts.
-- **Scaling (target: no faster than n²): slightly over.** From 1 to 8 sections the forward
-  dynamics grow as n^2.1 to n^2.2 (run to run): M is assembled as a sum of J_k^T J_k over sample points whose
-  Jacobians have 2i nonzero columns in section i, which is O(n³) in the limit (a composite-body
-  recursion would be O(n²)); at n ≤ 8 the O(n²) point Jacobians still dominate.
+- **Scaling (target: no faster than n²).** Summing J_k^T J_k point by point is O(n³): a
+  point of section i has 2i nonzero Jacobian columns. From three sections on, M, C qd and G
+  use the composite formulation instead (everything beyond a joint's section moves rigidly
+  with its twist, so the distal points enter through their moments, as in the
+  composite-rigid-body and recursive Newton–Euler algorithms): 4.7× faster at eight
+  sections. Two sections keep the point-by-point sums, which are 5–15 % faster there.
 - **For one-off runs at loose accuracy, use CVODES with `jit`** (CasADi compiles its
   right-hand side): it is the fastest here, 4–12× faster than our fixed step.
 - What the fixed-step loop is for: a deterministic cost per simulated second (real-time and

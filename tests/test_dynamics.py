@@ -176,3 +176,32 @@ def test_bad_dynamics_inputs(model2):
         build_model(RobotParams.paper(), n_quad=1)
     with pytest.raises(ValueError, match="robot must be a RobotParams"):
         build_model("paper")
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_composite_and_pointwise_formulations_agree(n, rng):
+    # M, C qd and G have two implementations: point by point, and through the moments
+    # of the distal points (used from COMPOSITE_FROM sections on).  Both, at every n.
+    from contirobot_casadi import dynamics as dyn
+    from contirobot_casadi.parameters import SymbolicParams, n_params
+
+    robot = RobotParams.uniform(n, gravity=(3.0, -9.81, 1.0))
+    q, qd = ca.SX.sym("q", 2 * n), ca.SX.sym("qd", 2 * n)
+    p = ca.SX.sym("p", n_params(n))
+    pv = SymbolicParams(p, n)
+    lumped = dyn.lumped_inertia(q, pv, dyn.ArcSamples.build(robot.disks, DEFAULT_N_QUAD))
+    pairs = {"M": (dyn.mass_matrix_composite(q, lumped), dyn.mass_matrix_pointwise(q, lumped)),
+             "Cqd": (dyn.coriolis_vector_composite(q, qd, lumped),
+                     dyn.coriolis_vector_pointwise(q, qd, lumped)),
+             "G": (dyn.gravity_vector_composite(q, pv, lumped),
+                   dyn.gravity_vector_pointwise(q, pv, lumped))}
+    m_fun = ca.Function("m", [q, p], [pairs["M"][1]])
+    for name, (a, b) in pairs.items():
+        f = ca.Function("f", [q, qd, p], [a, b])
+        for qv in random_configs(rng, n, count=3):
+            qdv = rng.normal(size=2 * n)
+            ra, rb = (np.array(r) for r in f(qv, qdv, robot.to_vector()))
+            # C qd vanishes at the straight pose: scale it by |M| |qd|^2 there.
+            scale = max(np.abs(rb).max(), np.abs(np.array(m_fun(qv, robot.to_vector()))).max()
+                        * np.abs(qdv).max() ** 2) if name == "Cqd" else None
+            assert_close(ra, rb, EXACT, name, scale=scale)
