@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from benchsupport import ACCURACY, CVODES_TOL, OURS, SOLVE_IVP_TOL
-from contirobot_casadi.simulation import SimOptions, compile_loop, simulate
+from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,
+                                          run_integrators, simulate, switch_segments)
 
 
 def _record(benchmark, scenario, method, err, **info):
@@ -27,40 +28,13 @@ def test_ours_compiled_fixed_step(benchmark, scenario):
 def test_cvodes(benchmark, scenario, jit):
     """CasADi's CVODES on the same closed loop, built once (not timed), restarted at the
     wall switch; ``jit`` compiles its right-hand side and Jacobian to C first."""
-    import casadi as ca
-
     tol = CVODES_TOL[scenario.name]
-    rhs = scenario.loop.functions["rhs"]
-    t, s = ca.SX.sym("t"), ca.SX.sym("s", scenario.loop.ns)
-    p = ca.SX.sym("P", scenario.params.size)
-    dae = {"x": s, "t": t, "p": p, "ode": rhs(t, s, 0.0, p)}
-    opts = {"abstol": tol, "reltol": tol, "max_num_steps": 10 ** 7}
-    if jit:
-        opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"]})
-    grid, segs = _segments(scenario)
-    integrators = [ca.integrator(f"seg{k}", "cvodes", dae, a, list(ts), opts)
-                   for k, (a, b, ts) in enumerate(segs)]
-
-    def run():
-        states, x = [scenario.s0], scenario.s0
-        for integ in integrators:
-            xs = np.array(integ(x0=x, p=scenario.params)["xf"]).T
-            states.extend(xs)
-            x = xs[-1]
-        return np.array(states)
-
-    states = benchmark(run)
+    _, integrators = cvodes_integrators(scenario.loop, scenario.exp.duration, scenario.log_dt,
+                                        tol, jit=jit)
+    states = benchmark(run_integrators, integrators, scenario.s0, scenario.params)
     tips = np.array([scenario.loop.model.fk(st[:4])[3:] for st in states])
     _record(benchmark, scenario, "cvodes_jit" if jit else "cvodes", scenario.tip_error(tips),
             tol=tol)
-
-
-def _segments(scenario):
-    grid = np.arange(int(round(scenario.exp.duration / scenario.log_dt)) + 1) * scenario.log_dt
-    sw = sorted({t for w in scenario.loop.environment.walls for t in w.switch_times})
-    bounds = [0.0, *sw, grid[-1]]
-    return grid, [(a, b, grid[(grid > a + 1e-12) & (grid <= b + 1e-12)])
-                  for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 @pytest.mark.parametrize("method", ["BDF", "Radau", "LSODA"])
@@ -79,7 +53,7 @@ def test_scipy_solve_ivp(benchmark, scenario, method):
         return jac.call_unchecked(np.array([t]), s, zero, prm)[0].copy()
 
     def run():
-        grid, segs = _segments(scenario)
+        _, segs = switch_segments(scenario.loop, scenario.exp.duration, scenario.log_dt)
         states, y = [scenario.s0], scenario.s0
         for a, b, ts in segs:
             sol = scipy.solve_ivp(f, (a, b), y, method=method, t_eval=ts, rtol=tol,

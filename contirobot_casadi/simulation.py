@@ -489,9 +489,10 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     if not (isinstance(t_final, (int, float)) and np.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be > 0, got {t_final!r}")
     loop, opt = cl.loop, cl.options
-    prm = loop.param_vector() if params is None else np.asarray(params, dtype=float)
-    if prm.size != loop.param_vector().size:
-        raise ValueError(f"params must have {loop.param_vector().size} entries, got {prm.size}")
+    own = loop.param_vector()
+    prm = own if params is None else np.asarray(params, dtype=float)
+    if prm.size != own.size:
+        raise ValueError(f"params must have {own.size} entries, got {prm.size}")
     s0 = as_vector("s0", s0, loop.ns)
     n_logs = int(np.ceil(t_final / opt.log_dt - 1e-9))
     n_chunks = int(np.ceil(n_logs / opt.chunk))
@@ -536,7 +537,8 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             f"{opt.method}, dt = {opt.dt:g} s): last finite state q = "
             f"{np.array2string(last[1:1 + loop.model.nq], precision=4)}, qd = "
             f"{np.array2string(last[1 + loop.model.nq:1 + 2 * loop.model.nq], precision=4)}; "
-            "try a smaller dt or the sdirk3 integrator", float(last[0]), last[1:], result)
+            + ("try a smaller dt or the sdirk3 integrator" if opt.method == "rk4"
+               else "try a smaller dt or more newton_iters"), float(last[0]), last[1:], result)
     return result
 
 
@@ -549,6 +551,55 @@ def _result(loop: ClosedLoop, ts: np.ndarray, y: np.ndarray) -> SimResult:
                      x_d=x_d, f_ext=f_ext, tau=tau)
 
 
+def switch_segments(loop: ClosedLoop, t_final: float, log_dt: float
+                    ) -> tuple[np.ndarray, list[tuple[float, float, np.ndarray]]]:
+    """The log grid ``0, log_dt, ...`` up to ``t_final``, cut at every wall switch time.
+
+    Returns the grid and, per interval ``(a, b)`` between switches, the grid points
+    in ``(a, b]``: an adaptive integrator restarts at each ``a``, where the
+    right-hand side jumps.
+    """
+    n_logs = int(np.ceil(t_final / log_dt - 1e-9))
+    grid = np.arange(n_logs + 1) * log_dt
+    switches = sorted({ts for w in loop.environment.walls for ts in w.switch_times
+                       if 0 < ts < grid[-1]})
+    bounds = [0.0, *switches, grid[-1]]
+    segments = [(a, b, grid[(grid > a + 1e-12) & (grid <= b + 1e-12)])
+                for a, b in zip(bounds[:-1], bounds[1:])]
+    return grid, [seg for seg in segments if seg[2].size]
+
+
+def cvodes_integrators(loop: ClosedLoop, t_final: float, log_dt: float, tol: float, *,
+                       jit: bool = False) -> tuple[np.ndarray, list[ca.Function]]:
+    """CVODES on the loop's right-hand side, one integrator per :func:`switch_segments` interval.
+
+    ``jit=True`` has CasADi compile the right-hand side and its Jacobian to C
+    first (seconds to build, much faster to run).  Call them in order, each
+    from the last state of the previous one (:func:`run_integrators`).
+    """
+    rhs = loop.functions["rhs"]
+    t, s = ca.SX.sym("t"), ca.SX.sym("s", loop.ns)
+    p_sym = ca.SX.sym("P", rhs.size1_in(3))
+    dae = {"x": s, "t": t, "p": p_sym, "ode": rhs(t, s, 0.0, p_sym)}
+    opts = {"abstol": tol, "reltol": tol, "max_num_steps": 10 ** 7}
+    if jit:
+        opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"]})
+    grid, segments = switch_segments(loop, t_final, log_dt)
+    return grid, [ca.integrator(f"seg{k}", "cvodes", dae, a, list(ts), opts)
+                  for k, (a, _, ts) in enumerate(segments)]
+
+
+def run_integrators(integrators: list[ca.Function], s0: np.ndarray, params: np.ndarray
+                    ) -> np.ndarray:
+    """States on the log grid (N, ns), ``s0`` first, from :func:`cvodes_integrators`."""
+    states, x = [np.asarray(s0, dtype=float)], np.asarray(s0, dtype=float)
+    for integ in integrators:
+        xs = np.array(integ(x0=x, p=params)["xf"]).T
+        states.extend(xs)
+        x = xs[-1]
+    return np.vstack(states)
+
+
 def reference_solution(loop: ClosedLoop, t_final: float, s0: np.ndarray, log_dt: float,
                        tol: float = 1e-10, params: np.ndarray | None = None) -> SimResult:
     """The same closed loop integrated by CVODES (BDF, adaptive) at tolerance ``tol``.
@@ -558,28 +609,8 @@ def reference_solution(loop: ClosedLoop, t_final: float, s0: np.ndarray, log_dt:
     right-hand side jumps.
     """
     prm = loop.param_vector() if params is None else np.asarray(params, dtype=float)
-    rhs = loop.functions["rhs"]
-    t, s = ca.SX.sym("t"), ca.SX.sym("s", loop.ns)
-    p_sym = ca.SX.sym("P", prm.size)
-    ode = rhs(t, s, 0.0, p_sym)
-    n_logs = int(np.ceil(t_final / log_dt - 1e-9))
-    grid = np.arange(n_logs + 1) * log_dt
-    switches = sorted({ts for w in loop.environment.walls for ts in w.switch_times
-                       if 0 < ts < grid[-1]})
-    bounds = [0.0, *switches, grid[-1]]
-    states = [np.asarray(s0, dtype=float)]
-    x_cur = np.asarray(s0, dtype=float)
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        seg = grid[(grid > a + 1e-12) & (grid <= b + 1e-12)]
-        if seg.size == 0:
-            continue
-        integ = ca.integrator("ref", "cvodes", {"x": s, "t": t, "p": p_sym, "ode": ode}, a,
-                              list(seg), {"abstol": tol, "reltol": tol,
-                                          "max_num_steps": 10 ** 7})
-        xs = np.array(integ(x0=x_cur, p=prm)["xf"]).T
-        states.extend(xs)
-        x_cur = xs[-1]
-    sa = np.vstack(states)
+    grid, integrators = cvodes_integrators(loop, t_final, log_dt, tol)
+    sa = run_integrators(integrators, s0, prm)
     out = loop.functions["outputs"].map(sa.shape[0])
     y = np.vstack([np.array(o) for o in out(grid[None, :], sa.T, np.tile(prm[:, None],
                                                                          (1, sa.shape[0])))]).T
@@ -590,4 +621,4 @@ def reference_solution(loop: ClosedLoop, t_final: float, s0: np.ndarray, log_dt:
 
 __all__ = ["Reference", "ClosedLoop", "build_loop", "SimOptions", "CompiledLoop",
            "chunk_function", "compile_loop", "SimResult", "SimulationDiverged", "simulate",
-           "reference_solution"]
+           "switch_segments", "cvodes_integrators", "run_integrators", "reference_solution"]
