@@ -248,6 +248,7 @@ def find_compiler() -> str:
         + "); install gcc or clang, or set CC")
 
 
+@functools.lru_cache(maxsize=None)
 def _compiler_id(cc: str) -> str:
     try:
         out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)

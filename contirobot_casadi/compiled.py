@@ -83,22 +83,21 @@ class CompiledFunction:
         self._in = [self._inbuf[offs[i]:offs[i + 1]] for i in range(len(self._sizes))]
         out_sizes = [r * c for r, c in self.shapes_out]
         self._outbuf = np.zeros(max(sum(out_sizes), 1))
-        self._out_offs = np.concatenate([[0], np.cumsum(out_sizes)]).astype(int)
-        self._out = [self._outbuf[self._out_offs[i]:self._out_offs[i + 1]]
-                     for i in range(len(out_sizes))]
+        out_offs = np.concatenate([[0], np.cumsum(out_sizes)]).astype(int)
+        out = [self._outbuf[out_offs[i]:out_offs[i + 1]] for i in range(len(out_sizes))]
+        # The outputs as the caller sees them: views of the buffer, column-major.
+        self._views = [o.reshape(shape, order="F") for o, shape in zip(out, self.shapes_out)]
         self._arg = (_DPTR * max(n_arg, 1))()
         self._res = (_DPTR * max(n_res, 1))()
         for i, buf in enumerate(self._in):
             self._arg[i] = buf.ctypes.data_as(_DPTR)
-        for i, buf in enumerate(self._out):
+        for i, buf in enumerate(out):
             self._res[i] = buf.ctypes.data_as(_DPTR)
         self._iw = (_INT * max(n_iw, 1))()
         self._w = (ctypes.c_double * max(n_w, 1))()
         self._n_in = len(self._sizes)
         self._spec = list(zip(self._in, self._sizes, self.names_in))
         self._call_args = (self._arg, self._res, self._iw, self._w, 0)
-        self._views = [self._outbuf[self._out_offs[i]:self._out_offs[i + 1]].reshape(
-            shape, order="F") for i, shape in enumerate(self.shapes_out)]
 
     def __call__(self, *args: object) -> list[np.ndarray]:
         """Evaluate; inputs in declaration order, outputs as arrays of their shapes.
@@ -123,10 +122,7 @@ class CompiledFunction:
             raise ValueError(f"{self.symbol}: input {bad[0]} has non-finite entries")
         if self._fn(*self._call_args) != 0:
             raise RuntimeError(f"{self.symbol} returned an error")
-        out = self._outbuf.copy()
-        o = self._out_offs
-        return [out[o[i]:o[i + 1]].reshape(shape, order="F")
-                for i, shape in enumerate(self.shapes_out)]
+        return [v.copy() for v in self._views]
 
     def call_unchecked(self, *args: np.ndarray) -> list[np.ndarray]:
         """The hot-loop path: no checks, and the outputs are not copied.

@@ -138,9 +138,9 @@ def _split_overrides(ctrl: Controller, overrides: Mapping[str, object]
     gains, opts, run = {}, {}, {}
     fields = {f.name for f in dataclasses.fields(ctrl)}
     for k, v in overrides.items():
-        if k in ("dt", "method", "newton_iters", "log_dt", "control_rate", "chunk"):
+        if k in _OPTION_KEYS:
             opts[k] = v
-        elif k in ("duration", "compiled", "progress", "build_dir", "q0", "model"):
+        elif k in ("duration", "compiled", "progress", "build_dir", "q0"):
             run[k] = v
         elif k in fields:
             gains[k] = v
@@ -214,8 +214,7 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     else:
         cl = dataclasses.replace(cl, loop=loop)
     s0 = loop.initial_state(q0)  # type: ignore[arg-type]
-    res = simulate(cl, duration, s0, loop.param_vector(),
-                   progress=run.get("progress", False))  # type: ignore[arg-type]
+    res = simulate(cl, duration, s0, progress=run.get("progress", False))  # type: ignore[arg-type]
     res.metrics = compute_metrics(res, exp)
     res.meta.update({"experiment": exp.name,
                      "gains": {k: v.tolist() for k, v in
