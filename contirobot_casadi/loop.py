@@ -1,0 +1,211 @@
+"""The closed loop as one symbolic system: robot, controller, environment and reference.
+
+A :class:`ClosedLoop` is built once per structure (:func:`build_loop`); gains,
+wall positions and stiffnesses, the reference and the robot's physical
+parameters are its runtime parameter vector ``P``, so none of them needs a
+rebuild.  :mod:`contirobot_casadi.simulation` compiles and steps it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .controllers import ControlContext, Controller
+from .environment import Environment
+from .model import Model, as_vector
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Desired task-space path ``x_d(t) = X(q_start + q_rate t) + offset``.
+
+    Parameters
+    ----------
+    q_start : array (2n,)
+        Configuration of the path at t = 0 [rad].
+    q_rate : array (2n,)
+        Its rate [rad/s] (default zeros: a fixed target).
+    offset : array (3n,)
+        Added to the path [m] (default zeros); a nonzero offset puts the
+        target off the robot's reachable set, as a compliance set-point
+        behind a wall is.
+    """
+
+    q_start: tuple[float, ...]
+    q_rate: tuple[float, ...] | None = None
+    offset: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        qs = np.asarray(self.q_start, dtype=float).ravel()
+        rate = np.zeros_like(qs) if self.q_rate is None else \
+            np.asarray(self.q_rate, dtype=float).ravel()
+        off = np.zeros(qs.size // 2 * 3) if self.offset is None else \
+            np.asarray(self.offset, dtype=float).ravel()
+        if rate.shape != qs.shape:
+            raise ValueError(f"Reference.q_rate must have {qs.size} entries, got {rate.size}")
+        if off.size != qs.size // 2 * 3:
+            raise ValueError(f"Reference.offset must have {qs.size // 2 * 3} entries, "
+                             f"got {off.size}")
+        if not (np.all(np.isfinite(qs)) and np.all(np.isfinite(rate))
+                and np.all(np.isfinite(off))):
+            raise ValueError("Reference.q_start, q_rate and offset must be finite")
+        object.__setattr__(self, "q_start", tuple(qs.tolist()))
+        object.__setattr__(self, "q_rate", tuple(rate.tolist()))
+        object.__setattr__(self, "offset", tuple(off.tolist()))
+
+    def param_vector(self) -> np.ndarray:
+        return np.array(self.q_start + self.q_rate + self.offset)
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """Robot, controller, environment and reference as one symbolic system.
+
+    Attributes
+    ----------
+    model : Model
+    controller : Controller
+    environment : Environment
+    reference : Reference
+    functions : Mapping[str, casadi.Function]
+        ``rhs(t, s, u, P)`` (continuous closed loop, ``u`` an unused scalar),
+        ``plant(t, s_plant, tau, P)``, ``control(t, s, P) -> (tau, zdot)`` and
+        ``outputs(t, s, P) -> (x, x_d, f_ext, tau)``.  ``s = [q; qd; z]``.
+    """
+
+    model: Model
+    controller: Controller
+    environment: Environment
+    reference: Reference
+    functions: Mapping[str, ca.Function] = field(repr=False)
+
+    @property
+    def ns(self) -> int:
+        """State size: q, qd and the controller state."""
+        return 2 * self.model.nq + self.controller.n_states
+
+    @property
+    def gain_names(self) -> list[str]:
+        return list(self.controller.gains(self.model.nx))
+
+    def param_vector(self) -> np.ndarray:
+        """``P = [p, environment, reference, gains]`` at the loop's own values."""
+        gains = self.controller.gains(self.model.nx)
+        return np.concatenate([self.model.p, self.environment.param_vector(),
+                               self.reference.param_vector(),
+                               *[gains[k].ravel() for k in gains]])
+
+    def initial_state(self, q0: Sequence[float], qd0: Sequence[float] | None = None) -> np.ndarray:
+        """``s0 = [q0; qd0; z0]``."""
+        q = as_vector("q0", q0, self.model.nq)
+        qd = np.zeros(self.model.nq) if qd0 is None else as_vector("qd0", qd0, self.model.nq)
+        return np.concatenate([q, qd, self.controller.initial_state()])
+
+    def structure_digest(self) -> str:
+        """Hash of what the generated code depends on (not the runtime values)."""
+        h = hashlib.sha256()
+        h.update(self.model.fingerprint.encode())
+        h.update(repr(_structure(self.controller, self.environment, self.model.nx)).encode())
+        return h.hexdigest()
+
+
+def _structure(controller: Controller, environment: Environment, nx: int) -> tuple:
+    """What the symbolic loop depends on besides the model: not gains, positions or times."""
+    inner = getattr(controller, "inner", None)
+    return (type(controller).__name__, getattr(controller, "component", None),
+            None if inner is None else _structure(inner, Environment(), nx),
+            tuple((k, v.size) for k, v in controller.gains(nx).items()),
+            tuple((w.component, len(w.positions), w.unilateral) for w in environment.walls))
+
+
+#: Symbolic loops by (model, structure): gains and positions are runtime
+#: parameters, so a loop is built once per structure (building one with cse
+#: takes a quarter of a second).
+_LOOPS: dict = {}
+
+
+def build_loop(model: Model, controller: Controller, environment: Environment,
+               reference: Reference) -> ClosedLoop:
+    """Assemble the closed-loop functions symbolically (once).
+
+    Raises
+    ------
+    ValueError
+        On a wall on a component the robot does not have, a controller whose
+        contact component has no wall, or gains of the wrong size.
+    """
+    if not isinstance(controller, Controller):
+        raise ValueError(f"controller must be a Controller, got {controller!r}")
+    n, nq, nx = model.n_sections, model.nq, model.nx
+    environment.check(nx)
+    if len(reference.q_start) != nq:
+        raise ValueError(f"Reference.q_start must have {nq} entries for {n} section(s), "
+                         f"got {len(reference.q_start)}")
+    comp = getattr(controller, "component", None)
+    if comp is not None and not 0 <= comp < nx:
+        raise ValueError(f"{type(controller).__name__}.component = {comp}, but the task "
+                         f"space has {nx} components (0..{nx - 1})")
+    gains = controller.gains(nx)
+    key = (id(model), model.fingerprint, _structure(controller, environment, nx))
+    cached = _LOOPS.get(key)
+    if cached is not None:
+        return ClosedLoop(model=model, controller=controller, environment=environment,
+                          reference=reference, functions=cached)
+    nz = controller.n_states
+    n_env = environment.n_params
+
+    t = ca.SX.sym("t")
+    s = ca.SX.sym("s", 2 * nq + nz)
+    q, qd, z = s[:nq], s[nq:2 * nq], s[2 * nq:]
+    sizes = [model.np, n_env, 2 * nq + nx] + [gains[k].size for k in gains]
+    prm = ca.SX.sym("P", int(sum(sizes)))
+    parts = ca.vertsplit(prm, list(np.concatenate([[0], np.cumsum(sizes)]).astype(int)))
+    p, env_p, ref_p = parts[0], parts[1], parts[2]
+    g_sym = dict(zip(gains, parts[3:]))
+
+    f_fun = model.functions["fk"]
+    q_path = ref_p[:nq] + ref_p[nq:2 * nq] * t
+    x_d = f_fun(q_path, p) + ref_p[2 * nq:]
+    x = f_fun(q, p)
+    f_ext = environment.force(x, t, env_p)
+    ctx = ControlContext(model=model, t=t, q=q, qd=qd, z=z, p=p, f_ext=f_ext,
+                         walls=environment.symbolic(env_p, t), x_d=x_d)
+    tau, zdot = controller.law(ctx, g_sym, x_d)
+    if zdot.numel() != nz:
+        raise ValueError(f"{type(controller).__name__}.law returned {zdot.numel()} state "
+                         f"derivatives for {nz} states")
+    fd = model.functions["forward_dynamics"]
+    qdd = fd(q, qd, tau, f_ext, p)
+    # The held input u of the continuous loop is an unused scalar: CasADi's code
+    # generator mishandles zero-sized inputs inside fold/mapaccum.
+    empty = ca.SX.sym("u", 1)
+    tau_in = ca.SX.sym("tau", nq)
+    sp = ca.SX.sym("s_plant", 2 * nq)
+    x_p = f_fun(sp[:nq], p)
+    f_p = environment.force(x_p, t, env_p)
+    qdd_p = fd(sp[:nq], sp[nq:], tau_in, f_p, p)
+    def fn(name, ins, outs, names_in, names_out):  # noqa: ANN001
+        # cse merges what the controller and the dynamics both compute (G, J, M):
+        # a quarter to a half fewer instructions.
+        return ca.Function(name, ins, [ca.cse(o) for o in outs], names_in, names_out)
+
+    fns = {
+        "rhs": fn("rhs", [t, s, empty, prm], [ca.vertcat(qd, qdd, zdot)],
+                  ["t", "s", "u", "P"], ["sdot"]),
+        "plant": fn("plant", [t, sp, tau_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
+                    ["t", "s", "u", "P"], ["sdot"]),
+        "control": fn("control", [t, s, prm], [tau, zdot], ["t", "s", "P"], ["tau", "zdot"]),
+        "outputs": fn("outputs", [t, s, prm], [x, x_d, f_ext, tau], ["t", "s", "P"],
+                      ["x", "x_d", "f_ext", "tau"]),
+    }
+    _LOOPS[key] = fns
+    return ClosedLoop(model=model, controller=controller, environment=environment,
+                      reference=reference, functions=fns)
+
+
+__all__ = ["Reference", "ClosedLoop", "build_loop"]
