@@ -7,21 +7,51 @@ robot cannot exist; ``dataclasses.replace`` re-runs the validation.
 The *runtime* parameters (everything physical) are flattened into one vector
 ``p`` by :meth:`RobotParams.to_vector`; the compiled functions take ``p`` as an
 input so a robot can be changed without recompiling.  The *structure* (number
-of sections and of disks per section) is fixed when the model is built.
+of sections and of disks per section, the backbone count, the tendons) is fixed
+when the model is built.
+
+A robot can also be read from and written to a TOML description file
+(:meth:`RobotParams.from_toml`, :meth:`RobotParams.to_toml`;
+docs/ROBOT_FILES.md, :mod:`contirobot_casadi.robot_files`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import os
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
 
-#: Backbones per section: one primary and three secondary (tendon) backbones.
+#: Backbones per section of the paper's robot: one primary and three secondary
+#: (rod) backbones; the default of :attr:`SectionParams.backbone_count`.
 N_BACKBONES = 4
-#: Secondary backbones (tendons) per section.
+#: Secondary backbones (rods) per section of the paper's robot.
 N_TENDONS = 3
+#: What a tendon is (:attr:`TendonParams.kind`): a cable that can only pull, or a
+#: push-pull secondary backbone.
+TENDON_KINDS = ("tendon", "rod")
+#: How a tendon runs (:attr:`TendonParams.path`): straight between the holes of
+#: consecutive disks, or on an arc parallel to the backbone (the paper's eq. 6).
+TENDON_PATHS = ("straight", "arc")
+
+
+def round_section(diameter: float, inner_diameter: float = 0.0) -> tuple[float, float]:
+    """Area [m^2] and second moment of area [m^4] of a round rod or tube.
+
+    The one place these formulas live, so a section built from a diameter in
+    Python and one read from a robot file have bit-identical parameters.
+    """
+    return (math.pi * (diameter ** 2 - inner_diameter ** 2) / 4.0,
+            math.pi * (diameter ** 4 - inner_diameter ** 4) / 64.0)
+
+
+def _check_int(owner: str, name: str, value: object, minimum: int) -> int:
+    """Return ``value`` as an int or raise a ``ValueError`` naming the field."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{owner}.{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 def _check_real(owner: str, name: str, value: object, *, positive: bool = False,
@@ -37,6 +67,62 @@ def _check_real(owner: str, name: str, value: object, *, positive: bool = False,
     if nonnegative and v < 0.0:
         raise ValueError(f"{owner}.{name} must be >= 0, got {v!r}")
     return v
+
+
+@dataclass(frozen=True)
+class BackboneParams:
+    """The backbones of one section: ``count`` identical elastic rods that bend together.
+
+    Parameters
+    ----------
+    count : int
+        Number of backbones ``n_b >= 1`` (the paper's robot: 4, the primary one and
+        its three rods; a tendon-driven robot: usually 1).
+    area : float
+        Cross-section area ``A`` of one backbone [m^2].
+    second_moment : float
+        Second moment of area ``I_a`` of one backbone about a bending axis [m^4].
+    youngs_modulus : float
+        Young's modulus ``E`` [Pa]; 0 gives no bending stiffness.
+    density : float
+        Density ``rho`` [kg/m^3].
+    """
+
+    count: int
+    area: float
+    second_moment: float
+    youngs_modulus: float
+    density: float
+
+    def __post_init__(self) -> None:
+        own = "BackboneParams"
+        _check_int(own, "count", self.count, 1)
+        for name in ("area", "second_moment", "density"):
+            _check_real(own, name, getattr(self, name), positive=True)
+        _check_real(own, "youngs_modulus", self.youngs_modulus, nonnegative=True)
+
+    @classmethod
+    def round(cls, diameter: float, *, count: int, youngs_modulus: float, density: float,
+              inner_diameter: float = 0.0) -> "BackboneParams":
+        """Backbones that are solid rods (or tubes) of the given diameters [m]."""
+        d = _check_real("BackboneParams", "diameter", diameter, positive=True)
+        di = _check_real("BackboneParams", "inner_diameter", inner_diameter, nonnegative=True)
+        if di >= d:
+            raise ValueError(f"BackboneParams.inner_diameter ({di!r} m) must be smaller than "
+                             f"the diameter ({d!r} m)")
+        area, second_moment = round_section(d, di)
+        return cls(count=count, area=area, second_moment=second_moment,
+                   youngs_modulus=youngs_modulus, density=density)
+
+    @property
+    def mass_per_length(self) -> float:
+        """Mass of all ``count`` backbones per unit length [kg/m]."""
+        return self.count * self.density * self.area
+
+    @property
+    def flexural_rigidity(self) -> float:
+        """Bending stiffness ``n_b E I_a`` of all backbones together [N m^2]."""
+        return self.count * self.youngs_modulus * self.second_moment
 
 
 @dataclass(frozen=True)
@@ -59,9 +145,12 @@ class SectionParams:
     disk_inertia : float
         Moment of inertia ``I_D`` of one disk about its bending axis [kg m^2].
     pitch_radius : float
-        Distance ``r_d`` of the secondary backbones from the primary one [m].
+        Distance ``r_d`` of the secondary backbones (and, by default, of the tendon
+        holes) from the primary backbone [m].
     tendon_spacing : float
-        Angle ``beta`` between consecutive secondary backbones on a disk [rad].
+        Angle ``beta`` between consecutive secondary backbones on a disk [rad]:
+        the built-in three rods of the paper's robot (kinematics.tendon_lengths).
+        Not part of the robot file format, which lists every tendon instead.
     backbone_area : float
         Cross-section area ``A`` of one backbone [m^2].
     backbone_second_moment : float
@@ -74,6 +163,10 @@ class SectionParams:
     damping_bend, damping_plane : float
         Joint viscous damping on ``theta_i`` and ``phi_i`` [N m s/rad]
         (default 0: the paper neglects friction).
+    backbone_count : int
+        Number ``n_b >= 1`` of identical backbones (structural; default 4, the
+        paper's primary backbone and its three rods).  :attr:`backbone` groups it
+        with the four backbone fields above.
     """
 
     length: float = 0.05
@@ -82,12 +175,13 @@ class SectionParams:
     disk_inertia: float = 5e-8
     pitch_radius: float = 3e-3
     tendon_spacing: float = 2.0 * math.pi / 3.0
-    backbone_area: float = math.pi * 0.6e-3 ** 2 / 4.0
-    backbone_second_moment: float = math.pi * 0.6e-3 ** 4 / 64.0
+    backbone_area: float = round_section(0.6e-3)[0]
+    backbone_second_moment: float = round_section(0.6e-3)[1]
     density: float = 6450.0
     youngs_modulus: float = 60e9
     damping_bend: float = 0.0
     damping_plane: float = 0.0
+    backbone_count: int = N_BACKBONES
 
     #: Names of the runtime parameters of one section, in ``p`` order.
     RUNTIME_FIELDS = ("length", "backbone_area", "backbone_second_moment", "density",
@@ -101,9 +195,8 @@ class SectionParams:
         for name in self.RUNTIME_FIELDS:
             _check_real(own, name, getattr(self, name), positive=name in positive,
                         nonnegative=name not in positive and name != "tendon_spacing")
-        n = self.n_disks
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-            raise ValueError(f"{own}.n_disks must be an integer >= 0, got {n!r}")
+        _check_int(own, "n_disks", self.n_disks, 0)
+        _check_int(own, "backbone_count", self.backbone_count, 1)
         if self.pitch_radius >= self.length:
             raise ValueError(f"{own}.pitch_radius ({self.pitch_radius!r} m) must be smaller "
                              f"than the section length ({self.length!r} m)")
@@ -112,24 +205,131 @@ class SectionParams:
     def with_round_backbone(cls, diameter: float, **kw: object) -> "SectionParams":
         """A section whose backbones are solid rods of the given ``diameter`` [m]."""
         d = _check_real("SectionParams", "diameter", diameter, positive=True)
-        return cls(backbone_area=math.pi * d ** 2 / 4.0,
-                   backbone_second_moment=math.pi * d ** 4 / 64.0, **kw)  # type: ignore[arg-type]
+        area, second_moment = round_section(d)
+        return cls(backbone_area=area, backbone_second_moment=second_moment,
+                   **kw)  # type: ignore[arg-type]
+
+    @classmethod
+    def with_backbone(cls, backbone: BackboneParams, **kw: object) -> "SectionParams":
+        """A section with the given backbones; ``kw`` are the other fields."""
+        if not isinstance(backbone, BackboneParams):
+            raise ValueError(f"backbone must be a BackboneParams, got {backbone!r}")
+        return cls(backbone_count=backbone.count, backbone_area=backbone.area,
+                   backbone_second_moment=backbone.second_moment,
+                   youngs_modulus=backbone.youngs_modulus, density=backbone.density,
+                   **kw)  # type: ignore[arg-type]
+
+    @property
+    def backbone(self) -> BackboneParams:
+        """The section's backbones (count, area, second moment, modulus, density)."""
+        return BackboneParams(count=self.backbone_count, area=self.backbone_area,
+                              second_moment=self.backbone_second_moment,
+                              youngs_modulus=self.youngs_modulus, density=self.density)
 
     @property
     def mass(self) -> float:
         """Total mass of the section: backbones and disks [kg]."""
-        return N_BACKBONES * self.density * self.backbone_area * self.length \
+        return self.backbone_count * self.density * self.backbone_area * self.length \
             + self.n_disks * self.disk_mass
 
     @property
     def bending_stiffness(self) -> float:
         """Joint stiffness ``n_b E I_a / L`` of the bending angle [N m/rad]."""
-        return N_BACKBONES * self.youngs_modulus * self.backbone_second_moment / self.length
+        return self.backbone_count * self.youngs_modulus * self.backbone_second_moment \
+            / self.length
+
+
+@dataclass(frozen=True)
+class TendonParams:
+    """One tendon (or push-pull rod): where its holes are and which sections it spans.
+
+    Tendons are massless; a rod's mass is that of one of its sections'
+    backbones (``backbone_count`` counts the rods of the paper's robot).  Sections
+    are numbered from 1 here, as in the robot file.
+
+    Parameters
+    ----------
+    angle_deg : float
+        Angle of its holes in the disk frame, counter-clockwise about the local z
+        axis (the backbone tangent) from the local x axis [deg].  Disk frames do
+        not twist along the backbone; at the base the local x axis is the base
+        frame's (docs/ROBOT_FILES.md, "Angles and frames").
+    end_section : int
+        The section (1-based) at whose last disk the tendon ends, fixed.
+    start_section : int
+        The first section (1-based) it runs through; default 1, from the base.
+    radius : float or None
+        Distance of its holes from the backbone [m]; None (default): the
+        ``pitch_radius`` of each section it passes.
+    kind : {"tendon", "rod"}
+        "tendon" (default) pulls only; "rod" is a push-pull secondary backbone.
+    path : {"straight", "arc"} or None
+        "straight": straight between the holes of consecutive disks; "arc":
+        parallel to the backbone at constant distance (the paper's eq. 6).  None
+        (default) picks "straight" for a tendon and "arc" for a rod.
+    """
+
+    angle_deg: float
+    end_section: int
+    start_section: int = 1
+    radius: float | None = None
+    kind: str = "tendon"
+    path: str | None = None
+
+    def __post_init__(self) -> None:
+        own = "TendonParams"
+        object.__setattr__(self, "angle_deg", _check_real(own, "angle_deg", self.angle_deg))
+        _check_int(own, "end_section", self.end_section, 1)
+        _check_int(own, "start_section", self.start_section, 1)
+        if self.start_section > self.end_section:
+            raise ValueError(f"{own}.start_section ({self.start_section}) must be <= "
+                             f"end_section ({self.end_section})")
+        if self.radius is not None:
+            object.__setattr__(self, "radius",
+                               _check_real(own, "radius", self.radius, positive=True))
+        if self.kind not in TENDON_KINDS:
+            raise ValueError(f"{own}.kind must be one of {TENDON_KINDS}, got {self.kind!r}")
+        if self.path is None:
+            object.__setattr__(self, "path", "arc" if self.kind == "rod" else "straight")
+        if self.path not in TENDON_PATHS:
+            raise ValueError(f"{own}.path must be one of {TENDON_PATHS}, got {self.path!r}")
+
+    @property
+    def angle(self) -> float:
+        """Hole angle [rad]."""
+        return math.radians(self.angle_deg)
+
+    @property
+    def section_indices(self) -> range:
+        """0-based indices of the sections it runs through, base to tip."""
+        return range(self.start_section - 1, self.end_section)
+
+    def radius_in(self, section: SectionParams) -> float:
+        """Hole distance from the backbone in ``section`` [m] (its own, or the pitch radius)."""
+        return section.pitch_radius if self.radius is None else self.radius
+
+
+def paper_rods(sections: Sequence[SectionParams]) -> tuple[TendonParams, ...]:
+    """The paper's actuators: three arc rods per section, only in their own section.
+
+    Rod ``j = 0, 1, 2`` of section ``i`` sits at the angle ``-j beta`` (mod 360 deg,
+    rounded to 1e-9 deg, so 0, 240, 120 for beta = 120 deg) at the pitch radius:
+    with a hole at angle ``alpha`` a section bent by ``theta`` in the plane at
+    ``Phi`` shortens an arc rod by ``r theta cos(Phi - alpha)``, so these give
+    the built-in lengths ``L - r theta cos(Phi + j beta)`` in today's order.
+    """
+    rods = []
+    for i, sec in enumerate(sections):
+        for j in range(N_TENDONS):
+            angle = round((-j * math.degrees(sec.tendon_spacing)) % 360.0, 9) % 360.0
+            rods.append(TendonParams(angle_deg=angle, start_section=i + 1, end_section=i + 1,
+                                     kind="rod", path="arc"))
+    return tuple(rods)
 
 
 @dataclass(frozen=True)
 class RobotParams:
-    """A robot: its sections, base to tip, and gravity.
+    """A robot: its sections, base to tip, gravity, and its tendons.
 
     Parameters
     ----------
@@ -138,11 +338,18 @@ class RobotParams:
     gravity : tuple of 3 floats
         Gravitational acceleration in the base frame [m/s^2]; the paper's is
         ``(9.81, 0, 0)`` (along +x).
+    tendons : tuple of TendonParams or None
+        The actuators in input order (the order of tensions).  None (default):
+        the paper's three arc rods per section (:func:`paper_rods`); ``()``: none.
+    name : str
+        A one-line name for reports; default ``""``.
     """
 
     sections: tuple[SectionParams, ...] = field(
         default_factory=lambda: (SectionParams(), SectionParams()))
     gravity: tuple[float, float, float] = (9.81, 0.0, 0.0)
+    tendons: tuple[TendonParams, ...] | None = None
+    name: str = ""
 
     def __post_init__(self) -> None:
         secs = self.sections
@@ -163,21 +370,82 @@ class RobotParams:
             raise ValueError(f"RobotParams.gravity must have 3 components, got {len(g_list)}: {g!r}")
         object.__setattr__(self, "gravity", tuple(
             _check_real("RobotParams", f"gravity[{k}]", v) for k, v in enumerate(g_list)))
+        self._check_tendons()
+        if not isinstance(self.name, str) or any(ord(c) < 32 or ord(c) == 127 for c in self.name):
+            raise ValueError(f"RobotParams.name must be a one-line string, got {self.name!r}")
+
+    def _check_tendons(self) -> None:
+        tendons = self.tendons
+        if tendons is None:
+            object.__setattr__(self, "tendons", paper_rods(self.sections))
+            return
+        if isinstance(tendons, TendonParams) or not isinstance(tendons, (tuple, list)):
+            raise ValueError(f"RobotParams.tendons must be a tuple of TendonParams, got {tendons!r}")
+        n = len(self.sections)
+        for k, t in enumerate(tendons):
+            own = f"RobotParams.tendons[{k}]"
+            if not isinstance(t, TendonParams):
+                raise ValueError(f"{own} must be a TendonParams, got {t!r}")
+            if t.end_section > n:
+                raise ValueError(f"{own}.end_section is {t.end_section}, but the robot has {n} "
+                                 f"section(s) (numbered from 1; tendons=None gives the paper's "
+                                 f"rods for these sections)")
+            end = self.sections[t.end_section - 1]
+            if t.path == "straight" and end.n_disks == 0:
+                raise ValueError(f"{own} runs straight between disks and ends at the last disk "
+                                 f"of section {t.end_section}, which has n_disks = 0")
+            if t.radius is not None:
+                for i in t.section_indices:
+                    if t.radius >= self.sections[i].length:
+                        raise ValueError(f"{own}.radius ({t.radius!r} m) must be smaller than "
+                                         f"the length of section {i + 1} "
+                                         f"({self.sections[i].length!r} m)")
+        object.__setattr__(self, "tendons", tuple(tendons))
 
     @classmethod
     def paper(cls) -> "RobotParams":
-        """The default two-section robot (our parameters, docs/MODEL.md; the paper gives none)."""
-        return cls()
+        """The default two-section robot (our parameters, docs/MODEL.md; the paper gives none).
+
+        Also shipped as the robot file ``paper`` (docs/ROBOT_FILES.md).
+        """
+        return cls(name="paper")
 
     @classmethod
     def uniform(cls, n_sections: int, section: SectionParams | None = None,
                 gravity: Sequence[float] = (9.81, 0.0, 0.0)) -> "RobotParams":
-        """``n_sections`` identical sections (default: the default section)."""
+        """``n_sections`` identical sections (default: the default section), the paper's rods."""
         if isinstance(n_sections, bool) or not isinstance(n_sections, (int, np.integer)) \
                 or n_sections < 1:
             raise ValueError(f"n_sections must be an integer >= 1, got {n_sections!r}")
         return cls(sections=(section or SectionParams(),) * int(n_sections),
                    gravity=tuple(gravity))  # type: ignore[arg-type]
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike) -> "RobotParams":
+        """Read a robot description file (docs/ROBOT_FILES.md).
+
+        Raises
+        ------
+        ValueError
+            Naming the file, the table, the key and what was expected, for any
+            syntax error, unknown or missing key, or invalid value.
+        """
+        from .robot_files import read_robot
+
+        return read_robot(path)
+
+    def to_toml(self, path: str | os.PathLike) -> None:
+        """Write this robot as a description file (atomically); ``from_toml`` reads it back equal.
+
+        Raises
+        ------
+        ValueError
+            If the robot has a field the file format cannot hold (a non-default
+            ``tendon_spacing``).
+        """
+        from .robot_files import write_robot
+
+        write_robot(self, path)
 
     @property
     def n_sections(self) -> int:
@@ -185,9 +453,32 @@ class RobotParams:
         return len(self.sections)
 
     @property
+    def n_tendons(self) -> int:
+        """Number of tendons and rods (the length of a tension vector)."""
+        return len(self.tendons)  # type: ignore[arg-type]
+
+    @property
     def disks(self) -> tuple[int, ...]:
         """Disks per section (structural)."""
         return tuple(s.n_disks for s in self.sections)
+
+    def paper_layout_mismatch(self) -> str | None:
+        """Why the built-in paper model cannot represent this robot, or None if it can.
+
+        The model of kinematics.tendon_lengths and dynamics.py (until tendons are
+        routed through sections) assumes the paper's layout: four backbones per
+        section and exactly :func:`paper_rods`.  A model builder can refuse other
+        robots with this sentence instead of modelling them silently wrong.
+        """
+        for i, s in enumerate(self.sections):
+            if s.backbone_count != N_BACKBONES:
+                return (f"section {i + 1} has {s.backbone_count} backbone(s); the paper's model "
+                        f"has {N_BACKBONES} per section")
+        rods = paper_rods(self.sections)
+        if self.tendons != rods:
+            return (f"its {self.n_tendons} tendon(s) are not the paper's three arc rods per "
+                    f"section at angles -j*tendon_spacing and the pitch radius")
+        return None
 
     def to_vector(self) -> np.ndarray:
         """The runtime parameter vector ``p`` (see :func:`param_names`)."""
@@ -199,7 +490,8 @@ class RobotParams:
         return param_names(self.n_sections)
 
     def with_vector(self, p: Sequence[float]) -> "RobotParams":
-        """A robot of the same structure whose runtime parameters are ``p``."""
+        """A robot of the same structure (disks, backbone counts, tendons, name) whose
+        runtime parameters are ``p``."""
         arr = np.asarray(p, dtype=float).ravel()
         n_expected = n_params(self.n_sections)
         if arr.size != n_expected:
@@ -209,8 +501,8 @@ class RobotParams:
         secs = []
         for i, s in enumerate(self.sections):
             vals = dict(zip(SectionParams.RUNTIME_FIELDS, arr[i * k:(i + 1) * k].tolist()))
-            secs.append(SectionParams(n_disks=s.n_disks, **vals))
-        return RobotParams(sections=tuple(secs), gravity=tuple(arr[-3:].tolist()))  # type: ignore[arg-type]
+            secs.append(replace(s, **vals))
+        return replace(self, sections=tuple(secs), gravity=tuple(arr[-3:].tolist()))
 
 
 def n_params(n_sections: int) -> int:
@@ -224,8 +516,9 @@ def param_names(n_sections: int) -> list[str]:
             for f in SectionParams.RUNTIME_FIELDS] + [f"gravity[{k}]" for k in range(3)]
 
 
-__all__ = ["N_BACKBONES", "N_TENDONS", "SectionParams", "RobotParams", "SymbolicParams", "n_params",
-           "param_names"]
+__all__ = ["N_BACKBONES", "N_TENDONS", "TENDON_KINDS", "TENDON_PATHS", "BackboneParams",
+           "SectionParams", "TendonParams", "RobotParams", "SymbolicParams", "n_params",
+           "param_names", "paper_rods", "round_section"]
 
 
 class SymbolicParams:

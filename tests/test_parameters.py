@@ -38,7 +38,7 @@ def test_vector_roundtrip_and_names():
 
 def test_replace_gives_valid_new_robots():
     r = RobotParams.paper()
-    one = dataclasses.replace(r, sections=r.sections[:1])
+    one = dataclasses.replace(r, sections=r.sections[:1], tendons=None)
     no_disks = dataclasses.replace(r, sections=tuple(dataclasses.replace(s, n_disks=0)
                                                      for s in r.sections))
     zero_g = dataclasses.replace(r, gravity=(0.0, 0.0, 0.0))
