@@ -104,12 +104,13 @@ _TENDON = (
          required=True),
     _Key("radius", "number", "distance of the holes from the backbone [m] "
          "(default: the pitch radius of each section it passes)", positive=True),
-    _Key("end_section", "integer", "the section at whose last disk it ends (1-based)",
+    _Key("end_section", "integer", "the section, counted from 1, at whose last disk it ends",
          required=True, minimum=1),
-    _Key("start_section", "integer", "the first section it runs through (1-based; default 1)",
+    _Key("start_section", "integer", "the first section it runs through, counted from 1",
          minimum=1),
-    _Key("kind", "choice", "what it is", choices=TENDON_KINDS),
-    _Key("path", "choice", "how it runs", choices=TENDON_PATHS),
+    _Key("kind", "choice", "a tendon pulls only, a rod also pushes", choices=TENDON_KINDS),
+    _Key("path", "choice", "straight between the holes of consecutive disks, or an arc "
+         "parallel to the backbone", choices=TENDON_PATHS),
 )
 
 #: Every table of the format and its keys, for the documentation test.
@@ -190,6 +191,10 @@ def _locate(lines: list[str], table: str | None, index: int | None, key: str | N
         stop = later[0] if later else len(lines)
     if at_header or key is None:
         return None if header is None else header + 1
+    if table is None:  # a top-level key may be a table: [[key]] or [key]
+        named = [h[0] for h in heads if h[1] == key]
+        if len(named) == 1:
+            return named[0] + 1
     parts = key.split(".")
     pattern = r"\s*\.\s*".join(rf"[\"']?{re.escape(p)}[\"']?" for p in parts)
     candidates = [rf"^\s*{pattern}\s*="]
@@ -286,7 +291,7 @@ def _section(where: _Where, table: dict) -> SectionParams:
     vals = {k.name: _value(where, table, k) for k in _SECTION}
     if vals["pitch_radius"] >= vals["length"]:
         raise where.error("pitch_radius", f"expected less than the section's length "
-                          f"({vals['length']!r} m), got {vals['pitch_radius']!r}")
+                          f"({table['length']!r} m), got {table['pitch_radius']!r}")
     backbone = _backbone(where, vals.pop("backbone"))
     kw = {k: v for k, v in vals.items() if v is not None}
     kw.setdefault("disk_mass", 0.0)
@@ -305,7 +310,7 @@ def _backbone(where: _Where, table: dict) -> BackboneParams:
         inner = 0.0 if v["inner_diameter"] is None else v["inner_diameter"]
         if inner >= v["diameter"]:
             raise where.error("backbone.inner_diameter", f"expected less than the diameter "
-                              f"({v['diameter']!r} m), got {inner!r}")
+                              f"({table['diameter']!r} m), got {table['inner_diameter']!r}")
         area, second_moment = round_section(v["diameter"], inner)
     else:
         if v["inner_diameter"] is not None:
@@ -338,7 +343,7 @@ def _tendon(where: _Where, table: dict, sections: tuple[SectionParams, ...]) -> 
         for i in range(start - 1, v["end_section"]):
             if v["radius"] >= sections[i].length:
                 raise where.error("radius", f"expected less than the length of section {i + 1} "
-                                  f"({sections[i].length!r} m), got {v['radius']!r}")
+                                  f"({sections[i].length!r} m), got {table['radius']!r}")
     return TendonParams(angle_deg=v["angle_deg"], end_section=v["end_section"],
                         start_section=start, radius=v["radius"], kind=kind, path=path)
 
