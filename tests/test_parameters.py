@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from contirobot_casadi import RobotParams, SectionParams, build_model
-from contirobot_casadi.parameters import n_params, param_names
+from contirobot_casadi.parameters import (BackboneParams, TendonParams, n_params, paper_rods,
+                                          param_names)
 
 
 def test_paper_robot_matches_spec_table():
@@ -84,3 +85,116 @@ def test_robot_validation():
     with pytest.raises(ValueError, match="n_sections"):
         RobotParams.uniform(0)
     assert RobotParams.uniform(3).n_sections == 3
+
+
+def test_runtime_vector_of_the_paper_robot_is_unchanged():
+    """p (what compiled libraries read) keeps today's entries, by name, to the bit."""
+    r = RobotParams.paper()
+    p, names = r.to_vector(), r.param_names()
+    expected = {"length": 0.05, "backbone_area": math.pi * 0.6e-3 ** 2 / 4.0,
+                "backbone_second_moment": math.pi * 0.6e-3 ** 4 / 64.0, "density": 6450.0,
+                "youngs_modulus": 60e9, "pitch_radius": 3e-3, "tendon_spacing": 2.0 * math.pi / 3.0,
+                "disk_mass": 2e-3, "disk_inertia": 5e-8, "damping_bend": 0.0, "damping_plane": 0.0}
+    for i in range(2):
+        for name, value in expected.items():
+            assert p[names.index(f"sections[{i}].{name}")] == value, name
+    assert list(p[-3:]) == [9.81, 0.0, 0.0] and names[-3:] == ["gravity[0]", "gravity[1]", "gravity[2]"]
+    assert r == dataclasses.replace(RobotParams(), name="paper")
+
+
+def test_backbone_count_sets_mass_and_stiffness():
+    one = SectionParams(backbone_count=1)
+    four = SectionParams()
+    assert four.backbone_count == 4
+    # Closed forms: E I / L per backbone, rho A L per backbone plus the disks.
+    assert math.isclose(one.bending_stiffness, 60e9 * math.pi * 0.6e-3 ** 4 / 64 / 0.05, rel_tol=1e-15)
+    assert math.isclose(four.bending_stiffness, 4 * one.bending_stiffness, rel_tol=1e-15)
+    assert math.isclose(one.mass, 6450 * math.pi * 0.6e-3 ** 2 / 4 * 0.05 + 5 * 2e-3, rel_tol=1e-15)
+    b = one.backbone
+    assert (b.count, b.area, b.second_moment, b.youngs_modulus, b.density) == \
+        (1, one.backbone_area, one.backbone_second_moment, one.youngs_modulus, one.density)
+    assert SectionParams.with_backbone(b) == one
+    assert math.isclose(b.mass_per_length, 6450 * math.pi * 0.6e-3 ** 2 / 4, rel_tol=1e-15)
+    assert math.isclose(b.flexural_rigidity, 60e9 * math.pi * 0.6e-3 ** 4 / 64, rel_tol=1e-15)
+    with pytest.raises(ValueError, match="backbone_count must be an integer >= 1"):
+        SectionParams(backbone_count=0)
+    with pytest.raises(ValueError, match="backbone must be a BackboneParams"):
+        SectionParams.with_backbone("steel")
+
+
+def test_backbone_params():
+    solid = BackboneParams.round(1.4e-3, count=1, youngs_modulus=54e9, density=6450.0)
+    assert math.isclose(solid.second_moment, math.pi / 4 * 0.7e-3 ** 4, rel_tol=1e-15)  # pi r^4 / 4
+    tube = BackboneParams.round(2e-3, inner_diameter=1e-3, count=2, youngs_modulus=54e9,
+                                density=6450.0)
+    assert math.isclose(tube.area, math.pi * (1e-3 ** 2 - 0.5e-3 ** 2), rel_tol=1e-14)
+    assert math.isclose(tube.second_moment, math.pi / 4 * (1e-3 ** 4 - 0.5e-3 ** 4), rel_tol=1e-14)
+    # The default section is a 0.6 mm solid rod, bit for bit.
+    d = SectionParams.with_round_backbone(0.6e-3)
+    assert (d.backbone_area, d.backbone_second_moment) == \
+        (SectionParams().backbone_area, SectionParams().backbone_second_moment)
+    for kw, msg in [({"count": 0}, "count must be an integer >= 1"),
+                    ({"count": 1.0}, "count must be an integer"),
+                    ({"area": 0.0}, "area must be > 0"),
+                    ({"youngs_modulus": -1.0}, "youngs_modulus must be >= 0"),
+                    ({"density": float("nan")}, "density must be finite")]:
+        with pytest.raises(ValueError, match=msg):
+            dataclasses.replace(solid, **kw)
+    with pytest.raises(ValueError, match="inner_diameter"):
+        BackboneParams.round(1e-3, inner_diameter=1e-3, count=1, youngs_modulus=1.0, density=1.0)
+
+
+def test_tendon_params_defaults_and_validation():
+    t = TendonParams(angle_deg=90, end_section=2)
+    assert (t.start_section, t.radius, t.kind, t.path) == (1, None, "tendon", "straight")
+    assert t.angle == math.pi / 2 and list(t.section_indices) == [0, 1]
+    assert TendonParams(angle_deg=0.0, end_section=1, kind="rod").path == "arc"
+    assert TendonParams(angle_deg=0.0, end_section=1, kind="rod", path="straight").path == "straight"
+    sec = SectionParams()
+    assert t.radius_in(sec) == sec.pitch_radius
+    assert TendonParams(angle_deg=0.0, end_section=1, radius=1e-3).radius_in(sec) == 1e-3
+    for kw, msg in [({"angle_deg": float("inf")}, "angle_deg must be finite"),
+                    ({"angle_deg": "north"}, "angle_deg must be a real number"),
+                    ({"end_section": 0}, "end_section must be an integer >= 1"),
+                    ({"end_section": True}, "end_section must be an integer"),
+                    ({"start_section": 3}, r"start_section \(3\) must be <= end_section \(2\)"),
+                    ({"radius": 0.0}, "radius must be > 0"),
+                    ({"kind": "cable"}, "kind must be one of"),
+                    ({"path": "helix"}, "path must be one of")]:
+        with pytest.raises(ValueError, match=msg):
+            dataclasses.replace(t, **kw)
+
+
+def test_robot_tendons():
+    r = RobotParams.paper()
+    # Default: three arc rods per section, only in their own section, at the pitch radius.
+    assert r.n_tendons == 6 and r.tendons == paper_rods(r.sections)
+    assert [t.angle_deg for t in r.tendons] == [0.0, 240.0, 120.0] * 2
+    assert [(t.start_section, t.end_section) for t in r.tendons] == [(1, 1)] * 3 + [(2, 2)] * 3
+    assert {(t.kind, t.path, t.radius) for t in r.tendons} == {("rod", "arc", None)}
+    assert RobotParams(tendons=()).n_tendons == 0
+    assert RobotParams.uniform(3).n_tendons == 9
+    # with_vector keeps the structure: tendons, backbone counts, name.
+    mine = RobotParams(sections=(SectionParams(backbone_count=1),), name="mine",
+                       tendons=(TendonParams(angle_deg=10.0, end_section=1),))
+    assert mine.with_vector(mine.to_vector()) == mine
+    assert mine.paper_layout_mismatch() == \
+        "section 1 has 1 backbone(s); the paper's model has 4 per section"
+    assert "not the paper's three arc rods" in RobotParams(tendons=()).paper_layout_mismatch()
+    assert RobotParams.uniform(3).paper_layout_mismatch() is None
+    one = TendonParams(angle_deg=0.0, end_section=1)
+    for kw, msg in [({"tendons": (one, "rope")}, r"tendons\[1\] must be a TendonParams"),
+                    ({"tendons": one}, "must be a tuple of TendonParams"),
+                    ({"tendons": (TendonParams(angle_deg=0.0, end_section=3),)},
+                     r"tendons\[0\].end_section is 3, but the robot has 2 section\(s\)"),
+                    ({"tendons": (TendonParams(angle_deg=0.0, end_section=2, radius=0.05),)},
+                     r"radius \(0.05 m\) must be smaller than the length of section 1"),
+                    ({"sections": (SectionParams(), SectionParams(n_disks=0)),
+                      "tendons": (TendonParams(angle_deg=0.0, end_section=2),)},
+                     "ends at the last disk of section 2, which has n_disks = 0"),
+                    ({"name": "two\nlines"}, "name must be a one-line string"),
+                    ({"name": 7}, "name must be a one-line string")]:
+        with pytest.raises(ValueError, match=msg):
+            dataclasses.replace(r, **kw)
+    # An arc rod needs no disk to end on (the paper robot without disks stays valid).
+    RobotParams(sections=(SectionParams(n_disks=0),))
