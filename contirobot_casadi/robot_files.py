@@ -174,8 +174,8 @@ def _locate(lines: list[str], table: str | None, index: int | None, key: str | N
             at_header: bool) -> int | None:
     """Best-effort 1-based line of ``key`` in the ``index``-th ``[[table]]`` (None: unsure).
 
-    A line is reported only when exactly one line matches, so a line number in
-    a message is never a guess.
+    A line is reported only when exactly one line matches: an ambiguous key gets
+    no line rather than a wrong one.
     """
     heads = list(_headers(lines))
     if table is None:
@@ -496,7 +496,7 @@ def dumps(robot: RobotParams) -> str:
     if not isinstance(robot, RobotParams):
         raise ValueError(f"robot must be a RobotParams, got {robot!r}")
     _writable_sections(robot)
-    out = [f"# Robot description file (docs/ROBOT_FILES.md): SI units, angles in degrees.",
+    out = ["# Robot description file (docs/ROBOT_FILES.md): SI units, angles in degrees.",
            f"name = {_toml_string(robot.name)}",
            f"gravity = [{', '.join(_fmt(g) for g in robot.gravity)}]  # m/s^2, base frame"]
     for i, s in enumerate(robot.sections):

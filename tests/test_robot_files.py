@@ -355,6 +355,21 @@ def test_good_base_file_is_good():
     assert loads(no_tendons).tendons == ()  # a file without [[tendons]] has none
 
 
+def test_backbone_as_a_subtable(tmp_path):
+    """``[sections.backbone]`` is the same table as the inline one, and errors find its lines."""
+    inline = "backbone = { count = 1, diameter = 1.4e-3, youngs_modulus = 54e9, density = 6450.0 }\n"
+    block = ("\n[sections.backbone]\ncount = 1\ndiameter = 1.4e-3\nyoungs_modulus = 54e9\n"
+             "density = 6450.0\n")
+    text = GOOD.replace(inline, block)
+    assert loads(text) == loads(GOOD)
+    bad = _nth(text, "density = 6450.0", "density = -1.0", 2)
+    path = tmp_path / "r.toml"
+    path.write_text(bad)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}:{_line_of(bad, 'density = -1.0')}: "
+                                         r"\[\[sections\]\] #2: backbone\.density: expected a number > 0"):
+        read_robot(path)
+
+
 def test_other_read_failures(tmp_path):
     with pytest.raises(ValueError, match=r"no such robot file"):
         read_robot(tmp_path / "nothing.toml")
