@@ -412,3 +412,10 @@ def test_documentation_names_every_key_and_shipped_robot():
             assert f"`{key.name}`" in doc, (table, key.name)
     for name in shipped_robots():
         assert f"`{name}`" in doc, name
+
+
+def test_documentation_example_is_a_valid_file():
+    block = re.search(r"```toml\n(.*?)```", DOCS.read_text(), re.S).group(1)
+    r = loads(block, source="ROBOT_FILES.md")
+    assert r.name == "my_tdcr" and r.n_sections == 1 and r.n_tendons == 1
+    assert r.tendons[0] == TendonParams(angle_deg=90.0, end_section=1)
