@@ -380,7 +380,8 @@ class RobotParams:
             object.__setattr__(self, "tendons", paper_rods(self.sections))
             return
         if isinstance(tendons, TendonParams) or not isinstance(tendons, (tuple, list)):
-            raise ValueError(f"RobotParams.tendons must be a tuple of TendonParams, got {tendons!r}")
+            raise ValueError(f"RobotParams.tendons must be a tuple of TendonParams, "
+                             f"got {tendons!r}")
         n = len(self.sections)
         for k, t in enumerate(tendons):
             own = f"RobotParams.tendons[{k}]"

@@ -49,7 +49,7 @@ class _Key:
     """One key of a table: its type, constraint, default and what it means (with units)."""
 
     name: str
-    kind: str                 # "number", "integer", "string", "choice", "vector3", "table", "tables"
+    kind: str                 # number, integer, string, choice, vector3, table, tables
     doc: str                  # what the value is, with its unit: used in errors and comments
     required: bool = False
     positive: bool = False    # numbers: > 0
@@ -199,7 +199,8 @@ def _locate(lines: list[str], table: str | None, index: int | None, key: str | N
     pattern = r"\s*\.\s*".join(rf"[\"']?{re.escape(p)}[\"']?" for p in parts)
     candidates = [rf"^\s*{pattern}\s*="]
     if len(parts) > 1:  # an inline table on its parent's line, or a [table.sub] block
-        candidates.append(rf"^\s*[\"']?{re.escape(parts[0])}[\"']?\s*=.*\b{re.escape(parts[-1])}\s*=")
+        parent, leaf = re.escape(parts[0]), re.escape(parts[-1])
+        candidates.append(rf"^\s*[\"']?{parent}[\"']?\s*=.*\b{leaf}\s*=")
     for cand in candidates:
         rx = re.compile(cand)
         hits = [n for n in range(start, stop) if rx.match(lines[n])]
