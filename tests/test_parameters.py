@@ -3,6 +3,7 @@ import math
 
 import numpy as np
 import pytest
+from tolerances import EXACT
 
 from contirobot_casadi import RobotParams, SectionParams, build_model
 from contirobot_casadi.parameters import (BackboneParams, TendonParams, n_params, paper_rods,
@@ -107,15 +108,15 @@ def test_backbone_count_sets_mass_and_stiffness():
     four = SectionParams()
     assert four.backbone_count == 4
     # Closed forms: E I / L per backbone, rho A L per backbone plus the disks.
-    assert math.isclose(one.bending_stiffness, 60e9 * math.pi * 0.6e-3 ** 4 / 64 / 0.05, rel_tol=1e-15)
-    assert math.isclose(four.bending_stiffness, 4 * one.bending_stiffness, rel_tol=1e-15)
-    assert math.isclose(one.mass, 6450 * math.pi * 0.6e-3 ** 2 / 4 * 0.05 + 5 * 2e-3, rel_tol=1e-15)
+    assert math.isclose(one.bending_stiffness, 60e9 * math.pi * 0.6e-3 ** 4 / 64 / 0.05, rel_tol=EXACT)
+    assert math.isclose(four.bending_stiffness, 4 * one.bending_stiffness, rel_tol=EXACT)
+    assert math.isclose(one.mass, 6450 * math.pi * 0.6e-3 ** 2 / 4 * 0.05 + 5 * 2e-3, rel_tol=EXACT)
     b = one.backbone
     assert (b.count, b.area, b.second_moment, b.youngs_modulus, b.density) == \
         (1, one.backbone_area, one.backbone_second_moment, one.youngs_modulus, one.density)
     assert SectionParams.with_backbone(b) == one
-    assert math.isclose(b.mass_per_length, 6450 * math.pi * 0.6e-3 ** 2 / 4, rel_tol=1e-15)
-    assert math.isclose(b.flexural_rigidity, 60e9 * math.pi * 0.6e-3 ** 4 / 64, rel_tol=1e-15)
+    assert math.isclose(b.mass_per_length, 6450 * math.pi * 0.6e-3 ** 2 / 4, rel_tol=EXACT)
+    assert math.isclose(b.flexural_rigidity, 60e9 * math.pi * 0.6e-3 ** 4 / 64, rel_tol=EXACT)
     with pytest.raises(ValueError, match="backbone_count must be an integer >= 1"):
         SectionParams(backbone_count=0)
     with pytest.raises(ValueError, match="backbone must be a BackboneParams"):
@@ -124,11 +125,11 @@ def test_backbone_count_sets_mass_and_stiffness():
 
 def test_backbone_params():
     solid = BackboneParams.round(1.4e-3, count=1, youngs_modulus=54e9, density=6450.0)
-    assert math.isclose(solid.second_moment, math.pi / 4 * 0.7e-3 ** 4, rel_tol=1e-15)  # pi r^4 / 4
+    assert math.isclose(solid.second_moment, math.pi / 4 * 0.7e-3 ** 4, rel_tol=EXACT)  # pi r^4 / 4
     tube = BackboneParams.round(2e-3, inner_diameter=1e-3, count=2, youngs_modulus=54e9,
                                 density=6450.0)
-    assert math.isclose(tube.area, math.pi * (1e-3 ** 2 - 0.5e-3 ** 2), rel_tol=1e-14)
-    assert math.isclose(tube.second_moment, math.pi / 4 * (1e-3 ** 4 - 0.5e-3 ** 4), rel_tol=1e-14)
+    assert math.isclose(tube.area, math.pi * (1e-3 ** 2 - 0.5e-3 ** 2), rel_tol=EXACT)
+    assert math.isclose(tube.second_moment, math.pi / 4 * (1e-3 ** 4 - 0.5e-3 ** 4), rel_tol=EXACT)
     # The default section is a 0.6 mm solid rod, bit for bit.
     d = SectionParams.with_round_backbone(0.6e-3)
     assert (d.backbone_area, d.backbone_second_moment) == \

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tolerances import EXACT, POLYLINE_ARC
 
 from contirobot_casadi import RobotParams, SectionParams
 from contirobot_casadi.parameters import BackboneParams, TendonParams
@@ -75,8 +76,7 @@ def test_paper_rods_have_the_models_tendon_lengths(model2, rng):
                 pts = np.array([origin + frame @ a + r @ hole for a, r in zip(arc, rots)])
                 lengths.append(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
             frame, origin = rots[-1], origin + frame @ arc[-1]
-        # A polyline of 4000 chords of an arc is short by (theta/4000)^2/24 relative.
-        np.testing.assert_allclose(lengths, expected, rtol=1e-7, atol=0.0)
+        np.testing.assert_allclose(lengths, expected, rtol=POLYLINE_ARC, atol=0.0)
 
 
 def test_rao2021_is_the_benchmark_robot():
@@ -86,8 +86,8 @@ def test_rao2021_is_the_benchmark_robot():
     for s in r.sections:
         assert s.length == 0.2 and s.n_disks == 10 and s.pitch_radius == 0.01
         assert s.backbone_count == 1 and s.youngs_modulus == 54e9
-        assert math.isclose(s.backbone_second_moment, math.pi / 4 * 0.7e-3 ** 4, rel_tol=1e-15)
-        assert math.isclose(s.backbone_area, math.pi * 0.7e-3 ** 2, rel_tol=1e-15)
+        assert math.isclose(s.backbone_second_moment, math.pi / 4 * 0.7e-3 ** 4, rel_tol=EXACT)
+        assert math.isclose(s.backbone_area, math.pi * 0.7e-3 ** 2, rel_tol=EXACT)
     assert [t.angle_deg % 360 for t in r.tendons] == [90.0, 330.0, 210.0] * 2
     assert [t.end_section for t in r.tendons] == [1, 1, 1, 2, 2, 2]
     assert all(t.start_section == 1 and t.kind == "tendon" and t.path == "straight"
@@ -191,9 +191,9 @@ def test_a_tube_and_explicit_cross_sections(tmp_path):
     base = dumps(load_robot("rao2021"))
     tube = loads(base.replace("diameter = 0.0014,", "diameter = 0.0014, inner_diameter = 0.001,", 1))
     s = tube.sections[0]
-    assert math.isclose(s.backbone_area, math.pi / 4 * (1.4e-3 ** 2 - 1e-3 ** 2), rel_tol=1e-14)
+    assert math.isclose(s.backbone_area, math.pi / 4 * (1.4e-3 ** 2 - 1e-3 ** 2), rel_tol=EXACT)
     assert math.isclose(s.backbone_second_moment, math.pi / 64 * (1.4e-3 ** 4 - 1e-3 ** 4),
-                        rel_tol=1e-14)
+                        rel_tol=EXACT)
     explicit = loads(base.replace("diameter = 0.0014,", "area = 1e-6, second_moment = 2e-13,", 1))
     assert explicit.sections[0].backbone_area == 1e-6
     assert explicit.sections[0].backbone_second_moment == 2e-13

@@ -13,6 +13,9 @@ FD = 1e-6
 #: Gauss-Legendre quadrature of the default order against a closed form at
 #: bends up to ~115 deg (its error there is ~1e-9), relative.
 QUADRATURE = 1e-8
+#: Length of an arc measured as a polyline of 4000 chords, relative: each chord of
+#: angle u is short by u^2/24, so ~6e-9 at a 1.5 rad bend; 1e-7 leaves margin.
+POLYLINE_ARC = 1e-7
 #: Convergence criterion for the default quadrature order (docs/MODEL.md).
 QUADRATURE_CONVERGED = 1e-9
 #: Relative drift of total energy allowed in a 1e-12-tolerance CVODES run.
