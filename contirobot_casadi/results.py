@@ -1,13 +1,155 @@
-"""The result of a closed-loop run: time series, metrics and metadata, saved and loaded."""
+"""The result of a closed-loop run: time series, metrics and metadata, saved and loaded.
+
+Every file is written atomically (:func:`atomic_path`): to a temporary file in
+the same folder, then renamed over the target, so an interrupted save leaves
+the previous file or none, never a truncated one that looks valid.
+:class:`OutputFolder` adds a manifest, written last, that names the files of
+one run: a folder whose manifest is missing or does not list a file holds
+outputs of an unfinished or earlier run.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import hashlib
 import json
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path next to ``path``, renamed to ``path`` if the block succeeds.
+
+    The temporary name keeps ``path``'s suffix (numpy and matplotlib choose the
+    format from it).  On any exception, ``KeyboardInterrupt`` included, the
+    temporary file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a saved result is a normal file
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return path
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+class OutputFolder:
+    """The files of one run in a folder, with a manifest written last.
+
+    Opening removes the manifest of a previous run of the same name, so that
+    until :meth:`finish` the folder is marked unfinished; each file is written
+    atomically; :meth:`finish` writes ``<manifest>`` listing every file of this
+    run (name, bytes, SHA-256) and a status.  Files of earlier runs that this
+    run does not rewrite stay, unlisted.  Not thread-safe: one writer per folder.
+
+    Parameters
+    ----------
+    folder : path
+        Created if missing.
+    manifest : str
+        File name of the manifest (default ``manifest.json``; the command line
+        uses ``<run>_manifest.json`` so that several runs can share a folder).
+    """
+
+    def __init__(self, folder: str | Path, manifest: str = "manifest.json"):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.manifest = self.folder / manifest
+        self.files: list[str] = []
+        with contextlib.suppress(FileNotFoundError):
+            self.manifest.unlink()
+
+    @contextlib.contextmanager
+    def path(self, name: str) -> Iterator[Path]:
+        """A temporary path for file ``name``; renamed into place and listed on success."""
+        with atomic_path(self.folder / name) as tmp:
+            yield tmp
+        if name not in self.files:
+            self.files.append(name)
+
+    def write_text(self, name: str, text: str) -> Path:
+        """Write a text file of this run atomically."""
+        with self.path(name) as tmp:
+            tmp.write_text(text, encoding="utf-8")
+        return self.folder / name
+
+    def finish(self, status: str = "complete", **info: object) -> Path:
+        """Write the manifest (last): ``{"status", "files": {name: {bytes, sha256}}, **info}``."""
+        listing = {n: {"bytes": (self.folder / n).stat().st_size,
+                       "sha256": _sha256(self.folder / n)} for n in self.files}
+        return write_text(self.manifest, json.dumps({"status": status, **info, "files": listing},
+                                                    indent=2))
+
+
+def read_manifest(folder: str | Path, manifest: str = "manifest.json") -> dict:
+    """The manifest of a finished run, checked against the files it lists.
+
+    Raises
+    ------
+    ValueError
+        If the manifest is missing (the run did not finish) or a listed file
+        is missing or differs from what the run wrote.
+    """
+    folder = Path(folder)
+    try:
+        info = json.loads((folder / manifest).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{folder}: no {manifest}; the run that wrote this folder did not "
+                         "finish") from None
+    for name, entry in info["files"].items():
+        p = folder / name
+        if not p.is_file() or p.stat().st_size != entry["bytes"] or _sha256(p) != entry["sha256"]:
+            raise ValueError(f"{p}: missing or changed since the run wrote {manifest}")
+    return info
+
+
+def csv_columns(n_sections: int, n_z: int, controller: str = "") -> list[str]:
+    """Column names of :meth:`SimResult.save_csv`, with units.
+
+    Section end points are ``x_i, y_i, z_i`` (section ``i``, 1-based), as in the
+    figures; configuration ``theta_i, phi_i``.
+    """
+    task = [f"{a}_{i}" for i in range(1, n_sections + 1) for a in "xyz"]
+    joint = [f"{a}_{i}" for i in range(1, n_sections + 1) for a in ("theta", "phi")]
+    z = _STATE_NAMES.get(controller, [])
+    if len(z) != n_z:
+        z = [f"state_{k} [-]" for k in range(1, n_z + 1)]
+    return (["t [s]"] + [f"{j} [rad]" for j in joint] + [f"{j}_dot [rad/s]" for j in joint]
+            + z + [f"{c} [m]" for c in task] + [f"{c}_desired [m]" for c in task]
+            + [f"F_{c} [N]" for c in task] + [f"tau_{j} [N m]" for j in joint])
+
+
+#: Names and units of the controllers' own states (:attr:`SimResult.z`).
+_STATE_NAMES = {"admittance": ["int_e_F [N s]", "e_F_filtered [N]"]}
 
 
 @dataclass
@@ -41,10 +183,11 @@ class SimResult:
     SERIES = ("t", "q", "qd", "z", "x", "x_d", "f_ext", "tau")
 
     def save_npz(self, path: str | Path) -> Path:
-        """Save the series, metrics and metadata to ``path`` (.npz)."""
+        """Save the series, metrics and metadata to ``path`` (.npz), atomically."""
         path = Path(path)
-        np.savez_compressed(path, **{k: getattr(self, k) for k in self.SERIES},
-                            metrics=json.dumps(self.metrics), meta=json.dumps(self.meta))
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, **{k: getattr(self, k) for k in self.SERIES},
+                                metrics=json.dumps(self.metrics), meta=json.dumps(self.meta))
         return path
 
     @classmethod
@@ -55,17 +198,22 @@ class SimResult:
                        meta=json.loads(str(d["meta"])))
 
     def save_csv(self, path: str | Path) -> Path:
-        """One row per sample: t, q_i, qd_i, x_i, x_d_i, f_ext_i, tau_i."""
+        """One row per sample, atomically; columns :func:`csv_columns` (names with units).
+
+        ``t [s]``, ``theta_i [rad]``, ``phi_i [rad]``, their rates, the controller
+        state, ``x_i y_i z_i [m]`` (end point of section ``i``), the same
+        ``_desired``, the force on the environment ``F_x_i [N]`` ..., and
+        ``tau_theta_i``, ``tau_phi_i [N m]``.
+        """
         path = Path(path)
-        cols, data = ["t"], [self.t[:, None]]
-        for name in ("q", "qd", "z", "x", "x_d", "f_ext", "tau"):
-            arr = getattr(self, name)
-            cols += [f"{name}_{i}" for i in range(arr.shape[1])]
-            data.append(arr)
-        with open(path, "w", newline="") as fh:
+        cols = csv_columns(self.q.shape[1] // 2, self.z.shape[1],
+                           str(self.meta.get("controller", "")))
+        data = np.hstack([self.t[:, None], self.q, self.qd, self.z, self.x, self.x_d,
+                          self.f_ext, self.tau])
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(cols)
-            w.writerows(np.hstack(data).tolist())
+            w.writerows(data.tolist())
         return path
 
     def plot(self, **kw):  # noqa: ANN003
@@ -103,4 +251,5 @@ def result_from_log(loop, ts: np.ndarray, y: np.ndarray) -> SimResult:  # noqa: 
                      x_d=x_d, f_ext=f_ext, tau=tau)
 
 
-__all__ = ["SimResult", "SimulationDiverged", "result_from_log"]
+__all__ = ["SimResult", "SimulationDiverged", "result_from_log", "atomic_path", "write_text",
+           "OutputFolder", "read_manifest", "csv_columns"]

@@ -71,7 +71,8 @@ def test_result_files_roundtrip(tmp_path):
         assert np.array_equal(getattr(back, k), getattr(res, k))
     assert back.metrics == res.metrics and back.meta["controller"] == "impedance_force"
     lines = res.save_csv(tmp_path / "r.csv").read_text().splitlines()
-    assert lines[0].startswith("t,q_0,q_1,q_2,q_3,qd_0") and len(lines) == len(res.t) + 1
+    assert lines[0].startswith("t [s],theta_1 [rad],phi_1 [rad],theta_2 [rad],phi_2 [rad],"
+                               "theta_1_dot [rad/s]") and len(lines) == len(res.t) + 1
     fig = res.plot()
     assert fig.axes[0].get_ylabel() == "position [mm]"
     assert fig.axes[1].get_ylabel() == "contact force [N]"
