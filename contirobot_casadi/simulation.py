@@ -62,21 +62,59 @@ class SimOptions:
     chunk: int = 250
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.dt, (int, float)) and np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"SimOptions.dt must be > 0, got {self.dt!r}")
+        # Messages name the field as ``SimOptions.<field>``; the command line
+        # rewrites that to the flag that sets it.
+        def real(name: str) -> None:
+            # Any real number type, stored as float.  A float32 is read as the decimal
+            # it prints as (np.float32(1e-3) -> 0.001), which is what its writer meant:
+            # its exact binary value is a multiple of nothing.
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(
+                    v, (int, float, np.integer, np.floating)):
+                raise ValueError(f"SimOptions.{name} must be a number, got {v!r}")
+            x = float(str(v)) if isinstance(v, np.floating) and np.finfo(v.dtype).bits < 64 \
+                else float(v)
+            if not (np.isfinite(x) and x > 0):
+                raise ValueError(f"SimOptions.{name} must be > 0 and finite, got {v!r}")
+            object.__setattr__(self, name, x)
+
+        def integer(name: str, top: int | None) -> None:
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) \
+                    or v < 1 or (top is not None and v > top):
+                raise ValueError(f"SimOptions.{name} must be a whole number "
+                                 + (f"from 1 to {top}" if top else ">= 1") + f", got {v!r}")
+            object.__setattr__(self, name, int(v))
+
+        def whole(name: str, big: float, small_name: str, small: float,
+                  fix: str | None = None) -> None:
+            k = round(big / small)
+            if k < 1 or abs(k * small - big) > 1e-9 * big:
+                lo = max(1, int(np.floor(big / small)))
+                raise ValueError(f"{name} = {big:g} s must be a whole multiple of {small_name} "
+                                 f"= {small:g} s: " + (fix or (
+                                     f"set {name} to {lo * small:g} or {(lo + 1) * small:g} s,"
+                                     f" or {small_name} to a divisor of {big:g} s")))
+
+        real("dt")
+        real("log_dt")
+        if self.control_rate is not None:
+            real("control_rate")
+        # The compiled step unrolls the Newton iterations: code and compile time grow
+        # with them.  Two converge at the default steps; 20 is far beyond any use.
+        integer("newton_iters", 20)
+        integer("chunk", None)
         if self.method not in METHODS:
             raise ValueError(f"SimOptions.method: unknown integrator {self.method!r}; "
                              f"choose one of {sorted(METHODS)}")
-        if not (np.isfinite(self.log_dt) and self.log_dt > 0):
-            raise ValueError(f"SimOptions.log_dt must be > 0, got {self.log_dt!r}")
-        if self.control_rate is not None and not (np.isfinite(self.control_rate)
-                                                  and self.control_rate > 0):
-            raise ValueError(f"SimOptions.control_rate must be > 0 Hz, got {self.control_rate!r}")
-        _ratio("log_dt", self.log_dt, self.tick)
-        if self.control_rate is not None:
-            _ratio("1/control_rate", 1.0 / self.control_rate, self.dt)
-        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
-            raise ValueError(f"SimOptions.chunk must be an integer >= 1, got {self.chunk!r}")
+        if self.control_rate is None:
+            whole("SimOptions.log_dt", self.log_dt, "SimOptions.dt", self.dt)
+        else:
+            period = "the control period 1/SimOptions.control_rate"
+            whole(period, 1.0 / self.control_rate, "SimOptions.dt", self.dt,
+                  f"choose SimOptions.control_rate = 1/(k SimOptions.dt), e.g. "
+                  f"{1 / (self.dt * max(1, np.ceil(1 / (self.control_rate * self.dt)))):g} Hz")
+            whole("SimOptions.log_dt", self.log_dt, period, 1.0 / self.control_rate)
 
     @property
     def tick(self) -> float:
