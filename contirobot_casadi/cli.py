@@ -1,35 +1,147 @@
 """The ``contirobot`` command line.
 
-``contirobot build``     generate and compile the model's C library
-``contirobot paper``     run the paper's two experiments with all four controllers
-``contirobot simulate``  run one experiment and controller with overrides
+``contirobot paper``        run the paper's two experiments with all four controllers
+``contirobot simulate``     run one experiment and controller with overrides
+``contirobot build``        generate and compile the model's C library
+``contirobot controllers``  every controller with its gains, defaults, units and meaning
+``contirobot cache``        where the compile cache is, its size; ``--clear`` empties it
+
+Every error is one line ``contirobot: error: ...`` on stderr naming the input,
+exit status 2; a diverged simulation exits 3 (and ``--out`` keeps the partial
+result), Ctrl-C exits 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
+import json
+import math
+import os
+import re
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
 
-from . import codegen
-from .model import DEFAULT_N_QUAD, build_model
+from . import __version__, codegen
+from .controllers import CONTROLLERS, Controller
+from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
 from .simulation import SimulationDiverged
 
+#: Most sections ``contirobot build`` accepts.  The symbolic model, the generated
+#: C and its compile grow quickly with the number of sections (docs/MODEL.md);
+#: 12 sections build in minutes on a laptop, far more exhaust memory.
+MAX_SECTIONS = 12
+#: Most Gauss-Legendre points per section ``contirobot build`` accepts (the
+#: default converges to 1e-9; more only makes the code larger).
+MAX_N_QUAD = 32
+#: Most integrator steps one ``contirobot simulate`` runs (``duration / dt``);
+#: 1e8 steps take about an hour on the default robot.
+MAX_STEPS = 10 ** 8
 
+#: Exit status of a diverged simulation and of an interrupted command.
+EXIT_DIVERGED = 3
+EXIT_INTERRUPTED = 130
+
+# ----------------------------------------------------------------------- helpers
+#: SimOptions fields and the flags that set them (error messages name the flag).
+_OPTION_FLAGS = {"dt": "--dt", "log_dt": "--log-dt", "newton_iters": "--newton-iters",
+                 "control_rate": "--control-rate", "method": "--integrator"}
+#: Options that take a number, so that ``--dt -1e-3`` reaches our check (argparse
+#: would read ``-1e-3`` as an option).
+_NUMERIC_FLAGS = {"--dt", "--duration", "--log-dt", "--control-rate", "--newton-iters",
+                  "--sections", "--n-quad"}
+
+
+def _numbers_as_values(argv: Sequence[str]) -> list[str]:
+    """``--dt -1e-3`` -> ``--dt=-1e-3``: argparse only knows plain negative numbers."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if a in _NUMERIC_FLAGS:
+            nxt = next(it, None)
+            if nxt is not None and nxt.startswith("-") and _is_number(nxt):
+                out.append(f"{a}={nxt}")
+                continue
+            out.append(a)
+            if nxt is not None:
+                out.append(nxt)
+        else:
+            out.append(a)
+    return out
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _flags(message: str) -> str:
+    """``SimOptions.log_dt`` -> ``--log-dt`` in an option's error message."""
+    return re.sub(r"SimOptions\.(\w+)( =)?", lambda m: _OPTION_FLAGS.get(m[1], m[0]), message)
+
+
+def _writable_dir(path: Path, what: str = "--out") -> Path:
+    """Create ``path`` if needed and check that files can be written in it (before any work)."""
+    path = path.expanduser()
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{what} {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: cannot write there ({exc.strerror})") from None
+    return path
+
+
+def _use_cache(args: argparse.Namespace) -> None:
+    """``--cache DIR``: this process compiles into (and loads from) DIR."""
+    if getattr(args, "cache", None) is not None:
+        os.environ["CONTIROBOT_CACHE"] = str(_writable_dir(args.cache, "--cache"))
+
+
+def _cache_dir() -> Path:
+    if hasattr(codegen, "cache_dir"):
+        return Path(codegen.cache_dir())
+    return Path(os.path.expanduser(str(codegen.default_cache_dir())))
+
+
+def _add_cache_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cache", type=Path, metavar="DIR",
+                   help="compile cache folder (default: $CONTIROBOT_CACHE, else "
+                   "$XDG_CACHE_HOME/contirobot_casadi, else ~/.cache/contirobot_casadi)")
+
+
+# ----------------------------------------------------------------------- build
 def _robot(args: argparse.Namespace) -> RobotParams:
     return RobotParams.paper() if args.sections == 2 else RobotParams.uniform(args.sections)
 
 
 def cmd_build(args: argparse.Namespace) -> int:
+    from .model import build_model
+
+    if not 1 <= args.sections <= MAX_SECTIONS:
+        raise ValueError(f"--sections {args.sections}: choose 1 to {MAX_SECTIONS} (the "
+                         "symbolic model and its C grow fast with the number of sections)")
+    if not 2 <= args.n_quad <= MAX_N_QUAD:
+        raise ValueError(f"--n-quad {args.n_quad}: choose 2 to {MAX_N_QUAD} Gauss-Legendre "
+                         f"points per section (default {DEFAULT_N_QUAD})")
+    out = _writable_dir(args.out)
     t0 = time.perf_counter()
     model = build_model(_robot(args), n_quad=args.n_quad)
     t1 = time.perf_counter()
     code = codegen.generate_model(model, args.name)
     t2 = time.perf_counter()
-    res = codegen.build(code, args.out, force=args.force)
+    res = codegen.build(code, out, force=args.force)
     print(f"model {model.structure_id}: symbolic {t1 - t0:.2f} s, generate {t2 - t1:.2f} s, "
           f"{'cached' if res.cached else 'compile'} {res.seconds:.2f} s")
     print(f"  header   {res.header}")
@@ -48,30 +160,51 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("build/contirobot"),
                    help="output folder (default: %(default)s)")
     p.add_argument("--sections", type=int, default=2,
-                   help="number of sections of default robot sections (default: 2, the paper's)")
+                   help=f"number of default sections, 1 to {MAX_SECTIONS} (default: 2, the "
+                   "paper's robot)")
     p.add_argument("--n-quad", type=int, default=DEFAULT_N_QUAD,
-                   help="Gauss-Legendre points per section (default: %(default)s)")
+                   help=f"Gauss-Legendre points per section, 2 to {MAX_N_QUAD} "
+                   "(default: %(default)s)")
     p.add_argument("--name", default="contirobot", help="library and symbol prefix")
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
     p.set_defaults(func=cmd_build)
 
 
+# ----------------------------------------------------------------------- paper
 def cmd_paper(args: argparse.Namespace) -> int:
     from .report import run_paper
 
-    metrics = run_paper(args.out, progress=not args.quiet)
+    out = _writable_dir(args.out)
+    _use_cache(args)
+    metrics = run_paper(out, progress=not args.quiet)
     for name, runs in metrics.items():
         for ctrl, m in runs.items():
             st = m["settling_time_s"]
             print(f"  {name} {ctrl:<16} peak {m['peak_force_N']:.4f} N  final "
                   f"{m['final_force_N']:.4f} N  settling "
-                  f"{'-' if st is None else f'{st:.3f} s'}  RMS path error "
+                  f"{'none' if st is None else f'{st:.3f} s'}  RMS path error "
                   f"{1e3 * m['rms_path_error_m']:.3f} mm")
-    print(f"see {args.out / 'metrics.md'}")
+    print(f"see {out / 'metrics.md'}")
     return 0
 
 
-def _parse_gain(text: str) -> tuple[str, object]:
+# ----------------------------------------------------------------------- gains
+def gain_names(ctrl: Controller) -> dict[str, bool]:
+    """The gains of ``ctrl`` a run may override: name -> whether it is per component.
+
+    Task-space diagonal gains (``GAINS``) are per component (a scalar or 3n
+    values); ``SCALARS`` are one number; an inner controller's gains are
+    ``inner.<name>``.
+    """
+    names = {g: True for g in ctrl.GAINS}
+    names.update({s: False for s in ctrl.SCALARS})
+    inner = getattr(ctrl, "inner", None)
+    if isinstance(inner, Controller):
+        names.update({f"inner.{k}": v for k, v in gain_names(inner).items()})
+    return names
+
+
+def _parse_gain(text: str) -> tuple[str, float | list[float]]:
     if "=" not in text:
         raise ValueError(f"--gain expects NAME=VALUE, got {text!r}")
     name, value = text.split("=", 1)
@@ -83,38 +216,237 @@ def _parse_gain(text: str) -> tuple[str, object]:
     return name.strip(), vals[0] if len(vals) == 1 else vals
 
 
-def cmd_simulate(args: argparse.Namespace) -> int:
-    import json
+def _gains(texts: Sequence[str], ctrl: Controller, label: str) -> dict:
+    """``-g NAME=VALUE`` arguments checked against the gains of ``ctrl``."""
+    valid = gain_names(ctrl)
+    out: dict = {}
+    for text in texts:
+        name, value = _parse_gain(text)
+        if name not in valid:
+            hint = ""
+            if name in _OPTION_FLAGS or name in ("duration", "chunk"):
+                hint = (f"; {name} is a run option, not a gain"
+                        + (f" (use {_OPTION_FLAGS[name]})" if name in _OPTION_FLAGS else
+                           " (use --duration)" if name == "duration" else ""))
+            raise ValueError(f"--gain {name}: not a gain of {label}; its gains are "
+                             f"{', '.join(valid)} ('contirobot controllers' explains them)"
+                             f"{hint}")
+        if not valid[name] and isinstance(value, list):
+            raise ValueError(f"--gain {name}: {label}'s {name} is one number, got "
+                             f"{len(value)} values")
+        out[name] = value
+    return out
 
+
+def _controller(exp, name: str) -> Controller:  # noqa: ANN001 - Experiment
+    if name in exp.controllers:
+        return exp.controllers[name]
+    if name in CONTROLLERS:
+        return CONTROLLERS[name]()
+    raise ValueError(f"--controller {name!r}: unknown controller; choose one of "
+                     f"{', '.join(CONTROLLERS)}")
+
+
+# ----------------------------------------------------------------------- simulate
+def _save(res, out: Path, stem: str, title: str, status: str, **info: object) -> None:  # noqa: ANN001
+    """The run's files, each atomic, then ``<stem>_manifest.json`` (last)."""
+    import matplotlib.pyplot as plt
+
+    from .results import OutputFolder
+
+    folder = OutputFolder(out, f"{stem}_manifest.json")
+    with folder.path(f"{stem}.npz") as p:
+        res.save_npz(p)
+    with folder.path(f"{stem}.csv") as p:
+        res.save_csv(p)
+    folder.write_text(f"{stem}_metrics.json", json.dumps(res.metrics, indent=2))
+    fig = res.plot(title=title)
+    with folder.path(f"{stem}.png") as p:
+        fig.savefig(p, dpi=110)
+    plt.close(fig)
+    folder.finish(status, **info)
+    print(f"wrote {out}/{stem}.npz, .csv, _metrics.json, .png and _manifest.json ({status})")
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from .experiments import run_experiment
+    from .experiments import experiment, run_experiment
+    from .metrics import compute_metrics
 
-    overrides: dict = dict(_parse_gain(g) for g in args.gain)
-    for key in ("dt", "duration", "newton_iters", "control_rate", "log_dt"):
-        v = getattr(args, key)
-        if v is not None:
-            overrides[key] = v
+    exp = experiment(args.experiment)
+    ctrl = _controller(exp, args.controller)
+    overrides: dict = _gains(args.gain, ctrl, args.controller)
+    opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "control_rate", "log_dt")
+            if getattr(args, k) is not None}
     if args.integrator:
-        overrides["method"] = args.integrator
-    res = run_experiment(args.experiment, args.controller, compiled=not args.no_compile,
-                         progress=f"{args.experiment} {args.controller}", **overrides)
+        opts["method"] = args.integrator
+    try:
+        options = dataclasses.replace(exp.options, **opts)
+    except ValueError as exc:
+        raise ValueError(_flags(str(exc))) from None
+    duration = exp.duration if args.duration is None else args.duration
+    if not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"--duration {duration!r}: the simulated time t_final must be a "
+                         "finite number of seconds > 0")
+    if duration < options.log_dt:
+        raise ValueError(f"--duration {duration:g} s is shorter than one output sample "
+                         f"(--log-dt {options.log_dt:g} s)")
+    if duration / options.dt > MAX_STEPS:
+        raise ValueError(f"--duration {duration:g} s at --dt {options.dt:g} s is more than the "
+                         f"{MAX_STEPS:.0e} steps a run may take: at most "
+                         f"{MAX_STEPS * options.dt:g} s at this --dt")
+    out = _writable_dir(args.out) if args.out else None
+    _use_cache(args)
+    overrides.update(opts, duration=duration)
+    stem = f"{args.experiment}_{args.controller}"
+    title = f"Experiment {args.experiment}, {args.controller}"
+    try:
+        res = run_experiment(args.experiment, args.controller, compiled=not args.no_compile,
+                             progress=f"{args.experiment} {args.controller}", **overrides)
+    except SimulationDiverged as exc:
+        print(f"contirobot: {exc}", file=sys.stderr)
+        if out is not None:
+            part = exc.partial
+            part.metrics = compute_metrics(part, exp) if len(part.t) > 1 else {}
+            part.meta.update(experiment=exp.name, status="diverged", diverged_after_s=exc.time)
+            _save(part, out, stem, f"{title} (diverged after t = {exc.time:.4g} s)",
+                  "diverged", diverged_after_s=exc.time)
+        return EXIT_DIVERGED
+    res.meta["status"] = "complete"
     print(json.dumps(res.metrics, indent=2))
     print(f"{res.meta['steps']} steps of {res.meta['method']} (dt = {res.meta['dt']:g} s) in "
           f"{res.meta['wall_time_s']:.2f} s")
-    if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        stem = f"{args.experiment}_{args.controller}"
-        res.save_npz(args.out / f"{stem}.npz")
-        res.save_csv(args.out / f"{stem}.csv")
-        (args.out / f"{stem}_metrics.json").write_text(json.dumps(res.metrics, indent=2))
-        res.plot(title=f"Experiment {args.experiment}, {args.controller}").savefig(
-            args.out / f"{stem}.png", dpi=110)
-        print(f"wrote {args.out}/{stem}.npz, .csv, _metrics.json, .png")
+    if out is not None:
+        _save(res, out, stem, title, "complete")
     return 0
 
 
+# ----------------------------------------------------------------------- controllers
+def _docstring_parameters(cls: type) -> dict[str, tuple[str, str]]:
+    """``name -> (meaning, unit)`` from the numpydoc Parameters of ``cls`` and its bases.
+
+    Each entry's text is ``Meaning [unit]...``: the unit is the first bracket, the
+    meaning the first clause without it.
+    """
+    out: dict[str, tuple[str, str]] = {}
+    for klass in reversed(cls.__mro__):
+        lines = inspect.cleandoc(klass.__dict__.get("__doc__") or "").splitlines()
+        if "Parameters" not in lines:
+            continue
+        name, body = None, []
+        for line in lines[lines.index("Parameters") + 2:] + [""]:
+            if line.strip() and line[0].isspace():
+                body.append(line.strip())
+                continue
+            if name is not None:
+                text = re.sub(r"``([^`]*)``|:class:`([^`]*)`", r"\1\2", " ".join(body))
+                unit = re.search(r"\[([^\]]+)\]", text)
+                meaning = re.sub(r"\s*\[[^\]]+\]", "", text).split(";")[0].strip().rstrip(".")
+                out[name] = (meaning[:1].lower() + meaning[1:], unit[1] if unit else "")
+            if not line.strip():
+                break
+            name, body = line.split(" : ")[0].strip(), []
+    return out
+
+
+def _fmt_default(value: object) -> str:
+    if isinstance(value, (tuple, list)):
+        return ", ".join(f"{float(v):g}" for v in value)
+    return f"{float(value):g}"  # type: ignore[arg-type]
+
+
+def controller_table() -> list[dict[str, str]]:
+    """Every controller's gains, from the dataclasses and their docstrings.
+
+    One dict per gain: ``controller``, ``gain``, ``shape`` (``"per component"``:
+    a scalar or 3n values, or ``"scalar"``), ``default``, ``unit``, ``meaning``.
+    """
+    rows = []
+    for kind, cls in CONTROLLERS.items():
+        inst = cls()
+        docs = _docstring_parameters(cls)
+        inner = getattr(inst, "inner", None)
+        inner_docs = _docstring_parameters(type(inner)) if isinstance(inner, Controller) else {}
+        for name, per_component in gain_names(inst).items():
+            if name.startswith("inner."):
+                short = name[len("inner."):]
+                meaning, unit = inner_docs.get(short, ("", ""))
+                meaning = f"inner {type(inner).__name__.lower()} loop: {meaning}"
+                value = getattr(inner, short)
+            else:
+                meaning, unit = docs.get(name, ("", ""))
+                value = getattr(inst, name)
+            rows.append({"controller": kind, "gain": name,
+                         "shape": "per component" if per_component else "scalar",
+                         "default": _fmt_default(value), "unit": unit, "meaning": meaning})
+    return rows
+
+
+def controllers_text() -> str:
+    """The table of :func:`controller_table` for a terminal."""
+    lines = []
+    for kind, cls in CONTROLLERS.items():
+        summary = inspect.cleandoc(cls.__doc__ or "").splitlines()[0]
+        lines.append(f"{kind}: {summary}")
+        for r in (r for r in controller_table() if r["controller"] == kind):
+            shape = " (per component)" if r["shape"] == "per component" else ""
+            lines.append(f"  {r['gain']} = {r['default']} [{r['unit']}]: {r['meaning']}{shape}")
+        lines.append("")
+    lines.append("Per-component gains take one value or 3n comma-separated values (x_1, y_1, "
+                 "z_1, x_2, ...): -g Kd=0.2,0.2,0.2,100,0.2,0.2.  Gains need no rebuild.")
+    return "\n".join(lines)
+
+
+def controllers_markdown() -> str:
+    """The same table as markdown (docs/MODEL.md's "Controllers and their gains")."""
+    lines = ["| controller | gain | default | unit | meaning |", "|---|---|---|---|---|"]
+    for r in controller_table():
+        shape = "" if r["shape"] == "scalar" else " (per component)"
+        lines.append(f"| `{r['controller']}` | `{r['gain']}` | {r['default']} | {r['unit']} | "
+                     f"{r['meaning']}{shape} |")
+    return "\n".join(lines)
+
+
+def cmd_controllers(args: argparse.Namespace) -> int:
+    print(controllers_markdown() if args.markdown else controllers_text())
+    return 0
+
+
+# ----------------------------------------------------------------------- cache
+def _usage(root: Path) -> tuple[int, int]:
+    if hasattr(codegen, "cache_usage"):
+        return codegen.cache_usage()
+    builds = [d for d in root.iterdir() if (d / "manifest.json").is_file()] \
+        if root.is_dir() else []
+    size = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) if root.is_dir() else 0
+    return len(builds), size
+
+
+def _clear(root: Path) -> int:
+    if hasattr(codegen, "clear_cache"):
+        return codegen.clear_cache()
+    if not root.is_dir():
+        return 0
+    freed = _usage(root)[1]
+    for d in root.iterdir():
+        if d.is_dir() and (d / "manifest.json").is_file():
+            shutil.rmtree(d, ignore_errors=True)
+    return freed - _usage(root)[1]
+
+
+def cmd_cache(args: argparse.Namespace) -> int:
+    _use_cache(args)
+    root = _cache_dir()
+    if args.clear:
+        print(f"cleared {root}: {_clear(root) / 1e6:.1f} MB freed")
+    n, size = _usage(root)
+    print(f"{root}: {n} build{'s' * (n != 1)}, {size / 1e6:.1f} MB")
+    return 0
+
+
+# ----------------------------------------------------------------------- parser
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="contirobot",
@@ -128,20 +460,25 @@ def make_parser() -> argparse.ArgumentParser:
   contirobot simulate -e B -c admittance -g k_ai=2 --duration 30
   contirobot simulate -e B -c impedance_force --control-rate 5000 --dt 1e-4
   contirobot build --out build/contirobot   the C library: include/, lib/, src/
+  contirobot controllers                    every controller's gains and units
 
 Experiments: A (compliance vs impedance, walls that move at 50 s, 100 s) and
 B (explicit impedance force vs admittance, 0.5 N on a wall, 20 s).
 Controllers: compliance, impedance, impedance_force, admittance, position.
-Units: SI (m, rad, s, N); 'contirobot <command> --help' for each command.""")
+Units: SI (m, rad, s, N); 'contirobot <command> --help' for each command.
+Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
+    parser.add_argument("--version", action="version", version=f"contirobot {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("paper", help="run both experiments with all four controllers and "
                        "write metrics.json, metrics.md and figures",
                        description="Reproduce the paper: experiment A (compliance vs impedance,"
                        " walls that move at 50 s) and B (explicit impedance force control vs "
-                       "admittance, 0.5 N) on the default two-section robot, compiled.")
+                       "admittance, 0.5 N) on the default two-section robot, compiled. "
+                       "manifest.json, written last, lists the files of the run.")
     p.add_argument("--out", type=Path, default=Path("out/paper"),
                    help="output folder (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_cache_option(p)
     p.set_defaults(func=cmd_paper)
 
     p = sub.add_parser("simulate", help="run one experiment with one controller, with overrides",
@@ -152,27 +489,61 @@ Units: SI (m, rad, s, N); 'contirobot <command> --help' for each command.""")
                    help="compliance, impedance, impedance_force, admittance or position "
                    "(default: %(default)s)")
     p.add_argument("--gain", "-g", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a gain, e.g. -g Kp=60, -g Kd=0.2,0.2,0.2,100,0.2,0.2, "
-                   "-g force=0.8, -g inner.Kv=10 (repeatable)")
+                   help="override a gain of the controller, e.g. -g Kp=60, "
+                   "-g Kd=0.2,0.2,0.2,100,0.2,0.2, -g force=0.8, -g inner.Kv=10 (repeatable; "
+                   "'contirobot controllers' lists them)")
     p.add_argument("--dt", type=float, help="integrator step [s]")
     p.add_argument("--integrator", choices=["sdirk3", "rk4", "euler"])
-    p.add_argument("--newton-iters", dest="newton_iters", type=int)
-    p.add_argument("--duration", type=float, help="simulated time [s]")
+    p.add_argument("--newton-iters", dest="newton_iters", type=int,
+                   help="Newton iterations per implicit stage (1 to 20)")
+    p.add_argument("--duration", type=float,
+                   help=f"simulated time t_final [s], at least one --log-dt and at most "
+                   f"{MAX_STEPS:.0e} steps of --dt")
     p.add_argument("--control-rate", dest="control_rate", type=float,
                    help="sampled-data control at this rate [Hz] (default: continuous)")
-    p.add_argument("--log-dt", dest="log_dt", type=float, help="output sampling interval [s]")
+    p.add_argument("--log-dt", dest="log_dt", type=float,
+                   help="output sampling interval [s], a whole multiple of --dt")
     p.add_argument("--no-compile", action="store_true",
                    help="run on CasADi's virtual machine instead of compiled C")
-    p.add_argument("--out", type=Path, help="write .npz, .csv, metrics and a figure here")
+    p.add_argument("--out", type=Path, help="write .npz, .csv, metrics, a figure and a "
+                   "manifest (last) here; a diverged run writes its partial result")
+    _add_cache_option(p)
     p.set_defaults(func=cmd_simulate)
     _add_build(sub)
+
+    p = sub.add_parser("controllers", help="list every controller's gains, defaults, units "
+                       "and meaning", description="Every controller and its gains (from the "
+                       "controller classes), as set with 'simulate -g NAME=VALUE'.")
+    p.add_argument("--markdown", action="store_true", help="as a markdown table")
+    p.set_defaults(func=cmd_controllers)
+
+    p = sub.add_parser("cache", help="show the compile cache's location and size; --clear "
+                       "empties it", description="The compiled closed loops and models are "
+                       "cached by content; clearing only costs a recompile.")
+    p.add_argument("--clear", action="store_true", help="remove every cached build")
+    _add_cache_option(p)
+    p.set_defaults(func=cmd_cache)
     return parser
+
+
+def _build_failure(exc: BaseException) -> str | None:
+    """One line for a failed compile or link (``codegen.build``), else None."""
+    error = getattr(codegen, "BuildError", None)
+    text = str(exc)
+    if not ((error is not None and isinstance(exc, error))
+            or re.match(r"(compiling|linking) \S+ failed", text)):
+        return None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    cc = os.environ.get("CC")
+    detail = lines[-1] if len(lines) > 2 else "it failed without a message"
+    return (f"{lines[0].rstrip(':')} ({'CC=' + cc if cc else 'compiler'}): {detail}; "
+            "check the C compiler (unset CC to use cc, gcc or clang)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``contirobot`` console script."""
     parser = make_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_numbers_as_values(sys.argv[1:] if argv is None else argv))
     try:
         return int(args.func(args) or 0)
     except (ValueError, codegen.CompilerNotFound) as exc:
@@ -180,7 +551,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except SimulationDiverged as exc:
         print(f"contirobot: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_DIVERGED
+    except RuntimeError as exc:
+        line = _build_failure(exc)
+        if line is None:
+            raise
+        print(f"contirobot: error: {line}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        # (a progress bar may be mid-line on a terminal)
+        start = "\n" if sys.stderr.isatty() else ""
+        print(f"{start}contirobot: interrupted (no half-written files left)", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -202,8 +202,12 @@ class Impedance(Controller):
 
     Parameters
     ----------
-    Kd, Dd, Md : float or array (3n,)
-        Target stiffness [N/m], damping [N s/m] and inertia [kg].
+    Kd : float or array (3n,)
+        Target stiffness [N/m].
+    Dd : float or array (3n,)
+        Target damping [N s/m].
+    Md : float or array (3n,)
+        Target inertia [kg]; > 0.
     pinv_damping : float
         ``lambda`` of the damped pseudo-inverse [m]; small, it only matters
         at singular configurations (the straight pose).
@@ -280,9 +284,11 @@ class PositionControl(Controller):
     Parameters
     ----------
     Kp : float or array (3n,)
-        [1/s^2].
+        Task acceleration per unit position error [1/s^2].
     Kv : float or array (3n,)
-        [1/s].
+        Task acceleration per unit velocity [1/s].
+    pinv_damping : float
+        ``lambda`` of the damped pseudo-inverse [m], as in :class:`Impedance`.
     """
 
     kind: ClassVar[str] = "position"
@@ -309,8 +315,12 @@ class Admittance(Controller):
 
     Parameters
     ----------
-    k_ap [m/N], k_ai [m/(N s)], k_ad [m s/N] : float
-        PID gains.
+    k_ap : float
+        Proportional gain of the force PID [m/N].
+    k_ai : float
+        Integral gain of the force PID [m/(N s)].
+    k_ad : float
+        Derivative gain of the force PID [m s/N].
     force : float
         Desired force ``F_d`` [N].
     component : int

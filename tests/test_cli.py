@@ -1,11 +1,20 @@
+import dataclasses
 import json
+import signal
 import subprocess
 import sys
+import time
+import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from contirobot_casadi.cli import main
+from contirobot_casadi import experiments
+from contirobot_casadi.cli import controllers_markdown, main
+from contirobot_casadi.controllers import CONTROLLERS, Controller
+from contirobot_casadi.results import SimResult, read_manifest
+from contirobot_casadi.simulation import SimOptions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,16 +38,16 @@ def test_simulate_writes_results(tmp_path, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert '"peak_force_N"' in out and "steps of sdirk3" in out
-    for suffix in (".npz", ".csv", "_metrics.json", ".png"):
+    for suffix in (".npz", ".csv", "_metrics.json", ".png", "_manifest.json"):
         assert (tmp_path / f"B_impedance_force{suffix}").is_file()
 
 
 @pytest.mark.parametrize("argv,msg", [
-    (["simulate", "-c", "pid"], "unknown controller 'pid'"),
-    (["simulate", "--dt", "0"], "dt must be > 0"),
+    (["simulate", "-c", "pid"], "--controller 'pid': unknown controller"),
+    (["simulate", "--dt", "0"], "--dt must be > 0 and finite"),
     (["simulate", "-g", "Kd"], "--gain expects NAME=VALUE"),
     (["simulate", "-g", "Kd=abc"], "is not a number"),
-    (["simulate", "-g", "Zz=1"], "unknown override 'Zz'"),
+    (["simulate", "-g", "Zz=1"], "--gain Zz: not a gain of impedance_force"),
 ])
 def test_bad_arguments_are_clear_errors(argv, msg, capsys):
     assert main(argv) == 2
@@ -49,6 +58,177 @@ def test_diverging_run_exit_code(capsys):
     assert main(["simulate", "-e", "A", "-c", "compliance", "--integrator", "rk4",
                  "--dt", "1e-3", "--duration", "2"]) == 3
     assert "diverged after t =" in capsys.readouterr().err
+
+
+def test_diverging_run_saves_its_partial_result(tmp_path, capsys):
+    # sampled control at 1 kHz drives admittance unstable after a while (test_simulation)
+    assert main(["simulate", "-e", "B", "-c", "admittance", "--dt", "1e-4", "--duration", "1",
+                 "--control-rate", "1000", "--out", str(tmp_path)]) == 3
+    err = capsys.readouterr().err
+    t_div = float(err.split("diverged after t = ")[1].split(" s")[0])
+    res = SimResult.load_npz(tmp_path / "B_admittance.npz")
+    assert res.meta["status"] == "diverged" and res.t[-1] == pytest.approx(t_div, abs=1e-12)
+    assert np.isfinite(res.q).all() and len(res.t) > 1
+    info = read_manifest(tmp_path, "B_admittance_manifest.json")
+    assert info["status"] == "diverged"
+    assert set(info["files"]) == {"B_admittance.npz", "B_admittance.csv",
+                                  "B_admittance_metrics.json", "B_admittance.png"}
+
+
+def test_simulate_writes_a_manifest_last(tmp_path, capsys):
+    assert main(["simulate", "-e", "B", "--duration", "0.1", "--out", str(tmp_path)]) == 0
+    info = read_manifest(tmp_path, "B_impedance_force_manifest.json")
+    assert info["status"] == "complete" and len(info["files"]) == 4
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    """Bad input must be refused before any simulation starts."""
+    def refuse(*a, **k):  # noqa: ANN002, ANN003
+        raise AssertionError("simulated although the input is invalid")
+    monkeypatch.setattr(experiments, "run_experiment", refuse)
+
+
+BAD_INPUTS = [
+    (["simulate", "-g", "inner.Kx=1"], "--gain inner.Kx: not a gain of impedance_force"),
+    (["simulate", "-c", "admittance", "-g", "inner.Kx=1"], "inner.Kp, inner.Kv"),
+    (["simulate", "-g", "compiled=0"], "--gain compiled: not a gain"),
+    (["simulate", "-g", "progress=0"], "--gain progress: not a gain"),
+    (["simulate", "-g", "model=1"], "--gain model: not a gain"),
+    (["simulate", "-c", "admittance", "-g", "inner=1"], "--gain inner: not a gain of admittance"),
+    (["simulate", "-g", "chunk=100"], "chunk is a run option, not a gain"),
+    (["simulate", "-g", "dt=1e-3"], "use --dt"),
+    (["simulate", "-g", "force=1,2"], "force is one number, got 2 values"),
+    (["simulate", "--dt", "-1e-3"], "--dt must be > 0 and finite, got -0.001"),
+    (["simulate", "--dt", "nan"], "--dt must be > 0 and finite"),
+    (["simulate", "--dt", "3e-3"], "--log-dt 0.01 s must be a whole multiple of --dt 0.003 s"),
+    (["simulate", "--duration", "-5"], "--duration -5.0: the simulated time t_final"),
+    (["simulate", "--duration", "1e308"], "more than the 1e+08 steps"),
+    (["simulate", "--duration", "1e300"], "more than the 1e+08 steps"),
+    (["simulate", "--duration", "inf"], "--duration inf"),
+    (["simulate", "--duration", "1e-300"], "shorter than one output sample (--log-dt 0.01 s)"),
+    (["simulate", "--newton-iters", "100000"], "--newton-iters must be a whole number from 1 to 20"),
+    (["simulate", "--control-rate", "3000", "--dt", "1e-4"], "--control-rate"),
+    (["build", "--sections", "100000"], "--sections 100000: choose 1 to 12"),
+    (["build", "--sections", "0"], "--sections 0: choose 1 to 12"),
+    (["build", "--n-quad", "100000"], "--n-quad 100000: choose 2 to 32"),
+]
+
+
+@pytest.mark.parametrize("argv,msg", BAD_INPUTS, ids=lambda v: " ".join(v) if isinstance(v, list)
+                         else None)
+def test_bad_input_is_one_line_naming_it(argv, msg, capsys, no_simulation, tmp_path):
+    assert main(argv + (["--out", str(tmp_path / "b")] if argv[0] == "build" else [])) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("contirobot: error: ") and err.count("\n") == 1, err
+    assert msg in err
+    assert not (tmp_path / "b").exists()  # refused before anything was written
+
+
+@pytest.mark.parametrize("target", ["file", "under_file"])
+def test_out_is_checked_before_simulating(tmp_path, capsys, no_simulation, target):
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    out = afile if target == "file" else afile / "sub"
+    assert main(["simulate", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"contirobot: error: --out {out}") and err.count("\n") == 1
+    assert afile.read_text() == "keep me"
+
+
+def test_a_failing_compiler_is_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CC", "/bin/false")
+    assert main(["build", "--sections", "1", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("contirobot: error: compiling ") and "CC=/bin/false" in err
+    assert err.count("\n") == 1
+
+
+def test_simoptions_accepts_numpy_numbers_and_bounds_newton_iterations():
+    opt = SimOptions(dt=np.float32(1e-3), log_dt=np.float64(0.01), newton_iters=np.int64(3))
+    # float32(1e-3) is 0.0010000000474974513: read as the decimal it stands for
+    assert opt.dt == 0.001 and type(opt.dt) is float and type(opt.newton_iters) is int
+    assert opt.ticks_per_log == 10
+    with pytest.raises(ValueError, match="SimOptions.newton_iters must be a whole number"):
+        SimOptions(newton_iters=21)
+    with pytest.raises(ValueError, match="SimOptions.chunk must be a whole number >= 1, got 100.0"):
+        SimOptions(chunk=100.0)
+    with pytest.raises(ValueError, match="SimOptions.dt must be a number"):
+        SimOptions(dt="1e-3")
+
+
+def test_ctrl_c_exits_130_with_one_line(tmp_path):
+    # on CasADi's virtual machine 20 s of experiment B take far longer than the 6 s we wait
+    proc = subprocess.Popen([sys.executable, "-m", "contirobot_casadi.cli", "simulate", "-e",
+                             "B", "--no-compile", "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT)
+    time.sleep(6.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["contirobot: interrupted (no half-written files left)"]
+    assert not list(tmp_path.iterdir())  # nothing was half-written
+
+
+def test_version_is_the_package_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert capsys.readouterr().out.strip() == f"contirobot {version}"
+
+
+def _gain_fields(cls: type) -> set[str]:
+    """Numeric fields of a controller dataclass (component is an index, inner a controller)."""
+    return {f.name for f in dataclasses.fields(cls) if f.name not in ("component", "inner")}
+
+
+def test_controllers_lists_every_gain_with_default_unit_and_meaning(capsys):
+    assert main(["controllers"]) == 0
+    out = capsys.readouterr().out
+    blocks = {b.split(":")[0]: b for b in out.split("\n\n")}
+    assert set(CONTROLLERS) <= set(blocks)
+    for kind, cls in CONTROLLERS.items():
+        inst = cls()
+        names = set(_gain_fields(cls))
+        inner = getattr(inst, "inner", None)
+        if isinstance(inner, Controller):
+            names |= {f"inner.{n}" for n in _gain_fields(type(inner))}
+        rows = {ln.split()[0]: ln for ln in blocks[kind].splitlines()[1:]}
+        assert set(rows) == names, kind
+        for name, line in rows.items():
+            obj, attr = (inner, name[6:]) if name.startswith("inner.") else (inst, name)
+            default = np.atleast_1d(getattr(obj, attr)).astype(float)
+            shown = np.array([float(v) for v in line.split(" = ", 1)[1].split(" [")[0]
+                              .split(",")])
+            assert np.allclose(shown, default), (kind, name)
+    assert main(["controllers", "--markdown"]) == 0
+    md = capsys.readouterr().out
+    for line in md.splitlines()[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert len(cells) == 5 and all(cells), line  # a unit and a meaning for every gain
+    assert "| `impedance_force` | `Kd` | 0.2, 0.2, 0.2, 100, 0.2, 0.2 | N/m |" in md
+
+
+def test_model_md_carries_the_generated_controller_table():
+    assert controllers_markdown() in (ROOT / "docs" / "MODEL.md").read_text()
+
+
+def test_cache_command_shows_and_clears(tmp_path, capsys):
+    cache = tmp_path / "cache"
+    build = cache / "contirobot-0123456789abcdef"
+    (build / "lib").mkdir(parents=True)
+    (build / "manifest.json").write_text("{}")
+    (build / "lib" / "libx.so").write_bytes(b"\0" * 250_000)
+    assert main(["cache", "--cache", str(cache)]) == 0
+    out = capsys.readouterr().out
+    assert f"{cache}: 1 build, 0.3 MB" in out
+    assert main(["cache", "--cache", str(cache), "--clear"]) == 0
+    out = capsys.readouterr().out
+    assert "0.3 MB freed" in out and f"{cache}: 0 builds, 0.0 MB" in out
+    assert not build.exists()
 
 
 def test_build_py_script(tmp_path):
