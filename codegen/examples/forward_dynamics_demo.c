@@ -2,13 +2,18 @@
  *
  * It asks the library for its default parameter vector, then evaluates the
  * forward kinematics, the mass matrix and the forward dynamics at one
- * configuration, and prints them (17 significant digits, one "name values..."
- * line each) so that a test can compare them with Python.
+ * configuration, and prints them: on stdout one "name values..." line each
+ * (17 significant digits, easy to parse), on stderr what each line holds and
+ * its unit.
  *
  *   make BUILD=<build dir>    # the folder `python build.py --out <dir>` wrote
  *   ./forward_dynamics_demo [theta_1 phi_1 ... theta_n phi_n]      (radians)
  *   ./forward_dynamics_demo --bench N      (time N forward-dynamics calls)
+ *
+ * Exit status 2 on a bad argument (not a number, or the wrong count).
  */
+#include <errno.h>
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -50,6 +55,22 @@ static void print_vec(const char* name, const casadi_real* v, casadi_int n) {
   printf("\n");
 }
 
+/* Parse all of text as a finite number into *out: 0 on success, -1 otherwise. */
+static int parse_number(const char* text, double* out) {
+  char* end = NULL;
+  errno = 0;
+  *out = strtod(text, &end);
+  return (end == text || *end != '\0' || errno == ERANGE || !isfinite(*out)) ? -1 : 0;
+}
+
+static int usage(const char* prog, casadi_int nq) {
+  fprintf(stderr, "usage: %s [q_1 ... q_%lld] | --bench N\n"
+          "  q: %lld finite numbers [rad], theta_1 phi_1 ... (default: a fixed pose)\n"
+          "  N: a whole number of forward-dynamics calls to time\n",
+          prog, (long long)nq, (long long)nq);
+  return 2;
+}
+
 /* Number of rows x columns of input or output i, from the sparsity pattern. */
 static casadi_int numel(const casadi_int* sp) { return sp[0] * sp[1]; }
 
@@ -68,12 +89,25 @@ int main(int argc, char** argv) {
   casadi_real* qdd = calloc((size_t)nq, sizeof(casadi_real));
 
   if (argc == 3 && strcmp(argv[1], "--bench") == 0) {
-    bench = atol(argv[2]);
+    char* end = NULL;
+    errno = 0;
+    bench = strtol(argv[2], &end, 10);
+    if (end == argv[2] || *end != '\0' || errno == ERANGE || bench < 1) {
+      fprintf(stderr, "%s: --bench '%s' is not a whole number >= 1\n", argv[0], argv[2]);
+      return usage(argv[0], nq);
+    }
   } else if (argc == 1 + nq) {
-    for (casadi_int i = 0; i < nq; ++i) q[i] = atof(argv[1 + i]);
+    for (casadi_int i = 0; i < nq; ++i) {
+      if (parse_number(argv[1 + i], &q[i])) {
+        fprintf(stderr, "%s: argument %lld ('%s', q_%lld) is not a finite number\n", argv[0],
+                (long long)(i + 1), argv[1 + i], (long long)(i + 1));
+        return usage(argv[0], nq);
+      }
+    }
   } else if (argc != 1) {
-    fprintf(stderr, "usage: %s [q_1 ... q_%lld] | --bench N\n", argv[0], (long long)nq);
-    return 2;
+    fprintf(stderr, "%s: expected %lld joint values, got %d arguments\n", argv[0],
+            (long long)nq, argc - 1);
+    return usage(argv[0], nq);
   }
   if (argc == 1 || bench) {
     for (casadi_int i = 0; i < nq; ++i) q[i] = (i % 2 == 0) ? 0.3 + 0.1 * (double)i : 0.2;
@@ -115,6 +149,19 @@ int main(int argc, char** argv) {
     printf("checksum %.6g\n", acc);
   } else {
     if (wf.fn(wf.arg, wf.res, wf.iw, wf.w, 0)) return 1;
+    fprintf(stderr,
+            "# %lld-section robot; one line per quantity on stdout: name, then its values\n"
+            "#   inputs            names of forward_dynamics' inputs, in order\n"
+            "#   p                 the %lld runtime parameters (SI), contirobot_default_params\n"
+            "#   q [rad]           theta_1 phi_1 ... theta_%lld phi_%lld\n"
+            "#   qd [rad/s]        their rates\n"
+            "#   fk [m]            section end points x_1 y_1 z_1 ... x_%lld y_%lld z_%lld\n"
+            "#   mass_matrix       M(q), %lldx%lld, column-major (SI units)\n"
+            "#   forward_dynamics  qdd = M^-1 (tau - C qd - G - D qd) at tau = f_ext = 0 "
+            "[rad/s^2]\n",
+            (long long)(nq / 2), (long long)np, (long long)(nq / 2), (long long)(nq / 2),
+            (long long)(nq / 2), (long long)(nq / 2), (long long)(nq / 2), (long long)nq,
+            (long long)nq);
     printf("inputs");
     for (casadi_int i = 0; i < contirobot_forward_dynamics_n_in(); ++i)
       printf(" %s", contirobot_forward_dynamics_name_in(i));
