@@ -264,3 +264,26 @@ def test_paper_command(tmp_path):
     for f in ("fig_A_position.png", "fig_A_force.png", "fig_B_position.png", "fig_B_force.png",
               "fig_robot_3d.png", "overview.png"):
         assert (out / f).stat().st_size > 10000
+
+
+@pytest.mark.slow
+def test_cache_option_compiles_into_the_given_folder(tmp_path, capsys):
+    cache = tmp_path / "my cache"
+    assert main(["simulate", "-e", "B", "--duration", "0.05", "--cache", str(cache)]) == 0
+    builds = [d for d in cache.iterdir() if (d / "manifest.json").is_file()]
+    assert len(builds) == 1 and any(builds[0].rglob("*.so"))
+    capsys.readouterr()
+    assert main(["cache", "--cache", str(cache)]) == 0
+    assert f"{cache}: 1 build" in capsys.readouterr().out
+
+
+def test_readme_gives_the_quick_test_command_and_how_to_open_the_notebooks():
+    readme = (ROOT / "README.md").read_text()
+    assert 'python -m pytest -m "not slow"' in readme
+    assert "jupyter lab notebooks/" in readme
+
+
+@pytest.mark.skipif(not (ROOT / ".git").exists(), reason="not a git checkout")
+def test_virtual_environments_are_ignored_by_git():
+    r = subprocess.run(["git", "check-ignore", "-q", ".venv/bin/python"], cwd=ROOT)
+    assert r.returncode == 0
