@@ -216,8 +216,8 @@ def _parse_gain(text: str) -> tuple[str, float | list[float]]:
     return name.strip(), vals[0] if len(vals) == 1 else vals
 
 
-def _gains(texts: Sequence[str], ctrl: Controller, label: str) -> dict:
-    """``-g NAME=VALUE`` arguments checked against the gains of ``ctrl``."""
+def _gains(texts: Sequence[str], ctrl: Controller, label: str, n_task: int) -> dict:
+    """``-g NAME=VALUE`` arguments checked against the gains of ``ctrl`` (task space ``n_task``)."""
     valid = gain_names(ctrl)
     out: dict = {}
     for text in texts:
@@ -234,6 +234,14 @@ def _gains(texts: Sequence[str], ctrl: Controller, label: str) -> dict:
         if not valid[name] and isinstance(value, list):
             raise ValueError(f"--gain {name}: {label}'s {name} is one number, got "
                              f"{len(value)} values")
+        try:  # the controller's own checks (shape, sign), before anything is built
+            if name.startswith("inner."):
+                inner = dataclasses.replace(getattr(ctrl, "inner"), **{name[6:]: value})
+                dataclasses.replace(ctrl, inner=inner).gains(n_task)
+            else:
+                dataclasses.replace(ctrl, **{name: value}).gains(n_task)
+        except ValueError as exc:
+            raise ValueError(f"--gain {name}: {exc}") from None
         out[name] = value
     return out
 
@@ -272,12 +280,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from .experiments import experiment, run_experiment
+    from .experiments import default_model, experiment, run_experiment
     from .metrics import compute_metrics
 
     exp = experiment(args.experiment)
     ctrl = _controller(exp, args.controller)
-    overrides: dict = _gains(args.gain, ctrl, args.controller)
+    overrides: dict = _gains(args.gain, ctrl, args.controller, default_model().nx)
     opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "control_rate", "log_dt")
             if getattr(args, k) is not None}
     if args.integrator:
@@ -447,8 +455,15 @@ def cmd_cache(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    """argparse with our error format: one line, exit status 2 (subcommands inherit it)."""
+
+    def error(self, message: str):  # noqa: ANN201 - NoReturn
+        self.exit(2, f"contirobot: error: {message} (see '{self.prog} --help')\n")
+
+
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="contirobot",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Multi-section tendon-driven continuum robots (PCC) in CasADi: compiled "

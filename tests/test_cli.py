@@ -113,25 +113,38 @@ BAD_INPUTS = [
     (["build", "--sections", "100000"], "--sections 100000: choose 1 to 12"),
     (["build", "--sections", "0"], "--sections 0: choose 1 to 12"),
     (["build", "--n-quad", "100000"], "--n-quad 100000: choose 2 to 32"),
+    (["simulate", "-g", "Kd=1,2,3"], "--gain Kd: gain Kd must be a scalar, a vector of 6"),
+    (["simulate", "-c", "admittance", "-g", "inner.Kp=-1"], "--gain inner.Kp: gain Kp must be"),
+    (["simulate", "--dt", "abc"], "argument --dt: invalid float value: 'abc'"),
+    (["simulate", "-e", "C"], "argument --experiment/-e: invalid choice: 'C'"),
 ]
 
 
 @pytest.mark.parametrize("argv,msg", BAD_INPUTS, ids=lambda v: " ".join(v) if isinstance(v, list)
                          else None)
 def test_bad_input_is_one_line_naming_it(argv, msg, capsys, no_simulation, tmp_path):
-    assert main(argv + (["--out", str(tmp_path / "b")] if argv[0] == "build" else [])) == 2
+    try:
+        code = main(argv + (["--out", str(tmp_path / "b")] if argv[0] == "build" else []))
+    except SystemExit as e:  # argparse's own checks exit from parse_args
+        code = e.code
+    assert code == 2
     err = capsys.readouterr().err
     assert err.startswith("contirobot: error: ") and err.count("\n") == 1, err
     assert msg in err
     assert not (tmp_path / "b").exists()  # refused before anything was written
 
 
+@pytest.mark.parametrize("command", ["simulate", "paper"])
 @pytest.mark.parametrize("target", ["file", "under_file"])
-def test_out_is_checked_before_simulating(tmp_path, capsys, no_simulation, target):
+def test_out_is_checked_before_simulating(tmp_path, capsys, no_simulation, target, command,
+                                          monkeypatch):
+    from contirobot_casadi import report
+
+    monkeypatch.setattr(report, "run_experiment", experiments.run_experiment)  # refuses
     afile = tmp_path / "afile"
     afile.write_text("keep me")
     out = afile if target == "file" else afile / "sub"
-    assert main(["simulate", "--out", str(out)]) == 2
+    assert main([command, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"contirobot: error: --out {out}") and err.count("\n") == 1
     assert afile.read_text() == "keep me"
