@@ -104,9 +104,21 @@ def _writable_dir(path: Path, what: str = "--out") -> Path:
 
 
 def _use_cache(args: argparse.Namespace) -> None:
-    """``--cache DIR``: this process compiles into (and loads from) DIR."""
-    if getattr(args, "cache", None) is not None:
-        os.environ["CONTIROBOT_CACHE"] = str(_writable_dir(args.cache, "--cache"))
+    """``--cache DIR``: this process compiles into (and loads from) DIR.
+
+    DIR may be read-only when it already holds the builds a run needs, so only
+    its being a folder is checked here.
+    """
+    if getattr(args, "cache", None) is None:
+        return
+    path = args.cache.expanduser()
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"--cache {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--cache {path}: cannot create it ({exc.strerror})") from None
+    os.environ["CONTIROBOT_CACHE"] = str(path.resolve())
 
 
 def _cache_dir() -> Path:
@@ -117,8 +129,8 @@ def _cache_dir() -> Path:
 
 def _add_cache_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, metavar="DIR",
-                   help="compile cache folder (default: $CONTIROBOT_CACHE, else "
-                   "$XDG_CACHE_HOME/contirobot_casadi, else ~/.cache/contirobot_casadi)")
+                   help="compile cache folder for this run (default: $CONTIROBOT_CACHE or "
+                   "the user's cache folder; 'contirobot cache' shows which)")
 
 
 # ----------------------------------------------------------------------- build
