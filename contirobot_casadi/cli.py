@@ -33,10 +33,12 @@ from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
 from .simulation import SimulationDiverged
 
-#: Most sections ``contirobot build`` accepts.  The symbolic model, the generated
-#: C and its compile grow quickly with the number of sections (docs/MODEL.md);
-#: 12 sections build in minutes on a laptop, far more exhaust memory.
-MAX_SECTIONS = 12
+#: Most sections ``contirobot build`` accepts.  The generated C grows as n^1.7
+#: (1.2 MB at 2 sections, 12 MB at 8, 26 MB at 12) and the compile faster: 8
+#: sections compile in 36 s (BENCHMARKS.md); at 12 the Coriolis matrix alone
+#: kept one compiler process busy for over a minute at over 3 GB of memory.
+#: 10 keeps a build within minutes and a few GB.
+MAX_SECTIONS = 10
 #: Most Gauss-Legendre points per section ``contirobot build`` accepts (the
 #: default converges to 1e-9; more only makes the code larger).
 MAX_N_QUAD = 32
