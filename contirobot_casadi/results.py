@@ -185,8 +185,8 @@ class SimResult:
     def save_npz(self, path: str | Path) -> Path:
         """Save the series, metrics and metadata to ``path`` (.npz), atomically."""
         path = Path(path)
-        with atomic_path(path) as tmp:
-            np.savez_compressed(tmp, **{k: getattr(self, k) for k in self.SERIES},
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a file: numpy adds no suffix
+            np.savez_compressed(fh, **{k: getattr(self, k) for k in self.SERIES},
                                 metrics=json.dumps(self.metrics), meta=json.dumps(self.meta))
         return path
 

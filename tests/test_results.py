@@ -101,3 +101,10 @@ def test_a_new_run_unmarks_the_previous_one_until_it_finishes(tmp_path):
     second.write_text("new.txt", "new")
     second.finish()
     assert set(read_manifest(tmp_path)["files"]) == {"new.txt"}  # old.txt is not this run's
+
+
+def test_save_npz_writes_the_path_it_is_given(tmp_path):
+    res = _result()
+    path = res.save_npz(tmp_path / "result")  # no suffix: numpy would append ".npz"
+    assert path == tmp_path / "result" and [p.name for p in tmp_path.iterdir()] == ["result"]
+    assert np.array_equal(SimResult.load_npz(path).q, res.q)
