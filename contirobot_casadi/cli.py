@@ -573,6 +573,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``contirobot`` console script."""
     parser = make_parser()
     args = parser.parse_args(_numbers_as_values(sys.argv[1:] if argv is None else argv))
+    cache_env = os.environ.get("CONTIROBOT_CACHE")
     try:
         return int(args.func(args) or 0)
     except (ValueError, codegen.CompilerNotFound) as exc:
@@ -592,6 +593,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         start = "\n" if sys.stderr.isatty() else ""
         print(f"{start}contirobot: interrupted (no half-written files left)", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:  # --cache applies to this command only, also when main() is called in-process
+        if cache_env is None:
+            os.environ.pop("CONTIROBOT_CACHE", None)
+        else:
+            os.environ["CONTIROBOT_CACHE"] = cache_env
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -242,6 +243,7 @@ def test_cache_command_shows_and_clears(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "0.3 MB freed" in out and f"{cache}: 0 builds, 0.0 MB" in out
     assert not build.exists()
+    assert os.environ.get("CONTIROBOT_CACHE") != str(cache)  # --cache was for that command only
 
 
 def test_build_py_script(tmp_path):
