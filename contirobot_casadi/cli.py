@@ -564,7 +564,9 @@ def _build_failure(exc: BaseException) -> str | None:
         return None
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     cc = os.environ.get("CC")
-    detail = lines[-1] if len(lines) > 2 else "it failed without a message"
+    said = lines[2:]  # after the failed step and its command line: the compiler's output
+    detail = next((ln for ln in said if "error" in ln.lower()), said[-1] if said else
+                  "it failed without a message")
     return (f"{lines[0].rstrip(':')} ({'CC=' + cc if cc else 'compiler'}): {detail}; "
             "check the C compiler (unset CC to use cc, gcc or clang)")
 
