@@ -556,7 +556,11 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
 
 
 def _build_failure(exc: BaseException) -> str | None:
-    """One line for a failed compile or link (``codegen.build``), else None."""
+    """One line for a failed compile or link (``codegen.build``) or an unusable build
+    folder, else None (an unexpected error keeps its traceback)."""
+    folder_error = getattr(codegen, "BuildFolderError", None)  # a cache folder we cannot use
+    if folder_error is not None and isinstance(exc, folder_error):
+        return str(exc).splitlines()[0]
     error = getattr(codegen, "BuildError", None)
     text = str(exc)
     if not ((error is not None and isinstance(exc, error))
