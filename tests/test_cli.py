@@ -284,7 +284,11 @@ def test_paper_command(tmp_path):
 @pytest.mark.slow
 def test_cache_option_compiles_into_the_given_folder(tmp_path, capsys):
     cache = tmp_path / "my cache"
-    assert main(["simulate", "-e", "B", "--duration", "0.05", "--cache", str(cache)]) == 0
+    # a fresh process: this one may hold the loop compiled already (from another cache)
+    r = subprocess.run([sys.executable, "-m", "contirobot_casadi.cli", "simulate", "-e", "B",
+                        "--duration", "0.05", "--cache", str(cache)], capture_output=True,
+                       text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
     builds = [d for d in cache.iterdir() if (d / "manifest.json").is_file()]
     assert len(builds) == 1 and any(builds[0].rglob("*.so"))
     capsys.readouterr()
