@@ -521,17 +521,18 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
                    help="override a gain of the controller, e.g. -g Kp=60, "
                    "-g Kd=0.2,0.2,0.2,100,0.2,0.2, -g force=0.8, -g inner.Kv=10 (repeatable; "
                    "'contirobot controllers' lists them)")
-    p.add_argument("--dt", type=float, help="integrator step [s]")
+    p.add_argument("--dt", type=float, help="integrator step [s] (default: the experiment's, A 5e-3, B 5e-4)")
     p.add_argument("--integrator", choices=["sdirk3", "rk4", "euler"])
     p.add_argument("--newton-iters", dest="newton_iters", type=int,
-                   help="Newton iterations per implicit stage (1 to 20)")
+                   help="Newton iterations per implicit stage, 1 to 20 (default: 2)")
     p.add_argument("--duration", type=float,
                    help=f"simulated time t_final [s], at least one --log-dt and at most "
-                   f"{MAX_STEPS:.0e} steps of --dt")
+                   f"{MAX_STEPS:.0e} steps of --dt (default: A 100, B 20)")
     p.add_argument("--control-rate", dest="control_rate", type=float,
                    help="sampled-data control at this rate [Hz] (default: continuous)")
     p.add_argument("--log-dt", dest="log_dt", type=float,
-                   help="output sampling interval [s], a whole multiple of --dt")
+                   help="output sampling interval [s], a whole multiple of --dt (default: "
+                   "A 0.05, B 0.01)")
     p.add_argument("--no-compile", action="store_true",
                    help="run on CasADi's virtual machine instead of compiled C")
     p.add_argument("--out", type=Path, help="write .npz, .csv, metrics, a figure and a "

@@ -306,3 +306,20 @@ def test_readme_gives_the_quick_test_command_and_how_to_open_the_notebooks():
 def test_virtual_environments_are_ignored_by_git():
     r = subprocess.run(["git", "check-ignore", "-q", ".venv/bin/python"], cwd=ROOT)
     assert r.returncode == 0
+
+
+def test_help_states_the_experiments_defaults():
+    """The defaults --help quotes are the experiments' own."""
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    text = " ".join(buf.getvalue().split())
+    a, b = experiments.experiment("A"), experiments.experiment("B")
+    assert "default: the experiment's, A 5e-3, B 5e-4" in text
+    assert (a.options.dt, b.options.dt) == (5e-3, 5e-4)
+    assert (a.duration, b.duration) == (100.0, 20.0) and "(default: A 100, B 20)" in text
+    assert (a.options.log_dt, b.options.log_dt) == (0.05, 0.01) and "A 0.05, B 0.01" in text
+    assert a.options.newton_iters == b.options.newton_iters == 2 and "(default: 2)" in text
