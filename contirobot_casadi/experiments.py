@@ -208,8 +208,9 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     key = (loop.structure_digest(), options, compiled)
     cl = _COMPILED.get(key)
     if cl is None:  # the same loop structure and options are compiled once per process
-        cl = compile_loop(loop, options, compiled=compiled,
-                          build_dir=run.get("build_dir"))  # type: ignore[arg-type]
+        label = f"{loop.controller.kind}/{exp.name}" if run.get("progress") else False
+        cl = compile_loop(loop, options, compiled=compiled,  # type: ignore[arg-type]
+                          build_dir=run.get("build_dir"), announce=label)
         _COMPILED[key] = cl
     else:
         cl = dataclasses.replace(cl, loop=loop)

@@ -1,17 +1,22 @@
 """Compiling and running a closed loop: integration options, the compiled chunk, :func:`simulate`.
 
-:func:`compile_loop` generates and builds the loop's multi-step function;
-:func:`simulate` calls it in chunks of thousands of steps (one C call each),
-checks each chunk for divergence and returns a :class:`SimResult`.  The
+:func:`compile_loop` generates and builds the loop's C library
+(:mod:`contirobot_casadi.embedded`: the loop step and a C driver calling it);
+:func:`simulate` calls the driver in chunks of thousands of steps (one C call
+each), checks each chunk for divergence and returns a :class:`SimResult`.  The
 symbolic loop is :mod:`contirobot_casadi.loop`; the CVODES reference is
-:mod:`contirobot_casadi.cvodes`.  The step size ``h`` is an input of the
-compiled chunk.
+:mod:`contirobot_casadi.cvodes`.  The step size, the log interval, the control
+rate and the chunk length are run-time inputs of the driver: one build per
+loop structure and integrator serves them all.
 """
 
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import json
 import sys
+import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -21,8 +26,8 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from . import codegen
-from .compiled import CompiledFunction
+from . import codegen, embedded
+from .embedded import LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
 from .integrators import METHODS, multistep, step_function
 from .loop import ClosedLoop, Reference, build_loop
@@ -102,7 +107,12 @@ def _ratio(name: str, big: float, small: float) -> int:
 
 @dataclass(frozen=True)
 class CompiledLoop:
-    """A closed loop's compiled chunk function and how it was built."""
+    """A closed loop's compiled chunk function and how it was built.
+
+    ``chunk(ts0, P, h, n_log=None, state_bound=inf) -> (ts_log, y_log)``
+    advances ``n_log`` log samples (default ``options.chunk``) from
+    ``ts0 = [t; s]``; compiled, it stops after the first diverged sample.
+    """
 
     loop: ClosedLoop
     options: SimOptions
@@ -115,6 +125,9 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
 
     Each log sample advances ``ticks_per_log`` ticks; a tick is one integrator
     step (continuous control) or ``substeps`` plant steps with the torque held.
+    This CasADi formulation (fold and mapaccum, counts fixed) runs on the
+    virtual machine; the compiled loop runs the C driver of
+    :mod:`contirobot_casadi.embedded` instead, whose counts are run-time inputs.
     """
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
@@ -144,32 +157,110 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
                        ["ts_log", "y_log"])
 
 
-def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
-                 compiled: bool = True, build_dir: str | Path | None = None) -> CompiledLoop:
-    """Generate and build (cached) the loop's chunk function.
+#: Loop libraries by structure: (loop structure, method, Newton iterations,
+#: sampled or continuous control, build folder).  dt, log_dt, control_rate
+#: and chunk are run-time inputs of the driver, so they are not in the key.
+_LIBRARIES: dict = {}
+_LIBRARIES_LOCK = threading.Lock()
+#: Symbol prefix of the loop libraries: the names a C caller of ``contirobot
+#: build`` sees (contirobot_loop_step, ...), so both run the same code.
+LIBRARY_NAME = "contirobot"
 
-    With ``compiled=False`` (or no C compiler) the chunk runs on CasADi's
-    virtual machine: the same numbers, slower.
+
+def library_key(loop: ClosedLoop, options: SimOptions) -> tuple:
+    """What a compiled loop depends on: structure and integrator, not dt or gains."""
+    return (loop.structure_digest(), options.method, options.newton_iters,
+            options.control_rate is not None)
+
+
+def _looks_built(out: Path, name: str) -> bool:
+    """A complete build is in ``out`` (its manifest's checksum matches the library)."""
+    try:
+        info = json.loads((out / "manifest.json").read_text())
+        lib = out / "lib" / f"lib{name}.so"
+        return hashlib.sha256(lib.read_bytes()).hexdigest() == info.get("sha256")
+    except (OSError, ValueError):
+        return False
+
+
+def build_announced(code: codegen.GeneratedCode, out_dir: Path, what: str, *,
+                    announce: bool = True, stream=None, **build_options: object  # noqa: ANN001
+                    ) -> codegen.BuildResult:
+    """:func:`codegen.build`, saying on ``stream`` (stderr) first if it will compile.
+
+    A fresh compile of a closed loop takes 10-40 s; a cached build is a few
+    milliseconds and says nothing.
     """
-    fn = chunk_function(loop, options)
-    if compiled:
-        name = f"contirobot_{loop.controller.kind}_{options.method}"
-        try:
-            code = codegen.generate({"chunk": fn}, name,
-                                    f"closed loop, {loop.controller.kind}, {options.method}",
-                                    {"chunk": "advance the closed loop by chunk log samples"})
-            res = codegen.build(code, build_dir)
-        except codegen.CompilerNotFound as exc:
-            warnings.warn(f"{exc}; simulating on CasADi's virtual machine", RuntimeWarning,
-                          stacklevel=2)
-        else:
-            direct = CompiledFunction(ctypes.CDLL(str(res.library)), f"{name}_chunk")
-            return CompiledLoop(loop, options, direct, res)
+    if announce and (build_options.get("force") or not _looks_built(out_dir, code.name)):
+        stream = sys.stderr if stream is None else stream
+        stream.write(f"compiling {what} (once; cached in {out_dir})\n")
+        stream.flush()
+    return codegen.build(code, out_dir, **build_options)
 
-    def vm(ts0, prm, h):  # noqa: ANN001
+
+def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
+                 compiled: bool = True, build_dir: str | Path | None = None,
+                 announce: bool | str = False) -> CompiledLoop:
+    """Build (cached) the loop's C library and return its chunk runner.
+
+    One library serves every ``dt``, ``log_dt``, ``control_rate`` and
+    ``chunk`` (and every gain, wall and reference): only the structure
+    (:func:`library_key`) is compiled, once per process and machine.  With
+    ``compiled=False`` (or no C compiler) the chunk runs on CasADi's virtual
+    machine: the same numbers, slower.  ``announce`` prints one line on stderr
+    before a compile (a string names the loop in it, e.g. ``"impedance/A"``).
+    """
+    if compiled:
+        key = library_key(loop, options) + (None if build_dir is None else str(build_dir),)
+        with _LIBRARIES_LOCK:
+            entry = _LIBRARIES.get(key)
+            if entry is None:
+                try:
+                    entry = _build_library(loop, options, build_dir, announce)
+                except codegen.CompilerNotFound as exc:
+                    warnings.warn(f"{exc}; simulating on CasADi's virtual machine",
+                                  RuntimeWarning, stacklevel=2)
+                else:
+                    _LIBRARIES[key] = entry
+        if entry is not None:
+            runner, res = entry
+            return CompiledLoop(loop, options, _driver_chunk(runner, options), res)
+    fn = chunk_function(loop, options)
+
+    def vm(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001
         return [np.array(o) for o in fn.call([ts0, prm, h])]
 
     return CompiledLoop(loop, options, vm, None)
+
+
+def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path | None,
+                   announce: bool | str) -> tuple[LoopRunner, codegen.BuildResult]:
+    sampled = options.control_rate is not None
+    code = embedded.generate(LIBRARY_NAME, loop=loop, method=options.method,
+                             newton_iters=options.newton_iters, sampled=sampled)
+    out = Path(build_dir) if build_dir is not None else \
+        codegen.default_cache_dir() / f"loop_{loop.controller.kind}-{code.digest[:16]}"
+    if isinstance(announce, str):
+        label = announce
+    else:
+        walls = ",".join(str(w.component) for w in loop.environment.walls) or "none"
+        label = f"{loop.controller.kind}/walls on {walls}"
+    what = (f"the closed loop for {label} ({options.method}"
+            f"{', sampled-data' if sampled else ''})")
+    res = build_announced(code, out, what, announce=bool(announce))
+    nx, nq = loop.model.nx, loop.model.nq
+    runner = LoopRunner(ctypes.CDLL(str(res.library)), LIBRARY_NAME, loop.ns, 3 * nx + nq)
+    return runner, res
+
+
+def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list[np.ndarray]]:
+    substeps, per_log = options.substeps, options.ticks_per_log
+
+    def chunk(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001
+        n = options.chunk if n_log is None else n_log
+        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound))
+
+    return chunk
 
 
 def _progress(label: str, frac: float, t0: float, stream=sys.stderr) -> None:  # noqa: ANN001
@@ -226,7 +317,8 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     t_start = time.perf_counter()
     failure = None
     for k in range(n_chunks):
-        ts_log, y_log = cl.chunk(ts, prm, opt.dt)
+        n_k = min(opt.chunk, n_logs - k * opt.chunk)
+        ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound)
         ts_log, y_log = np.asarray(ts_log).T, np.asarray(y_log).T
         bad = ~np.isfinite(ts_log).all(axis=1) | (np.abs(ts_log[:, 1:]).max(axis=1) > state_bound) \
             | ~np.isfinite(y_log).all(axis=1)
@@ -265,5 +357,6 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
 
 
 __all__ = ["Reference", "ClosedLoop", "build_loop", "SimOptions", "CompiledLoop",
-           "chunk_function", "compile_loop", "SimResult", "SimulationDiverged", "simulate",
+           "chunk_function", "compile_loop", "library_key", "build_announced", "SimResult",
+           "SimulationDiverged", "simulate",
            "switch_segments", "cvodes_integrators", "run_integrators", "reference_solution"]

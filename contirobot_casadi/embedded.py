@@ -1,0 +1,456 @@
+"""The closed loop as an embeddable C library: controllers, the loop step, a chunk driver.
+
+For a robot, a controller and an environment this module generates
+
+``<name>_controller_<kind>(t, q, qd, z, f_meas, x_d, gains, T, p) -> (tau, z_next)``
+    The discrete controller a robot runs, one per controller kind: the torque
+    for the measured state and force and the desired position, and the
+    controller's own state one sample period ``T`` later (forward Euler).
+``<name>_loop_step(t, s, P, h) -> (t_next, s_next)``
+    One fixed step of the closed loop (plant, controller, walls) with the
+    integrator of :class:`~contirobot_casadi.simulation.SimOptions`.
+``<name>_loop_outputs(t, s, P) -> (x, x_d, f_ext, tau)``
+    Section end points (the tip is the last three), the reference, the force
+    on the environment and the torque.
+``<name>_loop_run(...)``
+    A hand-written C driver (``runtime/loop_run.c``) calling the step in a
+    loop with run-time step size and counts; :func:`~contirobot_casadi.simulation.simulate`
+    runs it, so the code a C caller embeds is the code the Python results come from.
+
+With sampled-data control the library has ``loop_control(t, s, P) -> (tau, zdot)``
+and ``plant_step(t, s_plant, tau, P, h)`` instead of ``loop_step``.  Every
+function is re-entrant given separate work arrays, allocates nothing and has no
+global mutable state; the generated header says so, documents the layout of
+``P`` and the gains, and shows the calling sequence.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import hashlib
+import re
+from importlib import resources
+from typing import Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from . import codegen
+from .controllers import CONTROLLERS, ControlContext, Controller
+from .integrators import step_function
+from .loop import ClosedLoop
+
+#: What each closed-loop function computes, for the generated header.
+DESCRIPTIONS = {
+    "loop_step": "one fixed step of the closed loop: (t, s) -> (t_next, s_next) for step h [s]",
+    "loop_outputs": "x: section end points [m] (tip = last 3), x_d: reference [m], "
+                    "f_ext: force on the environment [N], tau: generalised force [N m]",
+    "loop_control": "the controller of the loop, held between ticks: tau [N m] and zdot",
+    "plant_step": "one fixed plant step with tau held: (t, [q; qd]) -> (t_next, [q; qd]_next)",
+}
+
+#: The controllers generated as ``controller_<kind>`` (the four force controllers
+#: and the position baseline).
+CONTROLLER_KINDS = tuple(CONTROLLERS)
+
+
+def _runtime_source() -> str:
+    return resources.files(__package__).joinpath("runtime", "loop_run.c").read_text()
+
+
+# --------------------------------------------------------------------------- layouts
+def param_layout(loop: ClosedLoop) -> list[tuple[str, int, int, np.ndarray]]:
+    """The entries of the loop's parameter vector ``P``: ``(name, offset, size, value)``.
+
+    ``P = [p, environment, reference, gains]``: the robot's runtime parameters
+    (:meth:`RobotParams.param_names`), per wall its stiffness [N/m], positions
+    [m] and switch times [s], the reference ``q_start`` [rad], ``q_rate``
+    [rad/s] and ``offset`` [m], then the controller's gains in
+    :meth:`Controller.gains` order.
+    """
+    model, env, ref = loop.model, loop.environment, loop.reference
+    entries: list[tuple[str, np.ndarray]] = [("p", np.asarray(model.p, dtype=float))]
+    for w in env.walls:
+        c = w.component
+        entries += [(f"wall[{c}].stiffness", np.array([w.stiffness])),
+                    (f"wall[{c}].positions", np.array(w.positions))]
+        if w.switch_times:
+            entries.append((f"wall[{c}].switch_times", np.array(w.switch_times)))
+    entries += [("reference.q_start", np.array(ref.q_start)),
+                ("reference.q_rate", np.array(ref.q_rate)),
+                ("reference.offset", np.array(ref.offset))]
+    entries += list(loop.controller.gains(model.nx).items())
+    out, off = [], 0
+    for name, val in entries:
+        out.append((name, off, int(val.size), val))
+        off += int(val.size)
+    assert off == loop.param_vector().size, "param_layout is out of step with param_vector"
+    return out
+
+
+# --------------------------------------------------------------------------- controllers
+@dataclasses.dataclass(frozen=True)
+class ControllerFunction:
+    """A generated discrete controller and the layout of its ``gains`` input.
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``(t, q, qd, z, f_meas, x_d, gains, T, p) -> (tau, z_next)``.
+    gains : list of (name, offset, size, value)
+        The entries of ``gains`` at the controller's default values;
+        ``wall_stiffness`` [N/m] and ``wall_position`` [m] are the controller's
+        model of the contact (explicit impedance force control needs them).
+    """
+
+    function: ca.Function
+    gains: list[tuple[str, int, int, np.ndarray]]
+
+
+def controller_function(model, controller: Controller) -> ControllerFunction:  # noqa: ANN001
+    """The controller as a sampled-data law a robot runs every period ``T``.
+
+    Inputs: ``t`` [s], ``q`` (2n,) [rad], ``qd`` (2n,) [rad/s], ``z`` (the
+    controller state), ``f_meas`` (3n,) measured force on the environment
+    [N], ``x_d`` (3n,) desired position [m], ``gains``, ``T`` the sample
+    period [s], ``p`` the robot's parameter vector.  Outputs: ``tau`` (2n,)
+    [N m] and ``z_next = z + T zdot``.  The reference velocity and
+    acceleration are zero, as in every controller here.
+    """
+    if not isinstance(controller, Controller):
+        raise ValueError(f"controller must be a Controller, got {controller!r}")
+    nq, nx, nz = model.nq, model.nx, controller.n_states
+    t, q, qd, z = ca.SX.sym("t"), ca.SX.sym("q", nq), ca.SX.sym("qd", nq), ca.SX.sym("z", nz)
+    f_meas, x_d = ca.SX.sym("f_meas", nx), ca.SX.sym("x_d", nx)
+    period, p = ca.SX.sym("T"), ca.SX.sym("p", model.np)
+    defaults = dict(controller.gains(nx))
+    k_e, x_e = ca.SX.sym("wall_stiffness"), ca.SX.sym("wall_position")
+    comp = getattr(controller, "component", None)
+    if comp is not None and not 0 <= comp < nx:
+        raise ValueError(f"{type(controller).__name__}.component = {comp}, but the task "
+                         f"space has {nx} components (0..{nx - 1})")
+    walls = [] if comp is None else [(comp, k_e, x_e, True)]
+
+    def law(g_sym: Mapping[str, ca.SX]) -> tuple[ca.SX, ca.SX]:
+        ctx = ControlContext(model=model, t=t, q=q, qd=qd, z=z, p=p, f_ext=f_meas,
+                             walls=walls, x_d=x_d)
+        return controller.law(ctx, g_sym, x_d)
+
+    g_syms = {k: ca.SX.sym(k, v.size) for k, v in defaults.items()}
+    tau, zdot = law(g_syms)
+    names = list(defaults)
+    both = ca.vertcat(tau, zdot)
+    if comp is not None and (ca.depends_on(both, k_e) or ca.depends_on(both, x_e)):
+        g_syms.update(wall_stiffness=k_e, wall_position=x_e)
+        names += ["wall_stiffness", "wall_position"]
+        defaults.update(wall_stiffness=np.array([1e4]), wall_position=np.array([0.0]))
+    gains_vec = ca.vertcat(*[g_syms[k] for k in names])
+    layout, off = [], 0
+    for k in names:
+        layout.append((k, off, int(defaults[k].size), defaults[k]))
+        off += int(defaults[k].size)
+    fn = ca.Function(f"controller_{controller.kind}",
+                     [t, q, qd, z, f_meas, x_d, gains_vec, period, p],
+                     [ca.cse(tau), ca.cse(z + period * zdot)],
+                     ["t", "q", "qd", "z", "f_meas", "x_d", "gains", "T", "p"],
+                     ["tau", "z_next"])
+    return ControllerFunction(fn, layout)
+
+
+def default_controllers(model) -> list[Controller]:  # noqa: ANN001
+    """Every controller kind at its default gains, in contact along the tip's x."""
+    out = []
+    for cls in CONTROLLERS.values():
+        c = cls()
+        if hasattr(c, "component"):
+            c = dataclasses.replace(c, component=model.nx - 3)
+        out.append(c)
+    return out
+
+
+# --------------------------------------------------------------------------- the loop
+def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int = 2,
+                   sampled: bool = False) -> dict[str, ca.Function]:
+    """The loop's C functions: ``loop_step`` (or ``loop_control`` and ``plant_step``) and
+    ``loop_outputs``, built from ``loop.functions``.
+    """
+    fns = loop.functions
+    ns, nq = loop.ns, loop.model.nq
+    t, prm, h = ca.MX.sym("t"), ca.MX.sym("P", fns["rhs"].sparsity_in(3)), ca.MX.sym("h")
+    out: dict[str, ca.Function] = {}
+    if sampled:
+        plant = step_function(fns["plant"], method, newton_iters, "plant_hold")
+        sp, tau = ca.MX.sym("s_plant", 2 * nq), ca.MX.sym("tau", nq)
+        nxt = plant(ca.vertcat(t, sp), tau, prm, h)
+        out["plant_step"] = ca.Function("plant_step", [t, sp, tau, prm, h], [nxt[0], nxt[1:]],
+                                        ["t", "s_plant", "tau", "P", "h"],
+                                        ["t_next", "s_plant_next"])
+        out["loop_control"] = fns["control"]  # generated under the name of its key
+    else:
+        s = ca.MX.sym("s", ns)
+        step = step_function(fns["rhs"], method, newton_iters)
+        nxt = step(ca.vertcat(t, s), ca.MX(0.0), prm, h)
+        out["loop_step"] = ca.Function("loop_step", [t, s, prm, h], [nxt[0], nxt[1:]],
+                                       ["t", "s", "P", "h"], ["t_next", "s_next"])
+    out["loop_outputs"] = fns["outputs"]
+    return out
+
+
+def _fmt(values: np.ndarray) -> str:
+    vals = [f"{v:.6g}" for v in np.asarray(values).ravel()]
+    return ", ".join(vals) if len(vals) <= 8 else ", ".join(vals[:6]) + ", ..."
+
+
+def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: int,
+               sampled: bool, controllers: Sequence[ControllerFunction]) -> str:
+    """The header's comment on re-entrancy, layouts and the calling sequence."""
+    lines = [
+        "/* Embedding: re-entrant, no allocation, no global mutable state.",
+        " *",
+        f" * Every function of this library (the model's, {name}_controller_<kind>,",
+        f" * {name}_loop_*) keeps all its state in the arrays the caller passes: call",
+        " * it from any number of threads at once, each with its own arg/res/iw/w",
+        " * arrays (sizes from <f>_work, allocated once at set-up, e.g. statically),",
+        " * and nothing is allocated on the call path.  Outputs must not alias",
+        " * inputs: keep two state buffers and swap them.  mem is always 0.",
+    ]
+    if controllers:
+        lines += [
+            " *",
+            f" * {name}_controller_<kind>: the discrete controller a robot runs every T [s].",
+            " *   inputs  t [s], q [rad], qd [rad/s], z (the controller's state; size 0:",
+            " *           pass NULL), f_meas: measured force on the environment [N],",
+            " *           x_d: desired task-space position [m], gains (below), T: the",
+            f" *           sample period [s], p: the robot's parameters ({name}_default_params)",
+            " *   outputs tau [N m], z_next = z + T zdot (forward Euler)",
+            " *   Gains are diagonal task-space gains (one entry per component of X)",
+            " *   or scalars; wall_stiffness [N/m] and wall_position [m] are the",
+            " *   controller's model of the contact.",
+        ]
+    for cf in controllers:
+        f = cf.function
+        lines += [f" * {name}_{f.name()}: gains [{sum(g[2] for g in cf.gains)}]"
+                  f" (offset size name = default)"]
+        lines += [f" *     {off:3d} {size:2d} {gname} = {_fmt(val)}"
+                  for gname, off, size, val in cf.gains]
+    if loop is not None:
+        nq, nz, ns, nx = loop.model.nq, loop.controller.n_states, loop.ns, loop.model.nx
+        mode = ("sampled-data control: loop_control at each tick, plant_step sub-steps"
+                if sampled else "continuous control: loop_step")
+        lines += [
+            " *",
+            f" * The closed loop: {loop.controller.kind} controller, "
+            f"{len(loop.environment.walls)} wall(s), {method} with {newton_iters} Newton "
+            f"iteration(s) per stage; {mode}.",
+            f" *   s [{ns}] = [q-like ({nq}); rates ({nq}); controller state z ({nz})]",
+            f" *   t [s] is the loop's time (the wall switches and the reference use it);",
+            " *   the step re-quantises t_next to the grid of h.",
+            f" *   outputs: x [{nx}] (tip = x[{nx - 3}..{nx - 1}]) [m], x_d [{nx}] [m],",
+            f" *   f_ext [{nx}] force on the environment [N], tau [{nq}] [N m].",
+            f" *   P [{loop.param_vector().size}] (offset size name = value at generation; p is",
+            f" *   {name}_default_params' vector, RobotParams.param_names in Python):",
+        ]
+        lines += [f" *     {off:3d} {size:2d} {pname} = {_fmt(val)}"
+                  for pname, off, size, val in param_layout(loop)]
+        if not sampled:
+            lines += [
+                " *",
+                " * Calling sequence (C):",
+                " *   casadi_int n_arg, n_res, n_iw, n_w;",
+                f" *   {name}_loop_step_work(&n_arg, &n_res, &n_iw, &n_w);   (once; then",
+                " *   arrays of at least those sizes, e.g. static ones:)",
+                " *   const casadi_real* arg[N_ARG]; casadi_real* res[N_RES];",
+                " *   casadi_int iw[N_IW]; casadi_real w[N_W];",
+                f" *   casadi_real t = 0, t1, s[{ns}] = {{...}}, s1[{ns}], P[{loop.param_vector().size}] = {{...}}, h = 5e-4;",
+                " *   for (k = 0; k < n_steps; ++k) {",
+                " *     arg[0] = &t; arg[1] = s; arg[2] = P; arg[3] = &h;",
+                " *     res[0] = &t1; res[1] = s1;",
+                f" *     if ({name}_loop_step(arg, res, iw, w, 0)) error();",
+                " *     t = t1; memcpy(s, s1, sizeof s);   (or swap two buffers)",
+                " *   }",
+            ]
+        lines += [
+            " *",
+            f" * {name}_loop_run advances many log samples in one call (what the Python",
+            " * simulate() runs); h, the counts and the divergence bound are run-time:",
+            f" *   {name}_loop_run_work(&n_arg, &n_res, &n_iw, &n_w);",
+            f" *   n = {name}_loop_run(ts0, P, h, substeps, ticks_per_log, n_log, bound,",
+            " *                       ts_log, y_log, arg, res, iw, w);",
+            f" *   ts0 [1+{ns}] = [t; s]; ts_log [(1+{ns}) x n_log], y_log [{3 * nx + nq} x n_log]"
+            " = [x; x_d; f_ext; tau]",
+            " *   (column-major); a tick is one step h (continuous control) or substeps",
+            " *   plant steps (sampled); returns the samples written (< n_log: the last",
+            " *   one diverged: non-finite or |s_i| > bound), or < 0 on an error.",
+        ]
+    lines.append(" */")
+    text = "\n".join(lines) + "\n"
+    if text.count("/*") != 1 or text.count("*/") != 1:
+        raise RuntimeError("a comment marker inside the header's comment block")
+    return text
+
+
+def _macro(*parts: str) -> str:
+    return "_".join(re.sub(r"[^A-Za-z0-9]+", "_", p).strip("_").upper() for p in parts)
+
+
+def _defines(name: str, loop: ClosedLoop | None,
+             controllers: Sequence[ControllerFunction]) -> str:
+    """Offsets into P and into each controller's gains, and the loop's sizes, as macros."""
+    out = []
+    for cf in controllers:
+        kind = cf.function.name()[len("controller_"):]
+        out += [f"#define {_macro(name, 'gain', kind, g)} {off}" for g, off, _, _ in cf.gains]
+        out.append(f"#define {_macro(name, 'gain', kind, 'count')} "
+                   f"{sum(g[2] for g in cf.gains)}")
+    if loop is not None:
+        out += [f"#define {_macro(name, 'loop', 'ns')} {loop.ns}",
+                f"#define {_macro(name, 'loop', 'np')} {loop.param_vector().size}"]
+        out += [f"#define {_macro(name, 'p', entry)} {off}"
+                for entry, off, _, _ in param_layout(loop)]
+    return ("/* Offsets (entries) into P and into the controllers' gains, and the loop's sizes. */\n"
+            + "\n".join(out) + "\n\n") if out else ""
+
+
+_DRIVER_PROTOTYPES = """int {n}_loop_run_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                       casadi_int* sz_w);
+int {n}_loop_run(const casadi_real* ts0, const casadi_real* P, casadi_real h,
+                 casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
+                 casadi_real state_bound, casadi_real* ts_log, casadi_real* y_log,
+                 const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w);
+"""
+
+
+def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
+             method: str = "sdirk3", newton_iters: int = 2, sampled: bool = False,
+             model=None, controllers: Sequence[Controller] = (),  # noqa: ANN001
+             with_model: bool = False, initial_state: Sequence[float] | None = None
+             ) -> codegen.GeneratedCode:
+    """C sources and header of an embeddable library (pure: nothing is written).
+
+    Parameters
+    ----------
+    name : str
+        Library name and symbol prefix.
+    loop : ClosedLoop, optional
+        Generate ``loop_step`` (or ``loop_control``/``plant_step``),
+        ``loop_outputs`` and the driver ``loop_run`` for it.
+    method, newton_iters, sampled
+        The integrator (:data:`~contirobot_casadi.integrators.METHODS`) and
+        whether control is sampled-data (``SimOptions.control_rate``).
+    model : Model, optional
+        The robot model (default: the loop's).
+    controllers : sequence of Controller
+        Generate ``controller_<kind>`` for each.
+    with_model : bool
+        Include every model function (fk, mass_matrix, ...) as well.
+    initial_state : array (ns,), optional
+        With ``loop``: also generate ``loop_defaults() -> (s0, P)``, this
+        initial state and the loop's own parameter vector, for C callers.
+    """
+    model = loop.model if model is None and loop is not None else model
+    if model is None:
+        raise ValueError("generate needs a loop or a model")
+    fns: dict[str, ca.Function] = dict(model.functions) if with_model else {}
+    descriptions = dict(codegen.DESCRIPTIONS) | DESCRIPTIONS
+    ctrl_fns = []
+    for c in controllers:
+        cf = controller_function(model, c)
+        fns[cf.function.name()] = cf.function
+        descriptions[cf.function.name()] = (f"discrete {c.kind} controller: tau and z_next "
+                                            "for sample period T")
+        ctrl_fns.append(cf)
+    if loop is not None:
+        fns.update(loop_functions(loop, method, newton_iters, sampled))
+        if initial_state is not None:
+            s0 = np.asarray(initial_state, dtype=float).ravel()
+            if s0.size != loop.ns:
+                raise ValueError(f"initial_state must have {loop.ns} entries, got {s0.size}")
+            fns["loop_defaults"] = ca.Function(
+                "loop_defaults", [], [ca.DM(s0), ca.DM(loop.param_vector())], [], ["s0", "P"])
+            descriptions["loop_defaults"] = ("the loop's initial state s0 and parameters P at "
+                                             "generation (the experiment's)")
+    title = (f"contirobot_casadi, {model.n_sections} section(s), disks {list(model.robot.disks)}; "
+             f"q is {model.nq}x1, X is {model.nx}x1, p is {model.np}x1"
+             + ("" if loop is None else f"; closed loop {loop.controller.kind}, {method}"))
+    code = codegen.generate(fns, name, title, descriptions)
+    header, sources = code.header, dict(code.sources)
+    doc = _doc_block(name, loop, method, newton_iters, sampled, ctrl_fns)
+    guard = f"#ifndef {name.upper()}_H"
+    tail = "#ifdef __cplusplus\n} /* extern \"C\" */"
+    if guard not in header or tail not in header:
+        raise RuntimeError("codegen's header layout changed: update embedded.generate")
+    header = header.replace(guard, doc + guard, 1)
+    header = header.replace(tail, _defines(name, loop, ctrl_fns) + tail, 1)
+    if loop is not None:
+        header = header.replace(tail, _DRIVER_PROTOTYPES.format(n=name) + tail, 1)
+        nq, nx = loop.model.nq, loop.model.nx
+        defines = (f"#define CR_PREFIX {name}\n#define CR_NS {loop.ns}\n#define CR_NQ {nq}\n"
+                   f"#define CR_NZ {loop.controller.n_states}\n#define CR_NX {nx}\n"
+                   f"#define CR_SAMPLED {int(bool(sampled))}\n")
+        sources[f"{name}_loop_run.c"] = defines + _runtime_source()
+    h = hashlib.sha256()
+    h.update(code.digest.encode())
+    h.update(header.encode())
+    for fname in sorted(sources):
+        h.update(fname.encode())
+        h.update(sources[fname].encode())
+    return dataclasses.replace(code, header=header, sources=sources, digest=h.hexdigest())
+
+
+# --------------------------------------------------------------------------- calling it
+_DPTR = ctypes.POINTER(ctypes.c_double)
+_INT = ctypes.c_longlong
+
+
+class LoopRunner:
+    """The driver ``<name>_loop_run`` of a built library, called through ctypes.
+
+    Every call allocates its own work and output arrays (a few kB, once per
+    chunk of thousands of steps), so one runner may be called from several
+    threads at once.
+
+    Parameters
+    ----------
+    lib : ctypes.CDLL
+    name : str
+        The library's symbol prefix.
+    ns, ny : int
+        State and output sizes.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, name: str, ns: int, ny: int) -> None:
+        self.symbol = f"{name}_loop_run"
+        fn = getattr(lib, self.symbol)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _INT, ctypes.c_double,
+                       _DPTR, _DPTR, ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR),
+                       ctypes.POINTER(_INT), _DPTR]
+        self._fn = fn
+        sizes = [_INT() for _ in range(4)]
+        getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
+        self._sizes = tuple(max(int(s.value), 1) for s in sizes)
+        self.ns, self.ny = ns, ny
+
+    def __call__(self, ts0: np.ndarray, params: np.ndarray, h: float, substeps: int,
+                 ticks_per_log: int, n_log: int, state_bound: float = np.inf
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """``(ts_log (1+ns, n), y_log (ny, n))``, ``n <= n_log`` (fewer: the last diverged)."""
+        ts0 = np.ascontiguousarray(ts0, dtype=float)
+        params = np.ascontiguousarray(params, dtype=float)
+        ts_log = np.empty((n_log, self.ns + 1))
+        y_log = np.empty((n_log, self.ny))
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
+        iw, w = (_INT * n_iw)(), np.empty(n_w)
+        n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(h),
+                     int(substeps), int(ticks_per_log), int(n_log), float(state_bound),
+                     ts_log.ctypes.data_as(_DPTR), y_log.ctypes.data_as(_DPTR), arg, res, iw,
+                     w.ctypes.data_as(_DPTR))
+        if n < 0:
+            raise RuntimeError(f"{self.symbol} returned an error ({n})")
+        return ts_log[:n].T, y_log[:n].T
+
+
+__all__ = ["CONTROLLER_KINDS", "ControllerFunction", "LoopRunner", "controller_function",
+           "default_controllers", "generate", "loop_functions", "param_layout"]

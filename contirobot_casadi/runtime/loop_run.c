@@ -1,0 +1,142 @@
+/* The chunk driver of a compiled closed loop: many fixed steps in one C call.
+ *
+ * Shipped with contirobot_casadi and compiled into every closed-loop library.
+ * The generator prepends the defines below (the library's symbol prefix and
+ * the loop's sizes); everything else is plain C99.  The step size, the number
+ * of steps per log sample, of plant sub-steps per control tick and of log
+ * samples are run-time arguments, so changing dt, log_dt, control_rate or the
+ * chunk length needs no rebuild.
+ *
+ *   CR_PREFIX   symbol prefix, e.g. contirobot
+ *   CR_NS       state size (s = [q-like; rates; z])
+ *   CR_NQ       configuration size (the plant state is the first 2 CR_NQ entries)
+ *   CR_NZ       controller-state size
+ *   CR_NX       task-space size
+ *   CR_SAMPLED  1: sampled-data control (loop_control + plant_step),
+ *               0: continuous control (loop_step)
+ *
+ * Re-entrant: no global or static mutable state, no allocation; every call
+ * works in the arrays its caller passes.
+ */
+#include <math.h>
+
+#ifndef casadi_real
+#define casadi_real double
+#endif
+#ifndef casadi_int
+#define casadi_int long long int
+#endif
+
+#define CR_CAT2(a, b) a##_##b
+#define CR_CAT(a, b) CR_CAT2(a, b)
+#define CR(name) CR_CAT(CR_PREFIX, name)
+
+typedef int (*cr_eval)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+typedef int (*cr_work)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
+
+#define CR_DECLARE(f) \
+  int CR(f)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem); \
+  int CR_CAT(CR(f), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w);
+
+CR_DECLARE(loop_outputs)
+#if CR_SAMPLED
+CR_DECLARE(loop_control)
+CR_DECLARE(plant_step)
+#else
+CR_DECLARE(loop_step)
+#endif
+
+#define CR_NY (3 * CR_NX + CR_NQ)
+/* Own doubles at the start of w: two copies of [t; s], then tau and zdot. */
+#define CR_OWN_W (2 * (1 + CR_NS) + CR_NQ + CR_NZ)
+
+static void cr_max(cr_work work, casadi_int* sz) {
+  casadi_int s[4];
+  int i;
+  work(&s[0], &s[1], &s[2], &s[3]);
+  for (i = 0; i < 4; ++i) if (s[i] > sz[i]) sz[i] = s[i];
+}
+
+int CR(loop_run_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                      casadi_int* sz_w) {
+  casadi_int sz[4] = {4, 4, 0, 0};
+  cr_max(CR(loop_outputs_work), sz);
+#if CR_SAMPLED
+  cr_max(CR(loop_control_work), sz);
+  cr_max(CR(plant_step_work), sz);
+#else
+  cr_max(CR(loop_step_work), sz);
+#endif
+  *sz_arg = sz[0];
+  *sz_res = sz[1];
+  *sz_iw = sz[2];
+  *sz_w = sz[3] + CR_OWN_W;
+  return 0;
+}
+
+/* One tick from ts = [t; s] into nx (which must not alias ts). */
+static int cr_tick(const casadi_real* ts, casadi_real* nx, const casadi_real* P, casadi_real h,
+                   casadi_int substeps, const casadi_real** arg, casadi_real** res,
+                   casadi_int* iw, casadi_real* w, casadi_real* tau, casadi_real* zdot) {
+#if CR_SAMPLED
+  /* The controller at the tick, its torque held over `substeps` plant steps,
+     its own state advanced by forward Euler over the control period. */
+  casadi_int k, i;
+  casadi_real* cur = nx;
+  const casadi_real* src = ts;
+  casadi_real buf[1 + 2 * CR_NQ];
+  casadi_real period = (casadi_real)substeps * h;
+  arg[0] = ts; arg[1] = ts + 1; arg[2] = P;
+  res[0] = tau; res[1] = zdot;
+  if (CR(loop_control)(arg, res, iw, w, 0)) return 1;
+  /* Alternate between nx and buf so that the last plant step lands in nx. */
+  for (k = 0; k < substeps; ++k) {
+    cur = ((substeps - k) % 2 == 1) ? nx : buf;
+    arg[0] = src; arg[1] = src + 1; arg[2] = tau; arg[3] = P; arg[4] = &h;
+    res[0] = cur; res[1] = cur + 1;
+    if (CR(plant_step)(arg, res, iw, w, 0)) return 1;
+    src = cur;
+  }
+  for (i = 0; i < CR_NZ; ++i) nx[1 + 2 * CR_NQ + i] = ts[1 + 2 * CR_NQ + i] + period * zdot[i];
+  return 0;
+#else
+  (void)substeps; (void)tau; (void)zdot;
+  arg[0] = ts; arg[1] = ts + 1; arg[2] = P; arg[3] = &h;
+  res[0] = nx; res[1] = nx + 1;
+  return CR(loop_step)(arg, res, iw, w, 0) != 0;
+#endif
+}
+
+int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
+                 casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
+                 casadi_real state_bound, casadi_real* ts_log, casadi_real* y_log,
+                 const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w) {
+  casadi_real* a = w;
+  casadi_real* b = w + (1 + CR_NS);
+  casadi_real* tau = w + 2 * (1 + CR_NS);
+  casadi_real* zdot = tau + CR_NQ;
+  casadi_real* sub_w = w + CR_OWN_W;
+  casadi_int i, j, k;
+  if (!(h > 0) || substeps < 1 || ticks_per_log < 1 || n_log < 0) return -2;
+  for (i = 0; i < 1 + CR_NS; ++i) a[i] = ts0[i];
+  for (k = 0; k < n_log; ++k) {
+    int bad = 0;
+    casadi_real* y = y_log + k * CR_NY;
+    for (j = 0; j < ticks_per_log; ++j) {
+      casadi_real* t;
+      if (cr_tick(a, b, P, h, substeps, arg, res, iw, sub_w, tau, zdot)) return -1;
+      t = a; a = b; b = t;
+    }
+    for (i = 0; i < 1 + CR_NS; ++i) ts_log[k * (1 + CR_NS) + i] = a[i];
+    arg[0] = a; arg[1] = a + 1; arg[2] = P;
+    res[0] = y; res[1] = y + CR_NX; res[2] = y + 2 * CR_NX; res[3] = y + 3 * CR_NX;
+    if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
+    /* Stop at the first sample that diverged (it is returned, for the report). */
+    for (i = 0; i < 1 + CR_NS; ++i)
+      if (!isfinite(a[i]) || (i > 0 && fabs(a[i]) > state_bound)) bad = 1;
+    for (i = 0; i < CR_NY; ++i)
+      if (!isfinite(y[i])) bad = 1;
+    if (bad) return (int)(k + 1);
+  }
+  return (int)n_log;
+}
