@@ -24,12 +24,29 @@ def _robot(args: argparse.Namespace) -> RobotParams:
 
 
 def cmd_build(args: argparse.Namespace) -> int:
+    from . import embedded
+    from .simulation import build_announced
+
     t0 = time.perf_counter()
     model = build_model(_robot(args), n_quad=args.n_quad)
+    loop = options = s0 = None
+    kind = args.controller or ("impedance_force" if model.n_sections == 2 else "none")
+    if kind != "none":
+        from .experiments import setup
+
+        exp, loop, options, _ = setup(args.experiment, kind, model=model,
+                                      **({"method": args.integrator} if args.integrator else {}))
+        s0 = loop.initial_state(exp.q0)
     t1 = time.perf_counter()
-    code = codegen.generate_model(model, args.name)
+    code = embedded.generate(args.name, loop=loop, model=model,
+                             controllers=embedded.default_controllers(model),
+                             with_model=True, initial_state=s0,
+                             **({} if options is None else {"method": options.method,
+                                                            "newton_iters": options.newton_iters}))
     t2 = time.perf_counter()
-    res = codegen.build(code, args.out, force=args.force)
+    what = ("the C library" + ("" if loop is None else
+                               f" with the closed loop for {kind}/{args.experiment}"))
+    res = build_announced(code, args.out, what, force=args.force)
     print(f"model {model.structure_id}: symbolic {t1 - t0:.2f} s, generate {t2 - t1:.2f} s, "
           f"{'cached' if res.cached else 'compile'} {res.seconds:.2f} s")
     print(f"  header   {res.header}")
@@ -39,12 +56,15 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 
 def _add_build(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("build", help="generate C for every model function and compile "
-                       "lib<name>.so (cached)",
-                       description="Generate C for every function of the model and compile a "
-                       "shared library: OUT/include/<name>.h, OUT/lib/lib<name>.so, OUT/src/. "
-                       "Physical parameters are runtime inputs (p); the structure "
-                       "(sections, disks, quadrature) is part of the build.")
+    p = sub.add_parser("build", help="generate C for the model, the controllers and a closed "
+                       "loop, and compile lib<name>.so (cached)",
+                       description="Generate C for every function of the model, a discrete "
+                       "controller per kind (<name>_controller_<kind>) and one closed loop "
+                       "(<name>_loop_step, _loop_outputs, _loop_run: the code simulate runs) "
+                       "and compile a shared library: OUT/include/<name>.h, "
+                       "OUT/lib/lib<name>.so, OUT/src/. Physical parameters, gains, walls and "
+                       "the step size are runtime inputs; the structure (sections, disks, "
+                       "quadrature, controller kind, walls, integrator) is part of the build.")
     p.add_argument("--out", type=Path, default=Path("build/contirobot"),
                    help="output folder (default: %(default)s)")
     p.add_argument("--sections", type=int, default=2,
@@ -52,6 +72,14 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-quad", type=int, default=DEFAULT_N_QUAD,
                    help="Gauss-Legendre points per section (default: %(default)s)")
     p.add_argument("--name", default="contirobot", help="library and symbol prefix")
+    p.add_argument("--controller", "-c",
+                   help="the closed loop's controller: compliance, impedance, impedance_force, "
+                   "admittance, position, or none for no loop (default: impedance_force for "
+                   "two sections, none otherwise: the experiments need two)")
+    p.add_argument("--experiment", "-e", choices=["A", "B"], default="B",
+                   help="the closed loop's walls, reference and gains (default: %(default)s)")
+    p.add_argument("--integrator", choices=["sdirk3", "rk4", "euler"],
+                   help="the loop's integrator (default: the experiment's)")
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
     p.set_defaults(func=cmd_build)
 

@@ -11,14 +11,24 @@ CC ?= cc
 CFLAGS ?= -O2 -Wall -Wextra -Werror -std=c99 -D_POSIX_C_SOURCE=199309L
 LDFLAGS ?=
 
-all: forward_dynamics_demo bench
+all: forward_dynamics_demo bench closed_loop_demo loop_threads
 
 forward_dynamics_demo: forward_dynamics_demo.c $(BUILD)/include/contirobot.h
 	$(CC) $(CFLAGS) -I$(BUILD)/include $< -o $@ -L$(BUILD)/lib -lcontirobot \
 		-Wl,-rpath,$(abspath $(BUILD))/lib -lm $(LDFLAGS)
 
+# The closed loop (needs a library built with a loop: the default of build.py).
+closed_loop_demo: closed_loop_demo.c $(BUILD)/include/contirobot.h
+	$(CC) $(CFLAGS) -I$(BUILD)/include $< -o $@ -L$(BUILD)/lib -lcontirobot \
+		-Wl,-rpath,$(abspath $(BUILD))/lib -lm $(LDFLAGS)
+
+# The loop step from several threads at once (pthreads).
+loop_threads: loop_threads.c $(BUILD)/include/contirobot.h
+	$(CC) $(CFLAGS) -pthread -I$(BUILD)/include $< -o $@ -L$(BUILD)/lib -lcontirobot \
+		-Wl,-rpath,$(abspath $(BUILD))/lib -lm $(LDFLAGS)
+
 clean:
-	rm -f forward_dynamics_demo bench
+	rm -f forward_dynamics_demo bench closed_loop_demo loop_threads
 
 .PHONY: clean
 
