@@ -24,28 +24,18 @@ def _robot(args: argparse.Namespace) -> RobotParams:
 
 
 def cmd_build(args: argparse.Namespace) -> int:
-    from . import embedded
+    from .embedded import library_code
     from .simulation import build_announced
 
     t0 = time.perf_counter()
     model = build_model(_robot(args), n_quad=args.n_quad)
-    loop = options = s0 = None
-    kind = args.controller or ("impedance_force" if model.n_sections == 2 else "none")
-    if kind != "none":
-        from .experiments import setup
-
-        exp, loop, options, _ = setup(args.experiment, kind, model=model,
-                                      **({"method": args.integrator} if args.integrator else {}))
-        s0 = loop.initial_state(exp.q0)
     t1 = time.perf_counter()
-    code = embedded.generate(args.name, loop=loop, model=model,
-                             controllers=embedded.default_controllers(model),
-                             with_model=True, initial_state=s0,
-                             **({} if options is None else {"method": options.method,
-                                                            "newton_iters": options.newton_iters}))
+    kind = args.controller or ("impedance_force" if model.n_sections == 2 else "none")
+    code = library_code(model, args.name, None if kind == "none" else kind, args.experiment,
+                        args.integrator)
     t2 = time.perf_counter()
-    what = ("the C library" + ("" if loop is None else
-                               f" with the closed loop for {kind}/{args.experiment}"))
+    what = "the C library" + ("" if kind == "none" else
+                              f" with the closed loop for {kind}/{args.experiment}")
     res = build_announced(code, args.out, what, force=args.force)
     print(f"model {model.structure_id}: symbolic {t1 - t0:.2f} s, generate {t2 - t1:.2f} s, "
           f"{'cached' if res.cached else 'compile'} {res.seconds:.2f} s")

@@ -159,12 +159,26 @@ def controller_function(model, controller: Controller) -> ControllerFunction:  #
 
 
 def default_controllers(model) -> list[Controller]:  # noqa: ANN001
-    """Every controller kind at its default gains, in contact along the tip's x."""
+    """Every controller kind at its default gains, in contact along the tip's x.
+
+    A default gain given per component for the paper's two sections is
+    mapped onto ``model``'s task space: its contact entry on the tip's x, its
+    first entry elsewhere.
+    """
     out = []
     for cls in CONTROLLERS.values():
         c = cls()
-        if hasattr(c, "component"):
-            c = dataclasses.replace(c, component=model.nx - 3)
+        old = getattr(c, "component", None)
+        if old is not None:
+            new = model.nx - 3
+            changes: dict = {"component": new}
+            for g in c.GAINS:
+                v = np.asarray(getattr(c, g), dtype=float)
+                if v.ndim == 1 and v.size != model.nx:
+                    w = np.full(model.nx, v[0])
+                    w[new] = v[old]
+                    changes[g] = tuple(w.tolist())
+            c = dataclasses.replace(c, **changes)
         out.append(c)
     return out
 
@@ -398,6 +412,35 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
     return dataclasses.replace(code, header=header, sources=sources, digest=h.hexdigest())
 
 
+def library_code(model, name: str = "contirobot", controller: str | None = "impedance_force",  # noqa: ANN001
+                 experiment: str = "B", method: str | None = None) -> codegen.GeneratedCode:
+    """What ``contirobot build`` compiles: the model, every controller and one closed loop.
+
+    Parameters
+    ----------
+    model : Model
+    name : str
+        Library name and symbol prefix.
+    controller : str or None
+        The loop's controller kind on the paper's ``experiment`` (its walls,
+        reference, gains and integrator); None: no loop.
+    experiment : {"A", "B"}
+    method : str, optional
+        The loop's integrator (default: the experiment's).
+    """
+    loop = s0 = None
+    opts: dict = {}
+    if controller is not None:
+        from .experiments import setup  # experiments -> simulation -> embedded
+
+        exp, loop, options, _ = setup(experiment, controller, model=model,
+                                      **({} if method is None else {"method": method}))
+        s0 = loop.initial_state(exp.q0)
+        opts = {"method": options.method, "newton_iters": options.newton_iters}
+    return generate(name, loop=loop, model=model, controllers=default_controllers(model),
+                    with_model=True, initial_state=s0, **opts)
+
+
 # --------------------------------------------------------------------------- calling it
 _DPTR = ctypes.POINTER(ctypes.c_double)
 _INT = ctypes.c_longlong
@@ -453,4 +496,4 @@ class LoopRunner:
 
 
 __all__ = ["CONTROLLER_KINDS", "ControllerFunction", "LoopRunner", "controller_function",
-           "default_controllers", "generate", "loop_functions", "param_layout"]
+           "default_controllers", "generate", "library_code", "loop_functions", "param_layout"]
