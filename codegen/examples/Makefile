@@ -1,8 +1,13 @@
-# Build the example C client against a generated library.
+# Build the example C clients against a generated library.
 #
 #   python build.py --out build/contirobot      # from the project root
 #   make -C codegen/examples BUILD=$(realpath build/contirobot)
 #   LD_LIBRARY_PATH=build/contirobot/lib codegen/examples/forward_dynamics_demo
+#   codegen/examples/closed_loop_demo           # experiment B, 20 s, via contirobot_loop_step
+#   codegen/examples/loop_threads 4 2000        # the step from 4 threads, checked bitwise
+#
+# closed_loop_demo and loop_threads need the library's closed loop (build.py's
+# default, impedance_force on experiment B; any force controller for loop_threads).
 #
 # BUILD is the folder build.py wrote (include/, lib/, src/).  The rpath makes
 # the binary find the library without LD_LIBRARY_PATH.
