@@ -217,7 +217,7 @@ def _fmt(values: np.ndarray) -> str:
 
 
 def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: int,
-               sampled: bool, controllers: Sequence[ControllerFunction]) -> str:
+               sampled: bool, controllers: Sequence[ControllerFunction], values: bool) -> str:
     """The header's comment on re-entrancy, layouts and the calling sequence."""
     lines = [
         "/* Embedding: re-entrant, no allocation, no global mutable state.",
@@ -262,10 +262,11 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             " *   the step re-quantises t_next to the grid of h.",
             f" *   outputs: x [{nx}] (tip = x[{nx - 3}..{nx - 1}]) [m], x_d [{nx}] [m],",
             f" *   f_ext [{nx}] force on the environment [N], tau [{nq}] [N m].",
-            f" *   P [{loop.param_vector().size}] (offset size name = value at generation; p is",
+            f" *   P [{loop.param_vector().size}] (offset size name"
+            + (" = value at generation" if values else "") + "; p is",
             f" *   {name}_default_params' vector, RobotParams.param_names in Python):",
         ]
-        lines += [f" *     {off:3d} {size:2d} {pname} = {_fmt(val)}"
+        lines += [f" *     {off:3d} {size:2d} {pname}" + (f" = {_fmt(val)}" if values else "")
                   for pname, off, size, val in param_layout(loop)]
         if not sampled:
             lines += [
@@ -389,7 +390,10 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
              + ("" if loop is None else f"; closed loop {loop.controller.kind}, {method}"))
     code = codegen.generate(fns, name, title, descriptions)
     header, sources = code.header, dict(code.sources)
-    doc = _doc_block(name, loop, method, newton_iters, sampled, ctrl_fns)
+    # Without loop_defaults the library depends on the loop's structure only: runtime
+    # values (gains, walls, reference) must not reach the header, or they would key the build.
+    doc = _doc_block(name, loop, method, newton_iters, sampled, ctrl_fns,
+                     values=initial_state is not None)
     guard = f"#ifndef {name.upper()}_H"
     tail = "#ifdef __cplusplus\n} /* extern \"C\" */"
     if guard not in header or tail not in header:

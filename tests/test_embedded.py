@@ -259,6 +259,19 @@ def test_dt_log_dt_and_chunk_are_runtime_inputs(monkeypatch):
     assert 0 < np.abs(r1.x[::2] - r2.x).max() < 1e-5
 
 
+def test_only_structure_reaches_the_loop_library():
+    # Other gains, walls and reference: the same sources and header, so the same build.
+    _, a, opt, _ = setup("B", "impedance_force")
+    _, b, _, _ = setup("B", "impedance_force", Kd=7.0, force=0.9)
+    b = dataclasses.replace(b, reference=dataclasses.replace(b.reference, q_start=(0.1,) * 4))
+    assert not np.array_equal(a.param_vector(), b.param_vector())
+    code_a = embedded.generate(loop=a, method=opt.method, newton_iters=opt.newton_iters)
+    code_b = embedded.generate(loop=b, method=opt.method, newton_iters=opt.newton_iters)
+    assert code_a.digest == code_b.digest
+    # The integrator is structure.
+    assert embedded.generate(loop=a, method="rk4").digest != code_a.digest
+
+
 def test_runtime_dt_matches_the_fixed_count_formulation():
     # The C driver (run-time counts) against CasADi's fold/mapaccum (counts fixed at
     # construction), on the virtual machine: continuous and sampled-data control.
