@@ -250,21 +250,22 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
                   for gname, off, size, val in cf.gains]
     if loop is not None:
         nq, nz, ns, nx = loop.model.nq, loop.controller.n_states, loop.ns, loop.model.nx
+        n_p = loop.param_vector().size
         mode = ("sampled-data control: loop_control at each tick, plant_step sub-steps"
                 if sampled else "continuous control: loop_step")
         lines += [
             " *",
             f" * The closed loop: {loop.controller.kind} controller, "
-            f"{len(loop.environment.walls)} wall(s), {method} with {newton_iters} Newton "
-            f"iteration(s) per stage; {mode}.",
+            f"{len(loop.environment.walls)} wall(s), {method} with {newton_iters} Newton",
+            f" * iteration(s) per stage; {mode}.",
             f" *   s [{ns}] = [q-like ({nq}); rates ({nq}); controller state z ({nz})]",
-            f" *   t [s] is the loop's time (the wall switches and the reference use it);",
+            " *   t [s] is the loop's time (the wall switches and the reference use it);",
             " *   the step re-quantises t_next to the grid of h.",
             f" *   outputs: x [{nx}] (tip = x[{nx - 3}..{nx - 1}]) [m], x_d [{nx}] [m],",
             f" *   f_ext [{nx}] force on the environment [N], tau [{nq}] [N m].",
-            f" *   P [{loop.param_vector().size}] (offset size name"
-            + (" = value at generation" if values else "") + "; p is",
-            f" *   {name}_default_params' vector, RobotParams.param_names in Python):",
+            f" *   P [{n_p}] (offset size name" + (" = value at generation" if values else "")
+            + "; p is the robot's",
+            f" *   parameter vector: {name}_default_params, RobotParams.param_names in Python):",
         ]
         lines += [f" *     {off:3d} {size:2d} {pname}" + (f" = {_fmt(val)}" if values else "")
                   for pname, off, size, val in param_layout(loop)]
@@ -277,7 +278,8 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
                 " *   arrays of at least those sizes, e.g. static ones:)",
                 " *   const casadi_real* arg[N_ARG]; casadi_real* res[N_RES];",
                 " *   casadi_int iw[N_IW]; casadi_real w[N_W];",
-                f" *   casadi_real t = 0, t1, s[{ns}] = {{...}}, s1[{ns}], P[{loop.param_vector().size}] = {{...}}, h = 5e-4;",
+                f" *   casadi_real t = 0, t1, s[{ns}], s1[{ns}], P[{n_p}], h = 5e-4;",
+                " *   (fill s and P: your own, or from <prefix>_loop_defaults if built with it)",
                 " *   for (k = 0; k < n_steps; ++k) {",
                 " *     arg[0] = &t; arg[1] = s; arg[2] = P; arg[3] = &h;",
                 " *     res[0] = &t1; res[1] = s1;",
@@ -323,8 +325,8 @@ def _defines(name: str, loop: ClosedLoop | None,
                 f"#define {_macro(name, 'loop', 'np')} {loop.param_vector().size}"]
         out += [f"#define {_macro(name, 'p', entry)} {off}"
                 for entry, off, _, _ in param_layout(loop)]
-    return ("/* Offsets (entries) into P and into the controllers' gains, and the loop's sizes. */\n"
-            + "\n".join(out) + "\n\n") if out else ""
+    title = "/* Offsets (entries) into P and into the controllers' gains; the loop's sizes. */\n"
+    return (title + "\n".join(out) + "\n\n") if out else ""
 
 
 _DRIVER_PROTOTYPES = """int {n}_loop_run_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
@@ -416,8 +418,9 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
     return dataclasses.replace(code, header=header, sources=sources, digest=h.hexdigest())
 
 
-def library_code(model, name: str = "contirobot", controller: str | None = "impedance_force",  # noqa: ANN001
-                 experiment: str = "B", method: str | None = None) -> codegen.GeneratedCode:
+def library_code(model, name: str = "contirobot",  # noqa: ANN001 - Model
+                 controller: str | None = "impedance_force", experiment: str = "B",
+                 method: str | None = None) -> codegen.GeneratedCode:
     """What ``contirobot build`` compiles: the model, every controller and one closed loop.
 
     Parameters

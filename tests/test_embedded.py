@@ -118,6 +118,10 @@ def test_generated_code_has_no_mutable_globals(library):
         # File-scope variables: anything declared static that is not const or a function.
         for m in re.finditer(r"^static (?!const\b|inline\b)[^;(]*[;=]", src, re.M):
             pytest.fail(f"{fname}: mutable global {m.group(0)!r}")
+        # ... and exported ones (bodies are indented; file scope starts in column 0).
+        for m in re.finditer(r"^(?:casadi_real|casadi_int|int|double|long|char)\b[^;(]*[;=]",
+                             src, re.M):
+            pytest.fail(f"{fname}: global variable {m.group(0)!r}")
         assert "malloc" not in src and "calloc" not in src, fname
 
 
