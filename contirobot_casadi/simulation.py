@@ -13,6 +13,7 @@ loop structure and integrator serves them all.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import hashlib
 import json
 import sys
@@ -38,6 +39,10 @@ from .results import SimResult, SimulationDiverged, result_from_log
 @dataclass(frozen=True)
 class SimOptions:
     """How to integrate.
+
+    ``method`` and ``newton_iters`` (and whether ``control_rate`` is None) are
+    compiled into the loop's library; ``dt``, ``log_dt``, the rate itself and
+    ``chunk`` are run-time inputs, so changing them never recompiles.
 
     Parameters
     ----------
@@ -214,7 +219,9 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
         key = library_key(loop, options) + (None if build_dir is None else str(build_dir),)
         with _LIBRARIES_LOCK:
             entry = _LIBRARIES.get(key)
-            if entry is None:
+            if entry is not None:  # built earlier in this process: nothing built now
+                entry = (entry[0], dataclasses.replace(entry[1], cached=True, seconds=0.0))
+            else:
                 try:
                     entry = _build_library(loop, options, build_dir, announce)
                 except codegen.CompilerNotFound as exc:

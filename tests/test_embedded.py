@@ -105,7 +105,8 @@ def test_header_documents_reentrancy_layout_and_calling_sequence(library):
     assert prm[macros["CONTIROBOT_P_WALL_3_POSITIONS"]] == 0.0301
     assert prm[macros["CONTIROBOT_P_WALL_3_STIFFNESS"]] == 1e4
     assert prm[macros["CONTIROBOT_P_KD"] + 3] == 100.0
-    assert np.array_equal(s0[:4], np.array(exp.q0))
+    _, loop, _, _ = setup("B", "impedance_force")
+    assert np.array_equal(s0, loop.initial_state(exp.q0))
     # Gains of the controllers: names and offsets in the comment and as macros.
     assert re.search(r"contirobot_controller_admittance: gains \[17\]", header)
     assert macros["CONTIROBOT_GAIN_IMPEDANCE_FORCE_WALL_POSITION"] == 21
@@ -257,7 +258,7 @@ def test_dt_log_dt_and_chunk_are_runtime_inputs(monkeypatch):
         runs[dt] = (cl.build, simulation.simulate(cl, 0.4, s0))
     assert len(builds) == 1  # one library for both
     (b1, r1), (b2, r2) = runs[5e-4], runs[1e-3]
-    assert b1.library == b2.library
+    assert b1.library == b2.library and b2.cached
     assert r1.meta["steps"] == 800 and r2.meta["steps"] == 400 and len(r2.t) == 21
     # Each ran its own step: close (both accurate) but not the same numbers.
     assert 0 < np.abs(r1.x[::2] - r2.x).max() < 1e-5
