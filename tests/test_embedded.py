@@ -325,10 +325,24 @@ def test_run_experiment_announces_with_progress_only(monkeypatch, capfd):
 def test_cli_build_announces(tmp_path, capfd):
     from contirobot_casadi.cli import main
 
-    assert main(["build", "--out", str(tmp_path / "lib"), "--sections", "1"]) == 0
+    small = ["--sections", "1", "--n-quad", "2"]  # a small library: a short compile
+    assert main(["build", "--out", str(tmp_path / "lib"), *small]) == 0
     err = capfd.readouterr().err
     assert err.startswith(f"compiling the C library (once; cached in {tmp_path / 'lib'})\n")
     header = (tmp_path / "lib" / "include" / "contirobot.h").read_text()
     assert "contirobot_controller_impedance_force" in header and "loop_step" not in header
-    assert main(["build", "--out", str(tmp_path / "lib"), "--sections", "1"]) == 0
+    assert main(["build", "--out", str(tmp_path / "lib"), *small]) == 0
     assert "compiling" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["-c", "pid"], "unknown controller 'pid'"),
+    (["--sections", "3", "-c", "impedance"], "defined for two sections"),
+])
+def test_cli_build_errors_are_one_line(tmp_path, capfd, argv, msg):
+    from contirobot_casadi.cli import main
+
+    assert main(["build", "--out", str(tmp_path / "x"), *argv]) == 2
+    err = capfd.readouterr().err
+    assert err.startswith("contirobot: error: ") and msg in err and err.count("\n") == 1
+    assert not (tmp_path / "x" / "lib").exists()
