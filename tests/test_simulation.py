@@ -106,3 +106,25 @@ def test_loop_construction_errors():
         Reference(q_start=np.zeros(4), offset=np.zeros(4))
     with pytest.raises(ValueError, match="must be finite"):
         Reference(q_start=[0.0, np.nan, 0.0, 0.0])
+
+
+def test_one_compiled_loop_shared_by_four_threads():
+    # The driver works in arrays of its own per call: concurrent runs of one
+    # CompiledLoop with different gains equal their sequential runs bitwise.
+    from concurrent.futures import ThreadPoolExecutor
+
+    e, loop, opt, _ = setup("B", "impedance_force")
+    cl = compile_loop(loop, opt)
+    s0, base = loop.initial_state(e.q0), loop.param_vector()
+    from contirobot_casadi.embedded import param_layout
+
+    force = {name: off for name, off, _, _ in param_layout(loop)}["force"]
+    params = [base.copy() for _ in range(4)]
+    for i, prm in enumerate(params):
+        prm[force] = 0.3 + 0.1 * i  # a different force set-point per thread
+    seq = [simulate(cl, 0.3, s0, prm) for prm in params]
+    with ThreadPoolExecutor(4) as pool:
+        par = list(pool.map(lambda prm: simulate(cl, 0.3, s0, prm), params))
+    for a, b in zip(seq, par):
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.f_ext, b.f_ext)
+    assert len({float(r.x[-1, 3]) for r in par}) == 4
