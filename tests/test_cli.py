@@ -154,9 +154,10 @@ def test_out_is_checked_before_simulating(tmp_path, capsys, no_simulation, targe
 def test_a_failing_compiler_is_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("CC", "/bin/false")
     assert main(["build", "--sections", "1", "--out", str(tmp_path / "b")]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("contirobot: error: compiling ") and "CC=/bin/false" in err
-    assert err.count("\n") == 1
+    # The one informational line "compiling ... (once; cached in ...)" may come first.
+    lines = capsys.readouterr().err.splitlines()
+    assert [ln for ln in lines if not ln.startswith("compiling ")] == lines[-1:]
+    assert lines[-1].startswith("contirobot: error: compiling ") and "CC=/bin/false" in lines[-1]
 
 
 def test_simoptions_accepts_numpy_numbers_and_bounds_newton_iterations():
