@@ -7,6 +7,11 @@ everything that determines the output::
 
     DIR/include/<name>.h   DIR/lib/lib<name>.so   DIR/src/<name>_<function>.c
 
+plus ``DIR/lib/lib<name>-<sha16>.so``, the same library under a name made of
+its SHA-256: the file :mod:`contirobot_casadi.compiled` loads, so that a
+library rebuilt in place is never mistaken for the one loaded before.
+Builds without ``out_dir`` go to the cache folder, :func:`cache_dir`.
+
 Exported symbols follow CasADi's calling convention
 (``int <name>_<function>(const double** arg, double** res, long long* iw,
 double* w, int mem)`` plus ``_n_in``, ``_name_in``, ``_sparsity_in``,
@@ -16,11 +21,15 @@ double* w, int mem)`` plus ``_n_in``, ``_name_in``, ``_sparsity_in``,
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
+import errno
 import fcntl
 import functools
 import hashlib
 import json
 import os
+import re
+import secrets
 import shutil
 import subprocess
 import tempfile
@@ -257,6 +266,10 @@ def _compiler_id(cc: str) -> str:
         return cc
 
 
+class BuildFolderError(RuntimeError):
+    """A build folder that cannot be used: not writable without a valid build, or unsafe."""
+
+
 @dataclass(frozen=True)
 class BuildResult:
     """Where a built library is and what building it cost.
@@ -271,6 +284,8 @@ class BuildResult:
         Wall time of :func:`build` [s].
     key : str
         The cache key (sources, compiler, flags).
+    sha256 : str
+        SHA-256 of the library that was built (as in ``manifest.json``).
     """
 
     out_dir: Path
@@ -279,34 +294,210 @@ class BuildResult:
     cached: bool
     seconds: float
     key: str
+    sha256: str = ""
+
+    @property
+    def versioned_library(self) -> Path:
+        """``lib/lib<name>-<sha16>.so``: the library under a name fixed by its content."""
+        return versioned_name(self.library, self.sha256)
+
+
+def versioned_name(library: Path, sha256: str) -> Path:
+    """``lib<name>.so`` -> ``lib<name>-<first 16 hex digits of sha256>.so``, same folder."""
+    return library.with_name(f"{library.stem}-{sha256[:16]}{library.suffix}")
+
+
+#: Build folders in the cache: ``<library name>-<16 hex digits of the key>``.
+_BUILD_DIR_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*-[0-9a-f]{16}")
+
+
+def cache_dir(override: str | os.PathLike | None = None) -> Path:
+    """The compile cache folder (it need not exist yet).
+
+    The first that is set: ``override`` (a ``--cache DIR`` option),
+    ``$CONTIROBOT_CACHE``, ``$XDG_CACHE_HOME/contirobot_casadi`` (an absolute
+    ``XDG_CACHE_HOME`` only, as the XDG specification says), else
+    ``~/.cache/contirobot_casadi``.  ``~`` is expanded in the first two.
+    """
+    if override is not None and str(override) != "":
+        return Path(override).expanduser()
+    env = os.environ.get("CONTIROBOT_CACHE")
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    if xdg and os.path.isabs(xdg):
+        return Path(xdg) / "contirobot_casadi"
+    return Path.home() / ".cache" / "contirobot_casadi"
 
 
 def default_cache_dir() -> Path:
-    """``$CONTIROBOT_CACHE`` or ``~/.cache/contirobot_casadi``."""
-    env = os.environ.get("CONTIROBOT_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "contirobot_casadi"
+    """:func:`cache_dir` without an override (kept for existing callers)."""
+    return cache_dir()
+
+
+def _cache_builds(directory: Path) -> list[Path]:
+    """The build folders in a cache folder: named like builds and holding a manifest or lock.
+
+    Anything else there (the cache may be pointed at a folder that holds
+    other files) is never counted nor removed.
+    """
+    try:
+        entries = list(os.scandir(directory))
+    except FileNotFoundError:
+        return []
+    return sorted(Path(e.path) for e in entries
+                  if e.is_dir(follow_symlinks=False) and _BUILD_DIR_RE.fullmatch(e.name)
+                  and (os.path.lexists(os.path.join(e.path, "manifest.json"))
+                       or os.path.lexists(os.path.join(e.path, ".lock"))))
+
+
+def _tree_bytes(folder: Path, seen: set | None = None) -> int:
+    """Bytes of the regular files under ``folder``, each inode once, no symlink followed."""
+    seen = set() if seen is None else seen
+    total = 0
+    for root, dirs, files in os.walk(folder):
+        for f in files:
+            try:
+                st = os.lstat(os.path.join(root, f))
+            except OSError:
+                continue
+            if (st.st_dev, st.st_ino) not in seen and not os.path.islink(os.path.join(root, f)):
+                seen.add((st.st_dev, st.st_ino))
+                total += st.st_size
+    return total
+
+
+def cache_usage(directory: str | os.PathLike | None = None) -> tuple[int, int]:
+    """``(number of builds, bytes)`` in the cache folder (default :func:`cache_dir`).
+
+    Only build folders (``<name>-<16 hex>`` with a manifest or a lock) count;
+    a hard-linked file counts once.
+    """
+    seen: set = set()
+    builds = _cache_builds(cache_dir(directory))
+    return len(builds), sum(_tree_bytes(b, seen) for b in builds)
+
+
+def clear_cache(directory: str | os.PathLike | None = None) -> int:
+    """Remove every build from the cache folder (default :func:`cache_dir`); bytes freed.
+
+    Only build folders are removed (see :func:`cache_usage`), each while
+    holding its lock, so a build in progress in another process is skipped
+    rather than broken.  Libraries already loaded by running processes keep
+    working (the system keeps a removed file's data while it is mapped).
+
+    Raises
+    ------
+    BuildFolderError
+        If a build folder cannot be removed (a read-only cache).
+    """
+    freed = 0
+    for b in _cache_builds(cache_dir(directory)):
+        size = _tree_bytes(b)
+        try:
+            fd = _open_lock(b, create=False)
+        except FileNotFoundError:
+            fd = None
+        except OSError:
+            fd = None  # an unreadable or symlinked lock: removed with the folder
+        try:
+            if fd is not None:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    continue  # being built right now
+            try:
+                shutil.rmtree(b)
+            except OSError as exc:
+                raise BuildFolderError(f"cannot remove the cached build {b}: {exc.strerror}") \
+                    from None
+            freed += size
+        finally:
+            if fd is not None:
+                os.close(fd)
+    return freed
 
 
 def _sha256_file(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _atomic_write(path: Path, data: str | bytes) -> None:
+def _create_private(folder: Path, name: str, mode: int = 0o666) -> tuple[int, Path]:
+    """A new file in ``folder``, opened for writing, with ``mode`` as the umask allows.
+
+    Unlike ``tempfile.mkstemp`` (always 0600) the umask decides the permissions, as
+    for any file the user creates; ``O_EXCL | O_NOFOLLOW`` never reuses a planted file.
+    """
+    while True:
+        tmp = folder / f".{name}.{secrets.token_hex(6)}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
+                         | os.O_CLOEXEC, mode)
+        except FileExistsError:
+            continue
+        return fd, tmp
+
+
+def _atomic_write(path: Path, data: str | bytes, mode: int = 0o666) -> None:
+    """Write ``path`` through a temporary file and a rename: never seen half written."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
+    fd, tmp = _create_private(path.parent, path.name, mode)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
-def _cache_valid(out: Path, name: str, key: str) -> bool:
-    manifest = out / "manifest.json"
+def _link_versioned(lib: Path, sha256: str) -> Path:
+    """Make ``lib<name>-<sha16>.so`` (a hard link, else a copy) and drop older ones."""
+    target = versioned_name(lib, sha256)
+    tmp = lib.parent / f".{target.name}.{secrets.token_hex(6)}.tmp"
+    try:
+        os.link(lib, tmp)
+    except OSError:  # no hard links on this file system
+        shutil.copyfile(lib, tmp)
+    os.replace(tmp, target)
+    # Older builds' versioned files: processes that loaded them keep their mapping.
+    for old in lib.parent.glob(f"{lib.stem}-*{lib.suffix}"):
+        if old != target and re.fullmatch(rf"{re.escape(lib.stem)}-[0-9a-f]{{16}}",
+                                          old.stem):
+            with contextlib.suppress(OSError):
+                old.unlink()
+    return target
+
+
+def _manifest(out: Path) -> dict:
+    try:
+        return json.loads((out / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _cache_valid(out: Path, name: str, key: str) -> str | None:
+    """The library's SHA-256 if ``out`` holds an intact build of ``key``, else None."""
+    info = _manifest(out)
     lib = out / "lib" / f"lib{name}.so"
     try:
-        info = json.loads(manifest.read_text())
-        return info.get("key") == key and lib.is_file() and _sha256_file(lib) == info.get("sha256")
-    except (OSError, ValueError):
-        return False
+        ok = info.get("key") == key and lib.is_file() and _sha256_file(lib) == info.get("sha256")
+    except OSError:
+        return None
+    return info["sha256"] if ok else None
+
+
+def _open_lock(out: Path, create: bool = True) -> int:
+    """The lock file's descriptor, never through a symbolic link (``O_NOFOLLOW``)."""
+    flags = os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC | (os.O_CREAT if create else 0)
+    try:
+        return os.open(out / ".lock", flags, 0o666)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise BuildFolderError(f"{out / '.lock'} is a symbolic link; refusing to follow "
+                                   "it (remove it)") from None
+        raise
 
 
 def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
@@ -319,7 +510,7 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
     code : GeneratedCode
         From :func:`generate`.
     out_dir : path, optional
-        Build folder (default: ``<cache dir>/<name>-<key>``).
+        Build folder (default: ``<cache dir>/<name>-<key16>``, :func:`cache_dir`).
     cflags : sequence of str, optional
         Compiler flags for every translation unit (default :func:`default_cflags`).
     jobs : int, optional
@@ -331,10 +522,14 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
     -----
     The build is cached by a hash of the sources, the CasADi version, the
     compiler and the flags; a second call is near-instant.  A build folder is
-    locked while it is built, objects are compiled in a private temporary
-    folder and every file is moved into place atomically, so concurrent
-    builds of the same library do not corrupt each other.  A manifest with
-    the library's SHA-256 detects a broken or stale cache, which is rebuilt.
+    locked while it is built (``.lock``, opened without following a symbolic
+    link), objects are compiled in a private temporary folder and every file
+    is moved into place atomically, so concurrent builds of the same library
+    do not corrupt each other.  A manifest with the library's SHA-256 detects
+    a broken or stale cache, which is rebuilt.  An intact build is found
+    without taking the lock, so a read-only cache that holds it works.  The
+    files get the permissions the umask allows (``0666 & ~umask``, the
+    library ``0777 & ~umask``), as any file the user creates.
 
     Raises
     ------
@@ -342,6 +537,9 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
         If no C compiler is available.
     RuntimeError
         If compilation fails (with the compiler's message).
+    BuildFolderError
+        If the folder holds no valid build and cannot be written, or its lock
+        file is a symbolic link.
     """
     t0 = time.perf_counter()
     cc = find_compiler()
@@ -351,14 +549,37 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
         h.update(part.encode())
         h.update(b"\0")
     key = h.hexdigest()
-    out = Path(out_dir) if out_dir is not None else default_cache_dir() / f"{code.name}-{key[:16]}"
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(out_dir).expanduser() if out_dir is not None else \
+        cache_dir() / f"{code.name}-{key[:16]}"
     lib = out / "lib" / f"lib{code.name}.so"
     header = out / "include" / f"{code.name}.h"
-    with open(out / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
-        if not force and _cache_valid(out, code.name, key):
-            return BuildResult(out, lib, header, True, time.perf_counter() - t0, key)
+    if not force:  # an intact build needs no lock (and no write access)
+        sha = _cache_valid(out, code.name, key)
+        if sha is not None:
+            return BuildResult(out, lib, header, True, time.perf_counter() - t0, key, sha)
+    def not_writable(exc: OSError) -> BuildFolderError:
+        return BuildFolderError(
+            f"cannot build {code.name} in {out}: {exc.strerror or exc}; it holds no valid "
+            "build of this library, so it must be writable (choose another build folder, "
+            "or set CONTIROBOT_CACHE to a writable one)")
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        lock = _open_lock(out)
+    except BuildFolderError:
+        raise
+    except OSError as exc:
+        raise not_writable(exc) from None
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            _atomic_write(out / ".writable", "")  # fail here, not halfway through a build
+            os.unlink(out / ".writable")
+        except OSError as exc:
+            raise not_writable(exc) from None
+        sha = None if force else _cache_valid(out, code.name, key)  # built meanwhile?
+        if sha is not None:
+            return BuildResult(out, lib, header, True, time.perf_counter() - t0, key, sha)
         for fname, text in code.sources.items():
             _atomic_write(out / "src" / fname, text)
         _atomic_write(header, code.header)
@@ -383,10 +604,14 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
             r = subprocess.run(cmd, capture_output=True, text=True)
             if r.returncode != 0:
                 raise RuntimeError(f"linking {lib.name} failed:\n{' '.join(cmd)}\n{r.stderr}")
+            sha = _sha256_file(tmp_lib)
             lib.parent.mkdir(parents=True, exist_ok=True)
             os.replace(tmp_lib, lib)
-        manifest = {"key": key, "sha256": _sha256_file(lib), "name": code.name,
+        _link_versioned(lib, sha)
+        manifest = {"key": key, "sha256": sha, "name": code.name,
                     "casadi": ca.__version__, "compiler": _compiler_id(cc),
                     "cflags": list(cflags), "functions": dict(code.signatures)}
         _atomic_write(out / "manifest.json", json.dumps(manifest, indent=1))
-    return BuildResult(out, lib, header, False, time.perf_counter() - t0, key)
+    finally:
+        os.close(lock)  # releases the lock
+    return BuildResult(out, lib, header, False, time.perf_counter() - t0, key, sha)

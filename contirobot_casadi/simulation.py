@@ -10,7 +10,6 @@ compiled chunk.
 
 from __future__ import annotations
 
-import ctypes
 import sys
 import time
 import warnings
@@ -22,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from . import codegen
-from .compiled import CompiledFunction
+from .compiled import CompiledFunction, load_build
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
 from .integrators import METHODS, multistep, step_function
 from .loop import ClosedLoop, Reference, build_loop
@@ -163,7 +162,8 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
             warnings.warn(f"{exc}; simulating on CasADi's virtual machine", RuntimeWarning,
                           stacklevel=2)
         else:
-            direct = CompiledFunction(ctypes.CDLL(str(res.library)), f"{name}_chunk")
+            # simulate() detects divergence itself, from the non-finite outputs.
+            direct = CompiledFunction(load_build(res)[1], f"{name}_chunk", check_outputs=False)
             return CompiledLoop(loop, options, direct, res)
 
     def vm(ts0, prm, h):  # noqa: ANN001

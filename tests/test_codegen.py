@@ -7,6 +7,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 from tolerances import EXACT, assert_close
@@ -122,3 +123,156 @@ def test_c_client_builds_runs_and_matches_python(compiled2, model2, tmp_path):
     assert_close(num["mass_matrix"].reshape(4, 4, order="F"), model2.mass_matrix(q), EXACT, "C M")
     assert_close(num["forward_dynamics"],
                  model2.forward_dynamics(q, num["qd"], np.zeros(4)), EXACT, "C fd")
+
+
+# ----------------------------------------------------------------- the cache folder
+def _tiny(name="tiny"):
+    """A one-function library that compiles in a fraction of a second."""
+    x = ca.SX.sym("x", 3)
+    return codegen.generate({"f": ca.Function("f", [x], [2 * x + 1])}, name)
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    home = tmp_path / "home"
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.delenv("CONTIROBOT_CACHE", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    assert codegen.cache_dir() == home / ".cache" / "contirobot_casadi"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert codegen.cache_dir() == tmp_path / "xdg" / "contirobot_casadi"
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/xdg")  # the XDG spec: ignore a relative one
+    assert codegen.cache_dir() == home / ".cache" / "contirobot_casadi"
+    monkeypatch.setenv("CONTIROBOT_CACHE", "~/my cache")
+    assert codegen.cache_dir() == home / "my cache"
+    assert codegen.cache_dir("~/other") == home / "other"  # an explicit folder wins
+    assert codegen.default_cache_dir() == home / "my cache"
+    # and build() uses it
+    res = codegen.build(_tiny())
+    assert res.out_dir.parent == home / "my cache" and res.library.is_file()
+
+
+def _make_read_only(folder: Path, request) -> None:
+    """chmod a-w; as root (who ignores modes) also the immutable flag, else skip."""
+    paths = [folder, *folder.rglob("*")]
+    for p in paths:
+        if not p.is_symlink():
+            p.chmod(p.stat().st_mode & ~0o222)
+    immutable = []
+    if os.geteuid() == 0 and shutil.which("chattr"):
+        for p in sorted(paths, key=lambda p: -len(p.parts)):  # contents before their folder
+            if not p.is_symlink() and \
+                    subprocess.run(["chattr", "+i", str(p)], capture_output=True).returncode == 0:
+                immutable.append(p)
+
+    def undo():
+        for p in reversed(immutable):
+            subprocess.run(["chattr", "-i", str(p)], capture_output=True)
+        for p in paths:
+            if p.exists() and not p.is_symlink():
+                p.chmod(p.stat().st_mode | 0o200)
+
+    request.addfinalizer(undo)
+    try:
+        (folder / ".probe").touch()
+    except OSError:
+        return
+    (folder / ".probe").unlink()
+    pytest.skip("cannot make a folder read-only here")
+
+
+def test_read_only_cache_holding_the_build_works(tmp_path, request):
+    code = _tiny("readonly")
+    first = codegen.build(code, tmp_path / "ro")
+    # as an older version left it: no library named by its content
+    for f in (tmp_path / "ro" / "lib").glob("libreadonly-*.so"):
+        f.unlink()
+    _make_read_only(tmp_path / "ro", request)
+    again = codegen.build(code, tmp_path / "ro")
+    assert again.cached and again.sha256 == codegen._sha256_file(first.library)
+    from contirobot_casadi.compiled import CompiledFunction, load_build
+
+    path, lib = load_build(again)  # loaded from a private copy named by its content
+    assert path.name == again.versioned_library.name and path.parent != first.library.parent
+    assert np.array_equal(CompiledFunction(lib, "readonly_f")([1, 2, 3])[0].ravel(), [3, 5, 7])
+    # a read-only folder without the build is a clear error, not a traceback from open()
+    other = _tiny("readonly2")
+    with pytest.raises(codegen.BuildFolderError, match="must be writable"):
+        codegen.build(other, tmp_path / "ro")
+
+
+def test_lock_file_is_not_followed_through_a_symlink(tmp_path):
+    victim = tmp_path / "precious.txt"
+    victim.write_text("keep me")
+    out = tmp_path / "b"
+    out.mkdir()
+    (out / ".lock").symlink_to(victim)
+    try:
+        codegen.build(_tiny(), out)
+    except Exception as exc:  # noqa: BLE001 - checked below, after the victim
+        err = exc
+    else:
+        err = None
+    assert victim.read_text() == "keep me"
+    assert isinstance(err, codegen.BuildFolderError) and "symbolic link" in str(err)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_generated_files_respect_the_umask(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        res = codegen.build(_tiny(), tmp_path / "u")
+    finally:
+        os.umask(old)
+    for f in [res.header, res.out_dir / "manifest.json", *(res.out_dir / "src").glob("*.c")]:
+        assert f.stat().st_mode & 0o777 == 0o666 & ~umask, f.name
+    assert res.library.stat().st_mode & 0o777 == 0o777 & ~umask  # as the linker makes it
+
+
+def test_a_rebuild_in_place_keeps_one_library_named_by_content(tmp_path):
+    a = codegen.build(_tiny("same"), tmp_path / "x")
+    x = ca.SX.sym("x", 3)
+    b = codegen.build(codegen.generate({"f": ca.Function("f", [x], [3 * x])}, "same"),
+                      tmp_path / "x")
+    assert a.sha256 != b.sha256 and a.library == b.library
+    assert sorted(p.name for p in (tmp_path / "x" / "lib").iterdir()) == sorted(
+        ["libsame.so", b.versioned_library.name])
+    assert codegen._sha256_file(b.versioned_library) == b.sha256 == json.loads(
+        (tmp_path / "x" / "manifest.json").read_text())["sha256"]
+
+
+def _du(folders):
+    """Bytes of the regular files under folders, each inode once, as find(1) lists them."""
+    out = subprocess.run(["find", *map(str, folders), "-type", "f", "-printf", r"%i %s\n"],
+                         capture_output=True, text=True, check=True).stdout.split("\n")
+    return sum(int(s) for s in dict(line.split() for line in out if line).values())
+
+
+@pytest.mark.skipif(shutil.which("find") is None, reason="needs find")
+def test_cache_usage_and_clear(tmp_path, monkeypatch):
+    import fcntl
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("CONTIROBOT_CACHE", str(cache))
+    assert codegen.cache_usage() == (0, 0) and codegen.clear_cache() == 0  # none yet
+    builds = [codegen.build(_tiny(n)).out_dir for n in ("one", "two", "three")]
+    assert len({b.parent for b in builds}) == 1 and builds[0].parent == cache
+    # what is not a build is neither counted nor removed
+    (cache / "notes.txt").write_text("mine")
+    (cache / "data-0123456789abcdef").mkdir()  # named like a build, but no manifest
+    (cache / "data-0123456789abcdef" / "x.npz").write_bytes(b"0" * 100)
+    n, size = codegen.cache_usage()
+    assert n == 3 and size == _du(builds) and size > 0
+    assert codegen.cache_usage(cache) == (n, size)
+    # a build locked by someone building it is skipped
+    fd = os.open(builds[2] / ".lock", os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        freed = codegen.clear_cache()
+    finally:
+        os.close(fd)
+    assert freed == size - _du(builds[2:])
+    assert not builds[0].exists() and not builds[1].exists() and builds[2].exists()
+    assert (cache / "notes.txt").read_text() == "mine"
+    assert (cache / "data-0123456789abcdef" / "x.npz").is_file()
+    last = _du(builds[2:])
+    assert codegen.clear_cache() == last and codegen.cache_usage() == (0, 0)

@@ -1,10 +1,14 @@
 """CompiledModel: the library behind Model's methods, against the symbolic original."""
+import dataclasses
+import threading
+
+import casadi as ca
 import numpy as np
 import pytest
 from tolerances import EXACT, assert_close
 
-from contirobot_casadi import RobotParams, build_model, codegen
-from contirobot_casadi.compiled import CompiledModel, compile_model
+from contirobot_casadi import RobotParams, SectionParams, build_model, codegen
+from contirobot_casadi.compiled import CompiledFunction, CompiledModel, compile_model, load_build
 
 
 def _random_inputs(model, f, rng):
@@ -94,3 +98,148 @@ def test_bad_inputs_to_compiled_path(compiled2):
         compiled2.forward_dynamics(np.zeros(5), z4, z4)
     with pytest.raises(ValueError, match=r"tau\[2\] is not finite"):
         compiled2.forward_dynamics(z4, z4, [0, 0, np.inf, 0])
+
+
+# ----------------------------------------------------------------- threads
+def test_one_compiled_model_shared_by_four_threads(compiled2, rng):
+    """4 threads x 1e4 calls on one CompiledModel give exactly the single-thread results."""
+    n_calls = 10_000
+    qs = rng.uniform(-1.5, 1.5, (n_calls, 4))
+    qds = rng.uniform(-1.0, 1.0, (n_calls, 4))
+    # Single-thread expectations, computed before any thread starts.
+    want_m = [compiled2.mass_matrix(q) for q in qs]
+    want_fd = [compiled2.forward_dynamics(q, qd, np.zeros(4)) for q, qd in zip(qs, qds)]
+    direct = compiled2._direct["gravity"]
+    want_g = [direct.call_unchecked(q, compiled2.p)[0].copy() for q in qs]
+    mismatches = [0] * 4
+
+    def work(k):
+        order = np.roll(np.arange(n_calls), 2500 * k)  # the threads at different inputs
+        for i in order:
+            # alternate two functions and the unchecked path: all share nothing across threads
+            if i % 3 == 0:
+                ok = np.array_equal(compiled2.mass_matrix(qs[i]), want_m[i])
+            elif i % 3 == 1:
+                ok = np.array_equal(compiled2.forward_dynamics(qs[i], qds[i], np.zeros(4)),
+                                    want_fd[i])
+            else:
+                ok = np.array_equal(direct.call_unchecked(qs[i], compiled2.p)[0], want_g[i])
+            mismatches[k] += not ok
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert mismatches == [0, 0, 0, 0]
+
+
+@pytest.mark.slow
+def test_concurrent_experiments_equal_sequential_runs():
+    """Four run_experiment calls at once (different gains, one compiled loop) are bitwise the
+    sequential runs; before per-thread buffers they crashed or diverged falsely."""
+    from contirobot_casadi.experiments import run_experiment
+
+    damping = [30.0, 40.0, 50.0, 60.0]  # Dd [N s/m]: changes the approach to the wall
+    seq = [run_experiment("B", "impedance_force", duration=0.5, Dd=d) for d in damping]
+    for _ in range(3):  # the failure was intermittent
+        out, errors = [None] * 4, []
+
+        def work(k):
+            try:
+                out[k] = run_experiment("B", "impedance_force", duration=0.5, Dd=damping[k])
+            except Exception as exc:  # noqa: BLE001 - reported below
+                errors.append(repr(exc))
+
+        threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors
+        for got, want in zip(out, seq):
+            assert np.array_equal(got.t, want.t) and np.array_equal(got.q, want.q)
+            assert np.array_equal(got.f_ext, want.f_ext)
+    # and the gains mattered: the four runs differ
+    assert len({float(r.q[-1, 0]) for r in seq}) == 4
+
+
+# ----------------------------------------------------------------- stale libraries
+def test_rebuild_in_the_same_folder_loads_the_new_library(tmp_path):
+    """A 1-disk robot built where a 5-disk one was: its M is the 1-disk model's, not the 5's."""
+    five = build_model(RobotParams(sections=(SectionParams(n_disks=5),)))
+    one = build_model(RobotParams(sections=(SectionParams(n_disks=1),)))
+    q = np.array([0.7, 0.3])
+    c5 = compile_model(five, tmp_path / "same")
+    assert_close(c5.mass_matrix(q), five.mass_matrix(q), EXACT, "M, 5 disks")
+    c1 = compile_model(one, tmp_path / "same")
+    assert c1.library == c5.library  # the same file name in the same folder
+    assert not np.allclose(five.mass_matrix(q), one.mass_matrix(q), rtol=0.1)
+    assert_close(c1.mass_matrix(q), one.mass_matrix(q), EXACT, "M, 1 disk, direct")
+    assert_close(np.array(c1.functions["mass_matrix"](q, c1.p)), one.mass_matrix(q), EXACT,
+                 "M, 1 disk, casadi.external")
+    assert_close(c5.mass_matrix(q), five.mass_matrix(q), EXACT, "the first keeps its library")
+
+
+def test_second_loop_in_the_same_build_dir_runs_its_full_duration(tmp_path):
+    """Loops with another log_dt built into one folder each run as CasADi's VM runs them."""
+    from contirobot_casadi.controllers import Compliance
+    from contirobot_casadi.environment import Environment
+    from contirobot_casadi.simulation import (Reference, SimOptions, build_loop, compile_loop,
+                                              simulate)
+
+    model = build_model(RobotParams(sections=(SectionParams(n_disks=1),)))
+    loop = build_loop(model, Compliance(Kp=40.0, Kv=100.0), Environment(),
+                      Reference(q_start=(0.3, 0.1)))
+    s0 = loop.initial_state([0.1, 0.0])
+    for log_dt in (0.01, 0.02):
+        opt = SimOptions(dt=1e-3, log_dt=log_dt, chunk=5)
+        got = simulate(compile_loop(loop, opt, build_dir=tmp_path / "loop"), 0.4, s0)
+        want = simulate(compile_loop(loop, opt, compiled=False), 0.4, s0)
+        assert got.t[-1] == pytest.approx(0.4) and len(got.t) == round(0.4 / log_dt) + 1
+        assert_close(got.q, want.q, EXACT, f"q, log_dt = {log_dt}")
+
+
+def test_load_build_checks_the_library_is_the_one_built(tmp_path):
+    x = ca.SX.sym("x", 2)
+    tiny = codegen.generate({"f": ca.Function("f", [x], [3 * x])}, "tiny")
+    res = codegen.build(tiny, tmp_path / "t")
+    path, lib = load_build(res)
+    assert path == res.versioned_library and path.name.startswith("libtiny-")
+    assert load_build(res)[1] is lib  # loaded once
+    f = CompiledFunction(lib, "tiny_f")
+    assert np.array_equal(f([1.0, -2.0])[0].ravel(), [3.0, -6.0])
+    # a build whose library was replaced since is refused, not loaded
+    forged = dataclasses.replace(res, sha256="0" * 64)
+    with pytest.raises(RuntimeError, match="no longer the library that was built"):
+        load_build(forged)
+
+
+# ----------------------------------------------------------------- argument checks
+def test_call_unchecked_rejects_a_wrong_number_of_inputs(compiled2):
+    fd = compiled2._direct["forward_dynamics"]
+    z4, z6, p = np.zeros(4), np.zeros(6), compiled2.p
+    fd.call_unchecked(np.ones(4), z4, z4, z6, p)  # fills the buffers with q = 1
+    with pytest.raises(ValueError, match=r"takes 5 inputs \(q, qd, tau, f_ext, p\), got 4"):
+        fd.call_unchecked(z4, z4, z6, p)
+    with pytest.raises(ValueError, match="takes 5 inputs"):
+        fd.call_unchecked(z4, z4, z4, z6, p, p)
+
+
+def test_huge_finite_inputs_raise_instead_of_returning_nan(compiled2, model2):
+    q, z4, z6, p = np.array([0.3, 0.1, 0.5, -0.2]), np.zeros(4), np.zeros(6), compiled2.p
+    fd = compiled2._direct["forward_dynamics"]
+    huge = np.full(4, 1e300)
+    # the symbolic model overflows there too: the inputs are out of the model's range
+    assert not np.isfinite(np.array(model2.functions["forward_dynamics"](q, huge, z4, z6, p))).all()
+    with pytest.raises(ValueError, match=r"contirobot_forward_dynamics: output qdd is not finite "
+                                         r"although every input is .*qd 1e\+300"):
+        fd(q, huge, z4, z6, p)
+    with pytest.raises(ValueError, match="forward_dynamics: output qdd is not finite"):
+        compiled2.forward_dynamics(q, huge, z4)
+    # large but representable inputs are computed, as the symbolic model computes them
+    big = np.full(4, 1e100)
+    assert_close(compiled2.forward_dynamics(q, z4, big), model2.forward_dynamics(q, z4, big),
+                 EXACT, "fd at tau = 1e100")
+    # the unchecked path leaves non-finite outputs to the caller, as documented
+    assert not np.isfinite(fd.call_unchecked(q, huge, z4, z6, p)[0]).all()
