@@ -156,16 +156,43 @@ class Model:
     def ik(self, x: Sequence[float], tol: float = IK_TOLERANCE) -> np.ndarray:
         """Inverse kinematics: ``q`` (2n,) with ``theta_i >= 0`` whose end points are ``x``.
 
+        ``theta_i`` is in ``[0, 2 pi]`` and ``phi_i`` in ``(-pi, pi]`` (0 where
+        ``theta_i = 0``), so ``ik(fk(q))`` returns ``q`` for every such ``q``.
+        A section bent beyond a full turn (``theta > 2 pi``) crosses itself;
+        no ``theta`` of the range reaches its end point, and ik raises an
+        error that says so (and names the ``theta``) rather than returning
+        ``theta mod 2 pi``, whose end point is elsewhere.
+
+        Parameters
+        ----------
+        x : array (3n,)
+            Section end points [m].
+        tol : float
+            Reachability tolerance on each section's chord residual, relative
+            to the section's length (finite, > 0).
+
         Raises
         ------
         ValueError
-            If a section's end point is not reachable by an inextensible section
-            (chord residual above ``tol`` times the section length).
+            If ``tol`` is not a finite number > 0, or a section's end point is
+            not reachable by an inextensible section with ``theta`` in
+            ``[0, 2 pi]`` (chord residual above ``tol`` times its length).
         """
+        if isinstance(tol, (bool, np.bool_)) \
+                or not isinstance(tol, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be a finite number > 0, got {tol!r}")
+        tol_f = float(tol)
         q, res = self.ik_residual(x)
         for i, r in enumerate(res):
             length = self.robot.sections[i].length
-            if abs(r) > tol * length:
+            if abs(r) > tol_f * length:
+                turned = _theta_beyond_full_turn(q[2 * i], r, length, tol_f)
+                if turned is not None:
+                    raise ValueError(
+                        f"x is reachable only with section {i} bent beyond a full turn "
+                        f"(theta = {turned:.6g} rad > 2 pi, where the section crosses itself); "
+                        "ik solves for theta in [0, 2 pi]")
                 raise ValueError(
                     f"x is not reachable: section {i} end point is {r:+.3e} m off the chord "
                     f"that an inextensible {length} m section can have (theta = "
@@ -233,6 +260,26 @@ class Model:
         """``tau = M qdd + C qd + G + D qd + J^T f_ext`` (2n,) [N m]."""
         return self._call("inverse_dynamics", self._q(q), self._qd(qd),
                           as_vector("qdd", qdd, self.nq), self._f(f_ext))[0].ravel()
+
+
+def _theta_beyond_full_turn(t: float, residual: float, length: float, tol: float
+                            ) -> float | None:
+    """The bending ``theta > 2 pi`` that reaches a section end point ik could not, if any.
+
+    ik's ``t = theta mod 2 pi`` keeps the chord's direction, and an arc of
+    bending ``theta`` has chord ``2 L |sin(theta / 2)| / theta = 2 L sin(t / 2) / theta``,
+    so the chord length ``c`` fixes ``theta = 2 L sin(t / 2) / c``; it must be
+    ``t + 2 pi k`` for a whole ``k >= 1``.
+    """
+    half = 0.5 * t
+    c = residual + length * (math.sin(half) / half if half else 1.0)
+    if c <= 0 or math.sin(half) <= 0:
+        return None
+    k = round((2 * length * math.sin(half) / c - t) / (2 * math.pi))
+    if k < 1:
+        return None
+    theta = t + 2 * math.pi * k
+    return theta if abs(2 * length * math.sin(half) / theta - c) <= tol * length else None
 
 
 def _function(name: str, inputs: dict[str, ca.SX], outputs: dict[str, ca.SX]) -> ca.Function:

@@ -243,3 +243,27 @@ def test_huge_finite_inputs_raise_instead_of_returning_nan(compiled2, model2):
                  EXACT, "fd at tau = 1e100")
     # the unchecked path leaves non-finite outputs to the caller, as documented
     assert not np.isfinite(fd.call_unchecked(q, huge, z4, z6, p)[0]).all()
+
+
+@pytest.mark.parametrize("m", ["model2", "compiled2"])
+def test_ik_tolerance_is_validated(m, request):
+    model = request.getfixturevalue(m)
+    unreachable = [0.0, 0.0, 0.06, 0.0, 0.0, 0.1]  # longer than the section
+    for tol in [np.nan, 0.0, -1e-9, np.inf, "1e-9", True, None]:
+        with pytest.raises(ValueError, match="tol must be a finite number > 0"):
+            model.ik(unreachable, tol=tol)
+    with pytest.raises(ValueError, match="not reachable"):
+        model.ik(unreachable, tol=1e-3)
+
+
+@pytest.mark.parametrize("m", ["model2", "compiled2"])
+def test_ik_of_a_section_bent_beyond_a_full_turn(m, request):
+    """theta in [0, 2 pi] comes back; beyond, the error names the turn and the true theta."""
+    model = request.getfixturevalue(m)
+    for q in ([6.2, 0.3, 0.5, 0.2], [0.4, -2.0, 6.0, 3.1]):
+        assert np.allclose(model.ik(model.fk(q)), q, rtol=0, atol=1e-9)
+    for q, section, theta in (([7.0, 0.3, 0.5, 0.2], 0, "7 rad"),
+                              ([0.5, 0.3, 13.5, 0.2], 1, "13.5 rad")):
+        with pytest.raises(ValueError, match=rf"section {section} bent beyond a full turn "
+                                             rf"\(theta = {theta} > 2 pi"):
+            model.ik(model.fk(q))
