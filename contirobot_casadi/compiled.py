@@ -5,11 +5,11 @@ function, several times the compiled function itself.  :class:`CompiledFunction`
 calls the library through ctypes with preallocated buffers instead; the
 numpy methods of :class:`CompiledModel` (the same as :class:`Model`'s) use it.
 
-Every object here may be shared between threads: the buffers are per thread
-(ctypes releases the GIL during the C call, so threads run the library in
-parallel), and libraries are loaded by content (:func:`load_build`), so a
-library rebuilt in the same place is loaded anew rather than found already
-loaded.
+Every object here may be shared between threads: the buffers are per thread,
+and ctypes releases the GIL during the C call, so threads run the library in
+parallel.  Libraries are loaded by content (:func:`load_build`): a library
+rebuilt in the same place is loaded anew, not mistaken for the one loaded
+before.
 """
 
 from __future__ import annotations
