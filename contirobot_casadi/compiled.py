@@ -171,8 +171,11 @@ class CompiledFunction:
         except AttributeError:
             raise ValueError(f"the library has no function {symbol!r}") from None
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR), ctypes.POINTER(_INT),
-                       _DPTR, ctypes.c_int]
+        # No argtypes: the only arguments ever passed are the workspace's own
+        # (arg, res, iw, w, 0), which ctypes passes as the pointers and int the
+        # C function takes; converting them through argtypes cost ~1.3 us a call
+        # (measured: 2.0 vs 0.7 us for the bare call of contirobot_fk).
+        fn.argtypes = None
         self._fn = fn
         sizes = [_INT() for _ in range(4)]
         getattr(lib, symbol + "_work")(*[ctypes.byref(s) for s in sizes])
