@@ -111,13 +111,18 @@ def test_one_compiled_model_shared_by_four_threads(compiled2, rng):
     want_fd = [compiled2.forward_dynamics(q, qd, np.zeros(4)) for q, qd in zip(qs, qds)]
     direct = compiled2._direct["gravity"]
     want_g = [direct.call_unchecked(q, compiled2.p)[0].copy() for q in qs]
+    ext = compiled2.functions["jacobian"]  # casadi.external on the same library
+    want_j = {i: np.array(ext(qs[i], compiled2.p)) for i in range(0, n_calls, 10)}
     mismatches = [0] * 4
 
     def work(k):
         order = np.roll(np.arange(n_calls), 2500 * k)  # the threads at different inputs
         for i in order:
-            # alternate two functions and the unchecked path: all share nothing across threads
-            if i % 3 == 0:
+            # alternate two methods, the unchecked path and (less often: it is slow) the
+            # casadi.external function
+            if i in want_j:
+                ok = np.array_equal(np.array(ext(qs[i], compiled2.p)), want_j[i])
+            elif i % 3 == 0:
                 ok = np.array_equal(compiled2.mass_matrix(qs[i]), want_m[i])
             elif i % 3 == 1:
                 ok = np.array_equal(compiled2.forward_dynamics(qs[i], qds[i], np.zeros(4)),
@@ -165,6 +170,7 @@ def test_concurrent_experiments_equal_sequential_runs():
 
 
 # ----------------------------------------------------------------- stale libraries
+@pytest.mark.slow  # two fresh builds
 def test_rebuild_in_the_same_folder_loads_the_new_library(tmp_path):
     """A 1-disk robot built where a 5-disk one was: its M is the 1-disk model's, not the 5's."""
     five = build_model(RobotParams(sections=(SectionParams(n_disks=5),)))
@@ -181,6 +187,7 @@ def test_rebuild_in_the_same_folder_loads_the_new_library(tmp_path):
     assert_close(c5.mass_matrix(q), five.mass_matrix(q), EXACT, "the first keeps its library")
 
 
+@pytest.mark.slow  # two fresh builds
 def test_second_loop_in_the_same_build_dir_runs_its_full_duration(tmp_path):
     """Loops with another log_dt built into one folder each run as CasADi's VM runs them."""
     from contirobot_casadi.controllers import Compliance
