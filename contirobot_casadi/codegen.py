@@ -31,6 +31,7 @@ import os
 import re
 import secrets
 import shutil
+import stat
 import subprocess
 import tempfile
 import time
@@ -361,7 +362,7 @@ def _tree_bytes(folder: Path, seen: set | None = None) -> int:
                 st = os.lstat(os.path.join(root, f))
             except OSError:
                 continue
-            if (st.st_dev, st.st_ino) not in seen and not os.path.islink(os.path.join(root, f)):
+            if stat.S_ISREG(st.st_mode) and (st.st_dev, st.st_ino) not in seen:
                 seen.add((st.st_dev, st.st_ino))
                 total += st.st_size
     return total
@@ -395,11 +396,9 @@ def clear_cache(directory: str | os.PathLike | None = None) -> int:
     for b in _cache_builds(cache_dir(directory)):
         size = _tree_bytes(b)
         try:
-            fd = _open_lock(b, create=False)
-        except FileNotFoundError:
-            fd = None
-        except OSError:
-            fd = None  # an unreadable or symlinked lock: removed with the folder
+            fd: int | None = _open_lock(b, create=False)
+        except (OSError, BuildFolderError):
+            fd = None  # no lock, or an unusable one (symlinked): removed with the folder
         try:
             if fd is not None:
                 try:
@@ -557,6 +556,7 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
         sha = _cache_valid(out, code.name, key)
         if sha is not None:
             return BuildResult(out, lib, header, True, time.perf_counter() - t0, key, sha)
+
     def not_writable(exc: OSError) -> BuildFolderError:
         return BuildFolderError(
             f"cannot build {code.name} in {out}: {exc.strerror or exc}; it holds no valid "
@@ -572,17 +572,17 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
         raise not_writable(exc) from None
     try:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            _atomic_write(out / ".writable", "")  # fail here, not halfway through a build
-            os.unlink(out / ".writable")
-        except OSError as exc:
-            raise not_writable(exc) from None
         sha = None if force else _cache_valid(out, code.name, key)  # built meanwhile?
         if sha is not None:
             return BuildResult(out, lib, header, True, time.perf_counter() - t0, key, sha)
-        for fname, text in code.sources.items():
-            _atomic_write(out / "src" / fname, text)
-        _atomic_write(header, code.header)
+        try:
+            for fname, text in code.sources.items():
+                _atomic_write(out / "src" / fname, text)
+            _atomic_write(header, code.header)
+        except OSError as exc:  # before anything is compiled
+            if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise not_writable(exc) from None
+            raise
         with tempfile.TemporaryDirectory(dir=out, prefix=".build-") as tmp:
             tmpd = Path(tmp)
 
