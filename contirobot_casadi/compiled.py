@@ -368,7 +368,10 @@ class CompiledModel(Model):
 
 def load_library(build: codegen.BuildResult, names: list[str], prefix: str
                  ) -> tuple[dict[str, ca.Function], dict[str, CompiledFunction]]:
-    """``casadi.external`` and direct callers for ``names`` in a built library (:func:`load_build`)."""
+    """``casadi.external`` and direct callers for ``names`` in a built library.
+
+    Both use the file :func:`load_build` loaded, the library that was built.
+    """
     path, lib = load_build(build)
     ext = {n: ca.external(f"{prefix}_{n}", str(path)) for n in names}
     direct = {n: CompiledFunction(lib, f"{prefix}_{n}") for n in names}
