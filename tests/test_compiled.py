@@ -139,34 +139,61 @@ def test_one_compiled_model_shared_by_four_threads(compiled2, rng):
     assert mismatches == [0, 0, 0, 0]
 
 
+def _in_threads(fn, n):
+    """``[fn(0), ..., fn(n - 1)]``, each in its own thread, all started at once."""
+    out, errors = [None] * n, []
+    barrier = threading.Barrier(n)
+
+    def work(k):
+        try:
+            barrier.wait()
+            out[k] = fn(k)
+        except Exception as exc:  # noqa: BLE001 - reported below
+            errors.append(repr(exc))
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    return out
+
+
 @pytest.mark.slow
-def test_concurrent_experiments_equal_sequential_runs():
-    """Four run_experiment calls at once (different gains, one compiled loop) are bitwise the
-    sequential runs; before per-thread buffers they crashed or diverged falsely."""
-    from contirobot_casadi.experiments import run_experiment
+def test_concurrent_experiments_equal_sequential_runs(monkeypatch):
+    """Four run_experiment calls at once (different gains) are bitwise the sequential runs;
+    before per-thread buffers they crashed or raised a false SimulationDiverged."""
+    from contirobot_casadi import experiments, loop
 
     damping = [30.0, 40.0, 50.0, 60.0]  # Dd [N s/m]: changes the approach to the wall
-    seq = [run_experiment("B", "impedance_force", duration=0.5, Dd=d) for d in damping]
+
+    def run(k):
+        return experiments.run_experiment("B", "impedance_force", duration=0.5, Dd=damping[k])
+
+    seq = [run(k) for k in range(4)]
     for _ in range(3):  # the failure was intermittent
-        out, errors = [None] * 4, []
-
-        def work(k):
-            try:
-                out[k] = run_experiment("B", "impedance_force", duration=0.5, Dd=damping[k])
-            except Exception as exc:  # noqa: BLE001 - reported below
-                errors.append(repr(exc))
-
-        threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        assert not errors
-        for got, want in zip(out, seq):
+        for got, want in zip(_in_threads(run, 4), seq):
             assert np.array_equal(got.t, want.t) and np.array_equal(got.q, want.q)
             assert np.array_equal(got.f_ext, want.f_ext)
-    # and the gains mattered: the four runs differ
-    assert len({float(r.q[-1, 0]) for r in seq}) == 4
+    assert len({float(r.q[-1, 0]) for r in seq}) == 4  # and the gains mattered
+
+    # Loops built and compiled concurrently (empty caches; CasADi's symbolics are
+    # thread-safe) equal loops built one at a time.
+    jobs = [("admittance", {"k_ap": 0.9}), ("impedance_force", {"Dd": 45.0}),
+            ("admittance", {"k_ap": 0.6}), ("impedance_force", {"Dd": 55.0})]
+
+    def fresh(k):
+        return experiments.run_experiment("B", jobs[k][0], duration=0.5, **jobs[k][1])
+
+    monkeypatch.setattr(loop, "_LOOPS", {})
+    monkeypatch.setattr(experiments, "_COMPILED", {})
+    together = _in_threads(fresh, 4)
+    monkeypatch.setattr(loop, "_LOOPS", {})
+    monkeypatch.setattr(experiments, "_COMPILED", {})
+    for k, got in enumerate(together):
+        want = fresh(k)
+        assert np.array_equal(got.q, want.q) and np.array_equal(got.f_ext, want.f_ext)
 
 
 # ----------------------------------------------------------------- stale libraries
