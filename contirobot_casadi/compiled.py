@@ -71,7 +71,7 @@ def load_build(build: codegen.BuildResult) -> tuple[Path, ctypes.CDLL]:
     instead (:func:`codegen.build` makes it; it is made here for an older
     build, or copied into a private temporary folder if the build folder is
     read-only), after checking that its SHA-256 is the one the build recorded.
-    Loading the same library twice returns the same handle.
+    Loading the same library again returns the same handle (while its file exists).
 
     Returns
     -------
@@ -89,8 +89,8 @@ def load_build(build: codegen.BuildResult) -> tuple[Path, ctypes.CDLL]:
         sha = build.sha256 or _digest(build.library)
         if sha is None:
             raise RuntimeError(f"cannot read the library {build.library}")
-        if sha in _LOADED:
-            return _LOADED[sha]
+        if sha in _LOADED and _LOADED[sha][0].is_file():  # (not if its folder was cleared:
+            return _LOADED[sha]                          # casadi.external loads the path too)
         path = codegen.versioned_name(build.library, sha)
         if _digest(path) != sha:
             try:
