@@ -12,7 +12,6 @@ loop structure and integrator serves them all.
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import hashlib
 import json
@@ -28,6 +27,7 @@ import casadi as ca
 import numpy as np
 
 from . import codegen, embedded
+from .compiled import load_build
 from .embedded import LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
 from .integrators import METHODS, multistep, step_function
@@ -294,7 +294,7 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
             f"{', sampled-data' if sampled else ''})")
     res = build_announced(code, out, what, announce=bool(announce))
     nx, nq = loop.model.nx, loop.model.nq
-    runner = LoopRunner(ctypes.CDLL(str(res.library)), LIBRARY_NAME, loop.ns, 3 * nx + nq)
+    runner = LoopRunner(load_build(res)[1], LIBRARY_NAME, loop.ns, 3 * nx + nq)
     return runner, res
 
 
