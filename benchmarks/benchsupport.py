@@ -1,7 +1,6 @@
 """Settings and helpers of the benchmark suite (fixtures are in conftest.py).
 
 """
-import ctypes
 import subprocess
 from pathlib import Path
 

@@ -108,7 +108,9 @@ def test_c_client_builds_runs_and_matches_python(compiled2, model2, tmp_path):
     # Built from a copy of the examples folder with the user's own command (make BUILD=...).
     work = tmp_path / "examples"
     shutil.copytree(ROOT / "codegen" / "examples", work)
-    r = subprocess.run(["make", "-s", "-C", str(work), f"BUILD={out}"], capture_output=True,
+    # The model-only library serves the model clients; the closed-loop demos need a loop.
+    r = subprocess.run(["make", "-s", "-C", str(work), f"BUILD={out}", "forward_dynamics_demo",
+                        "bench"], capture_output=True,
                        text=True)
     assert r.returncode == 0, r.stderr
     exe = work / "forward_dynamics_demo"
