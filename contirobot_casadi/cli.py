@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from . import codegen
+from . import codegen, fmu
 from .model import DEFAULT_N_QUAD, build_model
 from .parameters import RobotParams
 from .simulation import SimulationDiverged
@@ -184,6 +184,7 @@ Units: SI (m, rad, s, N); 'contirobot <command> --help' for each command.""")
     p.add_argument("--out", type=Path, help="write .npz, .csv, metrics and a figure here")
     p.set_defaults(func=cmd_simulate)
     _add_build(sub)
+    fmu.add_parser(sub)  # contirobot export-fmu
     return parser
 
 
