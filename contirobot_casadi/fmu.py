@@ -36,6 +36,7 @@ import re
 import shutil
 import sys
 import tempfile
+import threading
 import uuid
 import zipfile
 from importlib import resources
@@ -519,7 +520,7 @@ def export_fmu(out: str | os.PathLike, experiment: str = "B", controller: str = 
         overrides["method"] = method
     exp, loop, options, _ = setup(experiment, controller, **overrides)
     if kind == "me":
-        return _export_me(path, ident, exp, loop)
+        return _export_me(path, ident, exp, loop, announce)
     h = options.dt if step_size is None else step_size
     if not (isinstance(h, (int, float)) and np.isfinite(h) and h > 0):
         raise ValueError(f"step_size must be > 0, got {h!r}")
@@ -567,8 +568,145 @@ def export_fmu(out: str | os.PathLike, experiment: str = "B", controller: str = 
     return path
 
 
-def _export_me(path: Path, ident: str, exp, loop: ClosedLoop) -> Path:  # noqa: ANN001
-    raise ValueError("--kind me is not available yet")
+def _me_variables(loop: ClosedLoop, q0: Sequence[float]) -> list[FmuVariable]:
+    """The model-exchange FMU's parameters, inputs and outputs.
+
+    The states ``s`` replace the co-simulation FMU's ``q_i`` outputs and its
+    ``q0_i`` parameters: CasADi's export ignores initial equations (CasADi
+    3.8), so the initial state is the states' start values.
+    """
+    return [v for v in fmu_variables(loop, q0, None) if v.target not in ("s", "q0")]
+
+
+def _me_builder(ident: str, exp, loop: ClosedLoop) -> ca.DaeBuilder:  # noqa: ANN001
+    """The closed loop with the tip disturbance as a CasADi DaeBuilder (FMI 3.0 variables).
+
+    The states are the loop's ``s``: ``q_i`` (causality output, as the
+    co-simulation FMU's ``q_i``), ``qd_i`` and ``z_i``, ``initial="exact"``
+    at the experiment's initial state: set their start values to start
+    elsewhere (a controller state that starts from a gain, admittance's
+    ``z_2 = force``, does not follow a changed gain).
+    """
+    model = loop.model
+    nq, nx = model.nq, model.nx
+    variables = _me_variables(loop, exp.q0)
+    dae = ca.DaeBuilder(ident)
+    t = dae.add("time", "independent")
+    p_syms: list = [None] * loop.param_vector().size
+    u_syms: list = [None] * 3
+    for v in variables:
+        if v.causality == "parameter":
+            sym = dae.add(v.name, "parameter", v.variability,
+                          {"start": v.start, "description": v.description, "unit": v.unit})
+            p_syms[v.index] = sym
+        elif v.causality == "input":
+            u_syms[v.index] = dae.add(v.name, "input", {"start": 0.0, "unit": v.unit,
+                                                        "description": v.description})
+    s0 = loop.initial_state(exp.q0)
+    nz = loop.controller.n_states
+    names = [f"q_{i + 1}" for i in range(nq)] + [f"qd_{i + 1}" for i in range(nq)] + \
+        [f"z_{i + 1}" for i in range(nz)]
+    units = ["rad"] * nq + ["rad/s"] * nq + [""] * nz
+    s_syms = []
+    for i, (name, unit) in enumerate(zip(names, units)):
+        desc = (f"configuration q[{i + 1}] (theta, phi per section)" if i < nq else
+                f"rate qd[{i + 1 - nq}]" if i < 2 * nq else
+                f"controller state z[{i + 1 - 2 * nq}]")
+        s_syms.append(dae.add(name, "output" if i < nq else "local",
+                              {"start": float(s0[i]), "initial": "exact", "unit": unit,
+                               "description": desc}))
+    s, prm, u = ca.vertcat(*s_syms), ca.vertcat(*p_syms), ca.vertcat(*u_syms)
+    sdot = disturbed_rhs(loop)(t, s, u, prm)
+    for i in range(len(names)):
+        dae.eq(dae.der(s_syms[i]), sdot[i])
+    x, _, f_ext, tau = loop.functions["outputs"](t, s, prm)
+    y_all = ca.vertcat(x, ca.MX(nx, 1), f_ext, tau)
+    for v in variables:
+        if v.causality == "output":
+            dae.eq(dae.add(v.name, "output", {"description": v.description, "unit": v.unit}),
+                   y_all[v.index])
+    return dae
+
+
+def _patch_me_description(xml: str, variables: Sequence[FmuVariable], units: Sequence[str]
+                          ) -> str:
+    """Repair what CasADi's FMI 3.0 export gets wrong (CasADi 3.8), checked by fmpy's validation.
+
+    - its internal ``__assign__der(x)__`` variables are not legal names under
+      the ``structured`` convention it declares: declare ``flat``;
+    - it writes ``unit`` attributes without ``<UnitDefinitions>``: add them;
+    - it rounds start values to 6 digits (the C code has them exact): write
+      ours at full precision;
+    - it lists outputs with ``initial="exact"`` (the states ``q_i``) among
+      the InitialUnknowns: drop those.
+    """
+    if 'fmiVersion="3.0"' not in xml or "<ModelExchange" not in xml:
+        raise RuntimeError("CasADi's export did not write an FMI 3.0 model-exchange description")
+    xml = xml.replace('variableNamingConvention="structured"', 'variableNamingConvention="flat"', 1)
+    start = {v.name: v.start for v in variables if v.start is not None}
+
+    def fix_start(m: re.Match) -> str:
+        tag = m.group(0)
+        name = re.search(r'\sname="([^"]*)"', tag)
+        if name and name.group(1) in start:
+            tag = re.sub(r'\sstart="[^"]*"', f' start="{_xml_num(start[name.group(1)])}"', tag)
+        return tag
+
+    xml = re.sub(r"<Float64\s[^>]*>", fix_start, xml)
+    exact = set()
+    for m in re.finditer(r"<Float64\s[^>]*>", xml):
+        tag = m.group(0)
+        if 'initial="exact"' in tag:
+            exact.add(re.search(r'valueReference="(\d+)"', tag).group(1))
+    xml = re.sub(r'\s*<InitialUnknown [^>]*valueReference="(\d+)"[^>]*/>',
+                 lambda m: "" if m.group(1) in exact else m.group(0), xml)
+    defs = _unit_definitions([FmuVariable("", "", "", "", 0, None, u, "") for u in units])
+    me_end = xml.index(">", xml.index("<ModelExchange")) + 1
+    return xml[:me_end] + "\n" + defs.replace("  <", "    <", 1) + xml[me_end:]
+
+
+#: DaeBuilder.export_fmu writes into the working directory: one export at a time.
+_ME_LOCK = threading.Lock()
+
+
+def _export_me(path: Path, ident: str, exp, loop: ClosedLoop,  # noqa: ANN001
+               announce: bool) -> Path:
+    """The FMI 3.0 model-exchange FMU through CasADi's DaeBuilder (see module docstring)."""
+    dae = _me_builder(ident, exp, loop)
+    variables = _me_variables(loop, exp.q0)
+    units = sorted({v.unit for v in variables if v.unit} | {"rad", "rad/s"})
+    with _ME_LOCK, tempfile.TemporaryDirectory(prefix="contirobot_me_") as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)
+        try:
+            files = dae.export_fmu({"no_warning": True, "with_serialization": False})
+            digest = hashlib.sha256(ca.__version__.encode())
+            for local in sorted(files):
+                if local.endswith((".c", ".h")):
+                    digest.update(local.encode())
+                    digest.update(Path(local).read_bytes())
+            cache = codegen.default_cache_dir() / f"fmu_me_{ident}-{digest.hexdigest()[:16]}"
+            packed = cache / f"{ident}.fmu"
+            if not packed.is_file():
+                if announce:
+                    sys.stderr.write(f"compiling the FMU {ident} ({loop.controller.kind}/"
+                                     f"{exp.name}, model exchange; once; cached in {cache})\n")
+                    sys.stderr.flush()
+                files = dae.compile_fmu(files, {"include_dirs": [str(fmi_headers_dir())]})
+                content = {}
+                for local, arc in files.items():
+                    data = Path(local).read_bytes()
+                    if local == "modelDescription.xml":
+                        data = _patch_me_description(data.decode(), variables, units).encode()
+                    content[arc[2:] if arc.startswith("./") else arc] = data
+                _write_zip(packed, content)
+        finally:
+            os.chdir(cwd)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp_out = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    shutil.copyfile(packed, tmp_out)
+    os.replace(tmp_out, path)
+    return path
 
 
 # --------------------------------------------------------------------------- CLI
