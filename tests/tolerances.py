@@ -24,6 +24,9 @@ ENERGY_DRIFT = 1e-7
 #: a tight-tolerance reference (issue: 1e-4 m and 1e-3 N).
 SIM_POSITION = 1e-4
 SIM_FORCE = 1e-3
+#: Residual of the static balance tau = G(q) + J^T (F_wall - f_dist) of a loop run
+#: to rest, relative to max |tau|: the loop is still settling (~1e-5 after 4 s).
+STATIC_BALANCE = 1e-4
 
 
 def assert_close(actual, expected, rel, what="", scale=None):
