@@ -1,6 +1,7 @@
 """FMUs of the closed loop, run by fmpy (an FMI host nobody here wrote)."""
 import shutil
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -264,3 +265,20 @@ def test_cli_export_fmu_writes_the_file_it_names(cs_fmu, tmp_path, capsys):
                      "--out", str(out)]) == 0
     assert out.is_file() and validate_fmu(str(out)) == []
     assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="needs cmake")
+def test_cs_fmu_sources_rebuild_with_fmpys_cmake_project(cs_fmu, tmp_path):
+    """What a host on another platform does: build the binary from sources/ alone."""
+    from fmpy.build import build_platform_binary
+
+    unzip = Path(fmpy.extract(str(cs_fmu), str(tmp_path / "unzip"))).resolve()
+    shutil.rmtree(unzip / "binaries")
+    (tmp_path / "build").mkdir()
+    build_platform_binary(str(unzip), build_dir=str(tmp_path / "build"))
+    mine = _simulate(cs_fmu, outputs=["tip_x", "force_x"])
+    rebuilt = _simulate(unzip, outputs=["tip_x", "force_x"])
+    # Other compiler flags (CMake's Release): the same arithmetic up to rounding.
+    assert_close(np.column_stack([rebuilt["tip_x"], rebuilt["force_x"]]),
+                 np.column_stack([mine["tip_x"], mine["force_x"]]), 1e-9, "rebuilt binary")
