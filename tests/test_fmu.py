@@ -203,6 +203,23 @@ def test_cs_fmu_instances_are_independent_and_its_state_restores(cs_fmu, tmp_pat
     assert not np.array_equal(np.array(ya), np.array(yb))
 
 
+def test_cs_fmu_instances_in_four_threads_give_the_sequential_results(cs_fmu):
+    from concurrent.futures import ThreadPoolExecutor
+
+    gains = [100.0, 40.0, 70.0, 150.0]
+
+    def run(kd4):
+        r = _simulate(cs_fmu, outputs=["tip_x", "force_x"], start_values={"Kd_4": kd4})
+        return np.column_stack([r["tip_x"], r["force_x"]])
+
+    alone = [run(g) for g in gains]
+    with ThreadPoolExecutor(4) as pool:  # ctypes releases the GIL: the steps overlap
+        together = list(pool.map(run, gains))
+    for a, b in zip(alone, together):
+        assert np.array_equal(a, b)
+    assert not np.array_equal(alone[0], alone[1])
+
+
 def test_cs_fmu_rejects_a_fixed_parameter_after_initialisation(cs_fmu, tmp_path):
     unzip = fmpy.extract(str(cs_fmu), str(tmp_path / "unzip"))
     s, vr = _slave(cs_fmu, unzip, "c")
