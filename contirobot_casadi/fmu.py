@@ -508,12 +508,23 @@ def export_fmu(out: str | os.PathLike, experiment: str = "B", controller: str = 
     -------
     Path
         The written FMU (written atomically).
+
+    Notes
+    -----
+    Builds are cached (the compile cache) by what the FMU contains: a second
+    export of the same loop under the same name takes seconds.  CasADi's
+    ``export_fmu`` writes into the working directory, so ``kind="me"``
+    changes it to a temporary folder for the export (under a lock): do not
+    rely on the working directory in other threads meanwhile.
     """
     from .experiments import setup
     from .model import build_model
 
     if kind not in KINDS:
         raise ValueError(f"unknown FMU kind {kind!r}; choose one of {', '.join(KINDS)}")
+    if kind == "me" and (method is not None or step_size is not None):
+        raise ValueError("the integrator and step_size belong to the co-simulation FMU; "
+                         "a model-exchange FMU is integrated by its host")
     path, ident = _check_out(out)
     overrides: dict = {} if robot is None else {"model": build_model(robot)}
     if method is not None:

@@ -273,6 +273,8 @@ def test_export_fmu_rejects_an_unknown_kind_and_a_bad_step(tmp_path):
         fmu.export_fmu(tmp_path / "a.fmu", kind="xx")
     with pytest.raises(ValueError, match="step_size"):
         fmu.export_fmu(tmp_path / "a.fmu", step_size=-1.0)
+    with pytest.raises(ValueError, match="integrated by its host"):
+        fmu.export_fmu(tmp_path / "a.fmu", kind="me", method="rk4")
 
 
 def test_cli_export_fmu_writes_the_file_it_names(cs_fmu, tmp_path, capsys):
