@@ -1,5 +1,6 @@
 """FMUs of the closed loop, run by fmpy (an FMI host nobody here wrote)."""
 import shutil
+import subprocess
 import zipfile
 from pathlib import Path
 
@@ -301,3 +302,48 @@ def test_cs_fmu_sources_rebuild_with_fmpys_cmake_project(cs_fmu, tmp_path):
     # Other compiler flags (CMake's Release): the same arithmetic up to rounding.
     assert_close(np.column_stack([rebuilt["tip_x"], rebuilt["force_x"]]),
                  np.column_stack([mine["tip_x"], mine["force_x"]]), 1e-9, "rebuilt binary")
+
+
+@pytest.fixture(scope="session")
+def c_host(tmp_path_factory):
+    """tests/c/fmi2_host.c, a minimal FMI host in C, compiled against fmpy's FMI headers."""
+    from contirobot_casadi import codegen
+
+    exe = tmp_path_factory.mktemp("host") / "fmi2_host"
+    src = Path(__file__).parent / "c" / "fmi2_host.c"
+    r = subprocess.run([codegen.find_compiler(), "-O1", "-Wall", "-Wextra", "-Werror",
+                        f"-I{fmu.fmi_headers_dir()}", str(src), "-o", str(exe), "-ldl"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return exe
+
+
+def _host_run(c_host, cs_fmu, tmp_path, valgrind=False):
+    unzip = Path(fmpy.extract(str(cs_fmu), str(tmp_path / "unzip")))
+    md = fmpy.read_model_description(str(cs_fmu))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    lib = unzip / "binaries" / fmu.platform_folder() / f"{md.coSimulation.modelIdentifier}.so"
+    cmd = [str(c_host), str(lib), md.guid, str(vr["tip_x"]), str(vr["force_x"]),
+           str(vr["Kd_4"]), "200", repr(COMM)]
+    if valgrind:
+        cmd = ["valgrind", "-q", "--error-exitcode=3", "--leak-check=full",
+               "--errors-for-leak-kinds=definite,indirect"] + cmd
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return {ln.split()[0]: [float(x) for x in ln.split()[1:]] for ln in r.stdout.splitlines()
+            if ln.split()[0] in ("a", "b")}
+
+
+def test_cs_fmu_from_a_c_host_allocates_only_at_instantiation(c_host, cs_fmu, tmp_path):
+    """Two instances side by side from C: no allocation while stepping, no leak, fmpy's numbers."""
+    out = _host_run(c_host, cs_fmu, tmp_path)
+    for name, start in (("a", {}), ("b", {"Kd_4": 40.0})):
+        r = _simulate(cs_fmu, outputs=["tip_x", "force_x"], start_values=start)
+        assert_close(np.array(out[name]), np.array([r["tip_x"][-1], r["force_x"][-1]]), 1e-9,
+                     f"instance {name}")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("valgrind") is None, reason="needs valgrind")
+def test_cs_fmu_under_valgrind_has_no_memory_errors_or_leaks(c_host, cs_fmu, tmp_path):
+    _host_run(c_host, cs_fmu, tmp_path, valgrind=True)
