@@ -105,7 +105,8 @@ def test_header_documents_reentrancy_layout_and_calling_sequence(library):
     assert prm[macros["CONTIROBOT_P_WALL_3_POSITIONS"]] == 0.0301
     assert prm[macros["CONTIROBOT_P_WALL_3_STIFFNESS"]] == 1e4
     assert prm[macros["CONTIROBOT_P_KD"] + 3] == 100.0
-    assert np.array_equal(s0[:4], np.array(exp.q0))
+    _, loop, _, _ = setup("B", "impedance_force")
+    assert np.array_equal(s0, loop.initial_state(exp.q0))
     # Gains of the controllers: names and offsets in the comment and as macros.
     assert re.search(r"contirobot_controller_admittance: gains \[17\]", header)
     assert macros["CONTIROBOT_GAIN_IMPEDANCE_FORCE_WALL_POSITION"] == 21
@@ -118,6 +119,10 @@ def test_generated_code_has_no_mutable_globals(library):
         # File-scope variables: anything declared static that is not const or a function.
         for m in re.finditer(r"^static (?!const\b|inline\b)[^;(]*[;=]", src, re.M):
             pytest.fail(f"{fname}: mutable global {m.group(0)!r}")
+        # ... and exported ones (bodies are indented; file scope starts in column 0).
+        for m in re.finditer(r"^(?:casadi_real|casadi_int|int|double|long|char)\b[^;(]*[;=]",
+                             src, re.M):
+            pytest.fail(f"{fname}: global variable {m.group(0)!r}")
         assert "malloc" not in src and "calloc" not in src, fname
 
 
@@ -253,10 +258,23 @@ def test_dt_log_dt_and_chunk_are_runtime_inputs(monkeypatch):
         runs[dt] = (cl.build, simulation.simulate(cl, 0.4, s0))
     assert len(builds) == 1  # one library for both
     (b1, r1), (b2, r2) = runs[5e-4], runs[1e-3]
-    assert b1.library == b2.library
+    assert b1.library == b2.library and b2.cached
     assert r1.meta["steps"] == 800 and r2.meta["steps"] == 400 and len(r2.t) == 21
     # Each ran its own step: close (both accurate) but not the same numbers.
     assert 0 < np.abs(r1.x[::2] - r2.x).max() < 1e-5
+
+
+def test_only_structure_reaches_the_loop_library():
+    # Other gains, walls and reference: the same sources and header, so the same build.
+    _, a, opt, _ = setup("B", "impedance_force")
+    _, b, _, _ = setup("B", "impedance_force", Kd=7.0, force=0.9)
+    b = dataclasses.replace(b, reference=dataclasses.replace(b.reference, q_start=(0.1,) * 4))
+    assert not np.array_equal(a.param_vector(), b.param_vector())
+    code_a = embedded.generate(loop=a, method=opt.method, newton_iters=opt.newton_iters)
+    code_b = embedded.generate(loop=b, method=opt.method, newton_iters=opt.newton_iters)
+    assert code_a.digest == code_b.digest
+    # The integrator is structure.
+    assert embedded.generate(loop=a, method="rk4").digest != code_a.digest
 
 
 def test_runtime_dt_matches_the_fixed_count_formulation():
@@ -307,10 +325,24 @@ def test_run_experiment_announces_with_progress_only(monkeypatch, capfd):
 def test_cli_build_announces(tmp_path, capfd):
     from contirobot_casadi.cli import main
 
-    assert main(["build", "--out", str(tmp_path / "lib"), "--sections", "1"]) == 0
+    small = ["--sections", "1", "--n-quad", "2"]  # a small library: a short compile
+    assert main(["build", "--out", str(tmp_path / "lib"), *small]) == 0
     err = capfd.readouterr().err
     assert err.startswith(f"compiling the C library (once; cached in {tmp_path / 'lib'})\n")
     header = (tmp_path / "lib" / "include" / "contirobot.h").read_text()
     assert "contirobot_controller_impedance_force" in header and "loop_step" not in header
-    assert main(["build", "--out", str(tmp_path / "lib"), "--sections", "1"]) == 0
+    assert main(["build", "--out", str(tmp_path / "lib"), *small]) == 0
     assert "compiling" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["-c", "pid"], "unknown controller 'pid'"),
+    (["--sections", "3", "-c", "impedance"], "defined for two sections"),
+])
+def test_cli_build_errors_are_one_line(tmp_path, capfd, argv, msg):
+    from contirobot_casadi.cli import main
+
+    assert main(["build", "--out", str(tmp_path / "x"), *argv]) == 2
+    err = capfd.readouterr().err
+    assert err.startswith("contirobot: error: ") and msg in err and err.count("\n") == 1
+    assert not (tmp_path / "x" / "lib").exists()
