@@ -74,6 +74,14 @@ _GAIN_UNITS = {
                    "filter_time": "s"},
 }
 
+#: What each gain is, for the descriptions in modelDescription.xml.
+_GAIN_TEXT = {"Kd": "target stiffness", "Dd": "target damping", "Md": "target inertia",
+              "Kp": "stiffness (position gain)", "Kv": "damping (velocity gain)",
+              "force": "desired contact force F_d", "pinv_damping":
+              "damping of the Jacobian's pseudo-inverse", "k_ap": "force-loop proportional gain",
+              "k_ai": "force-loop integral gain", "k_ad": "force-loop derivative gain",
+              "filter_time": "time constant of the force-derivative filter"}
+
 #: SI base-unit exponents (kg, m, s, rad) of every unit used, for <UnitDefinitions>.
 _UNITS = {
     "m": (0, 1, 0, 0), "m2": (0, 2, 0, 0), "m4": (0, 4, 0, 0), "kg": (1, 0, 0, 0),
@@ -170,6 +178,11 @@ def _component(c: int) -> str:
     return f"{_XYZ[c % 3]}{c // 3 + 1}"
 
 
+def _component_text(c: int, nx: int) -> str:
+    """``"x of section 2's end (the tip)"`` for component 3 of a two-section robot."""
+    return f"{_XYZ[c % 3]} of section {c // 3 + 1}'s end" + (" (the tip)" if c >= nx - 3 else "")
+
+
 def _param_name(entry: str, k: int, size: int, loop: ClosedLoop) -> tuple[str, str, str]:
     """FMU name, unit and description of entry ``k`` of the ``P`` block ``entry``."""
     walls = loop.environment.walls
@@ -177,7 +190,7 @@ def _param_name(entry: str, k: int, size: int, loop: ClosedLoop) -> tuple[str, s
     if m:
         c, what = int(m.group(1)), m.group(2)
         pre = "wall" if len(walls) == 1 else f"wall_{_component(c)}"
-        where = f"the wall on {_component(c)} (component {c} of X)"
+        where = f"the wall on {_component_text(c, loop.model.nx)}"
         if what == "stiffness":
             return f"{pre}_stiffness", "N/m", f"stiffness of {where}"
         if what == "positions":
@@ -199,8 +212,10 @@ def _param_name(entry: str, k: int, size: int, loop: ClosedLoop) -> tuple[str, s
         units = _GAIN_UNITS.get(inner.kind, {})
     base = entry.replace(".", "_")
     name = base if size == 1 else f"{base}_{k + 1}"
-    where = "" if size == 1 else f", task-space component {k + 1} ({_component(k)})"
-    return name, units.get(gain, ""), f"{kind} controller gain {entry}{where}"
+    where = "" if size == 1 else f" along {_component_text(k, loop.model.nx)}"
+    what = _GAIN_TEXT.get(gain, "gain")
+    owner = f"{kind} controller" if gain == entry else f"{kind}'s inner {inner.kind} loop"
+    return name, units.get(gain, ""), f"{owner}: {entry}, {what}{where}"
 
 
 def fmu_variables(loop: ClosedLoop, q0: Sequence[float], step_size: float | None,
@@ -533,7 +548,7 @@ def export_fmu(out: str | os.PathLike, experiment: str = "B", controller: str = 
     if kind == "me":
         return _export_me(path, ident, exp, loop, announce)
     h = options.dt if step_size is None else step_size
-    if not (isinstance(h, (int, float)) and np.isfinite(h) and h > 0):
+    if isinstance(h, bool) or not (isinstance(h, (int, float)) and np.isfinite(h) and h > 0):
         raise ValueError(f"step_size must be > 0, got {h!r}")
     s0 = loop.initial_state(exp.q0)
     variables = fmu_variables(loop, exp.q0, h)
