@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 
 from contirobot_casadi import codegen
-from contirobot_casadi.compiled import CompiledFunction
+from contirobot_casadi.compiled import CompiledFunction, load_build
 from contirobot_casadi.experiments import setup
 from contirobot_casadi.integrators import step_function
 from contirobot_casadi.simulation import reference_solution
@@ -58,6 +58,6 @@ class Scenario:
         code = codegen.generate({"rhs": rhs, "rhs_jac": jac, "step": step},
                                 f"bench_{self.name.lower()}")
         res = codegen.build(code)
-        lib = ctypes.CDLL(str(res.library))
+        lib = load_build(res)[1]  # by content: never a stale library of the same name
         return {n: CompiledFunction(lib, f"bench_{self.name.lower()}_{n}")
                 for n in ("rhs", "rhs_jac", "step")}
