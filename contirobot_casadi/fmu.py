@@ -737,6 +737,9 @@ def _export_me(path: Path, ident: str, exp, loop: ClosedLoop,  # noqa: ANN001
 
 # --------------------------------------------------------------------------- CLI
 def cmd_export_fmu(args: argparse.Namespace) -> int:
+    from .cli import _use_cache  # the command line's --cache, as its other commands have it
+
+    _use_cache(args)
     robot = None
     if args.robot is not None:
         from .robot_files import load_robot
@@ -772,6 +775,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="co-simulation: start value of step_size [s], the largest "
                    "integrator step (default: the experiment's dt)")
     p.add_argument("--out", type=Path, required=True, help="DIR/NAME.fmu")
+    from .cli import _add_cache_option  # add_parser is called by cli.make_parser
+
+    _add_cache_option(p)
     p.set_defaults(func=cmd_export_fmu)
 
 
