@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from . import __version__, codegen
+from . import __version__, codegen, fmu
 from .controllers import CONTROLLERS, Controller
 from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
@@ -570,6 +570,7 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
     p.add_argument("--clear", action="store_true", help="remove every cached build")
     _add_cache_option(p)
     p.set_defaults(func=cmd_cache)
+    fmu.add_parser(sub)  # contirobot export-fmu
     return parser
 
 
