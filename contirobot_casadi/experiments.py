@@ -14,17 +14,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Mapping
 
+import numpy as np
 
 from .controllers import CONTROLLERS, Admittance, Compliance, Controller, Impedance, \
     ImpedanceForce, PositionControl
 from .environment import Environment, Wall
 from .metrics import compute_metrics
 from .model import Model, build_model
-from .parameters import RobotParams
+from .parameters import RobotParams, param_names
 from .simulation import (ClosedLoop, Reference, SimOptions, SimResult,
                          build_loop, compile_loop, simulate)
 
@@ -130,38 +132,165 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
 PAPER_RUNS = {"A": ("compliance", "impedance"), "B": ("impedance_force", "admittance")}
 
 _OPTION_KEYS = {f.name for f in dataclasses.fields(SimOptions)}
+#: Settings of a run that are neither gains nor integrator options.
+RUN_SETTINGS = ("duration", "q0", "compiled", "progress", "build_dir")
+#: What ``wall.<field>`` and ``walls[i].<field>`` may set.
+WALL_FIELDS = ("stiffness", "position", "positions")
+_WALL = re.compile(r"^(wall|walls\[(\d+)\])\.(\w+)$")
 
 
-def _split_overrides(ctrl: Controller, overrides: Mapping[str, object]
-                     ) -> tuple[Controller, dict, dict]:
-    """Separate controller gains, integrator options and run settings."""
-    gains, opts, run = {}, {}, {}
+def _names_help(ctrl: Controller) -> str:
+    fields = sorted(f.name for f in dataclasses.fields(ctrl))
+    inner = getattr(ctrl, "inner", None)
+    inner_txt = "" if inner is None else \
+        f", inner.<{'|'.join(sorted(f.name for f in dataclasses.fields(inner)))}>"
+    return (f"gains of {type(ctrl).__name__} are {fields}{inner_txt}; options are "
+            f"{sorted(_OPTION_KEYS)}; run settings are {list(RUN_SETTINGS)}; walls: "
+            f"wall.<{'|'.join(WALL_FIELDS)}> or walls[i].<...>; robot: robot=RobotParams "
+            "or sections[i].<field>, gravity[k]")
+
+
+def _split_overrides(ctrl: Controller, overrides: Mapping[str, object], n_sections: int = 2
+                     ) -> tuple[Controller, dict, dict, dict, dict]:
+    """Sort overrides into gains, integrator options, run settings, wall and robot fields.
+
+    Returns ``(controller, options, run, walls, robot)``: the controller with its
+    gains replaced (and validated), keyword arguments of :class:`SimOptions`, run
+    settings, ``{(index or None, field): value}`` for the walls, and
+    ``{"sections[i].field" or "gravity[k]": value}`` (plus ``"robot"``) for the
+    robot parameter vector ``p``.
+    """
+    gains: dict = {}
+    opts, run, walls, robot = {}, {}, {}, {}
     fields = {f.name for f in dataclasses.fields(ctrl)}
+    p_names = set(param_names(n_sections))
+    inner = getattr(ctrl, "inner", None)
     for k, v in overrides.items():
+        if not isinstance(k, str):
+            raise ValueError(f"override names must be strings, got {k!r}")
+        wall = _WALL.match(k)
         if k in _OPTION_KEYS:
             opts[k] = v
-        elif k in ("duration", "compiled", "progress", "build_dir", "q0"):
+        elif k == "integrator":
+            opts["method"] = v
+        elif k in RUN_SETTINGS:
             run[k] = v
         elif k in fields:
             gains[k] = v
-        elif k.startswith("inner.") and hasattr(ctrl, "inner"):
-            gains.setdefault("inner", {})[k[len("inner."):]] = v
-        elif k == "integrator":
-            opts["method"] = v
+        elif k.startswith("inner."):
+            sub = k[len("inner."):]
+            if inner is None:
+                raise ValueError(f"override {k!r}: {type(ctrl).__name__} has no inner "
+                                 "controller")
+            if sub in _OPTION_KEYS or sub in RUN_SETTINGS or sub == "integrator":
+                raise ValueError(f"override {k!r}: {sub!r} is a setting of the run, not a "
+                                 f"gain of the inner controller; give {sub}=... instead")
+            inner_fields = sorted(f.name for f in dataclasses.fields(inner))
+            if sub not in inner_fields:
+                raise ValueError(f"override {k!r}: the inner {type(inner).__name__} has no "
+                                 f"gain {sub!r}; its gains are {inner_fields}")
+            gains.setdefault("inner", {})[sub] = v
+        elif wall is not None:
+            index = None if wall.group(2) is None else int(wall.group(2))
+            if wall.group(3) not in WALL_FIELDS:
+                raise ValueError(f"override {k!r}: a wall has no field {wall.group(3)!r}; "
+                                 f"choose one of {list(WALL_FIELDS)}")
+            walls[(index, wall.group(3))] = v
+        elif k in p_names or k == "robot":
+            robot[k] = v
+        elif re.match(r"^sections\[\d+\]\.n_disks$", k):
+            raise ValueError(f"override {k!r}: the number of disks is structure, not a "
+                             "runtime parameter; build a model for that robot "
+                             "(model=build_model(robot))")
         else:
-            raise ValueError(f"unknown override {k!r} for {type(ctrl).__name__}: gains are "
-                             f"{sorted(fields)}; options are {sorted(_OPTION_KEYS)}, "
-                             "duration, q0, compiled, progress")
-    if "inner" in gains and isinstance(gains["inner"], dict):
-        gains["inner"] = dataclasses.replace(ctrl.inner, **gains["inner"])  # type: ignore
-    return dataclasses.replace(ctrl, **gains), opts, run
+            raise ValueError(f"unknown override {k!r}: {_names_help(ctrl)}")
+    if isinstance(gains.get("inner"), dict):
+        try:
+            gains["inner"] = dataclasses.replace(inner, **gains["inner"])  # type: ignore
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"inner gains {gains['inner']}: {exc}") from None
+    elif "inner" in gains and not isinstance(gains["inner"], Controller):
+        raise ValueError(f"override 'inner' must be a Controller (e.g. Compliance(Kp=1, "
+                         f"Kv=8)), got {gains['inner']!r}; for one gain give inner.<name>=")
+    try:
+        new = dataclasses.replace(ctrl, **gains)
+        new.gains(3 * n_sections)  # validate every gain now, naming it
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"overrides {sorted(gains)} of {type(ctrl).__name__}: {exc}") from None
+    return new, opts, run, walls, robot
+
+
+def _replace_walls(exp_name: str, walls: tuple[Wall, ...], changes: Mapping) -> tuple[Wall, ...]:
+    """The experiment's walls with ``wall.*`` / ``walls[i].*`` overrides applied."""
+    out = list(walls)
+    for (index, name), value in changes.items():
+        if index is not None and not 0 <= index < len(out):
+            raise ValueError(f"override walls[{index}].{name}: experiment {exp_name} has "
+                             f"{len(out)} wall(s), walls[0..{len(out) - 1}]")
+        if index is None and name != "stiffness" and len(out) != 1:
+            raise ValueError(f"override wall.{name}: experiment {exp_name} has {len(out)} "
+                             f"walls (components {[w.component for w in out]}); give "
+                             f"walls[i].{name} for one of them")
+        targets = range(len(out)) if index is None else [index]
+        for i in targets:
+            w = out[i]
+            if name == "position":
+                if len(w.positions) != 1:
+                    raise ValueError(f"override wall.position: the wall on component "
+                                     f"{w.component} has {len(w.positions)} positions (it "
+                                     "moves); give wall.positions=(...) instead")
+                if np.ndim(value) != 0:
+                    raise ValueError(f"override wall.position must be one number [m], got "
+                                     f"{value!r}; several positions are wall.positions")
+                kw = {"positions": (value,)}
+            elif name == "positions":
+                pos = tuple(value) if np.ndim(value) else (value,)  # type: ignore[arg-type]
+                if len(pos) != len(w.positions):
+                    raise ValueError(f"override {'wall' if index is None else f'walls[{i}]'}"
+                                     f".positions: the wall on component {w.component} has "
+                                     f"{len(w.positions)} position(s) (switching at "
+                                     f"{list(w.switch_times)} s), got {len(pos)}")
+                kw = {"positions": pos}
+            else:
+                kw = {name: value}
+            out[i] = dataclasses.replace(w, **kw)
+    return tuple(out)
+
+
+def _robot_with(base: RobotParams, changes: Mapping[str, object]) -> RobotParams:
+    """``base`` (or ``changes["robot"]``) with ``sections[i].<field>`` and ``gravity[k]`` set."""
+    robot = changes.get("robot", base)
+    if not isinstance(robot, RobotParams):
+        raise ValueError(f"override 'robot' must be a RobotParams, got {robot!r}")
+    if robot.disks != base.disks:
+        raise ValueError(f"override 'robot' has disks {robot.disks}, the model {base.disks}: "
+                         "a different structure needs its own model (model=build_model(robot))")
+    secs, grav = list(robot.sections), list(robot.gravity)
+    for k, v in changes.items():
+        if k == "robot":
+            continue
+        if k.startswith("gravity["):
+            grav[int(k[len("gravity["):-1])] = v
+            continue
+        i, name = int(k[len("sections["):k.index("]")]), k[k.index("].") + 2:]
+        secs[i] = dataclasses.replace(secs[i], **{name: v})  # re-validates the section
+    return RobotParams(sections=tuple(secs), gravity=tuple(grav))  # type: ignore[arg-type]
 
 
 def setup(name: str, controller: str | Controller, **overrides: object
           ) -> tuple[Experiment, ClosedLoop, SimOptions, dict]:
-    """The experiment, its closed loop and options with overrides applied (no run)."""
+    """The experiment, its closed loop and options with overrides applied (no run).
+
+    Returns ``(experiment, loop, options, run)``; the experiment's walls carry the
+    wall overrides, and ``run["params"]`` is the runtime parameter vector ``P``
+    of the loop with the wall and robot overrides in it (robot parameters are
+    runtime inputs: no rebuild).
+    """
     model = overrides.pop("model", None)
-    exp = experiment(name, model)  # type: ignore[arg-type]
+    base = default_model() if model is None else model
+    if not isinstance(base, Model):
+        raise ValueError(f"override 'model' must be a Model, got {base!r}")
+    exp = experiment(name, base)
     if isinstance(controller, Controller):
         ctrl = controller
     elif controller in exp.controllers:
@@ -171,10 +300,30 @@ def setup(name: str, controller: str | Controller, **overrides: object
     else:
         raise ValueError(f"unknown controller {controller!r}; choose one of "
                          f"{sorted(CONTROLLERS)}")
-    ctrl, opts, run = _split_overrides(ctrl, overrides)
+    ctrl, opts, run, wall_changes, robot_changes = _split_overrides(ctrl, overrides,
+                                                                    base.n_sections)
+    for k, v in opts.items():  # SimOptions checks values; the types are checked here
+        ok = (isinstance(v, str) if k == "method" else
+              isinstance(v, (int, np.integer)) if k in ("newton_iters", "chunk") else
+              v is None or isinstance(v, (int, float, np.number)) if k == "control_rate"
+              else isinstance(v, (int, float, np.number)))
+        if not ok or isinstance(v, bool):
+            raise ValueError(f"option {k} = {v!r}: expected "
+                             + {"method": "a method name", "newton_iters": "an integer",
+                                "chunk": "an integer", "control_rate": "a rate [Hz] or None"
+                                }.get(k, "a number [s]"))
     options = dataclasses.replace(exp.options, **opts)
-    loop = build_loop(default_model() if model is None else model, ctrl,
-                      Environment(exp.walls), exp.reference)
+    if robot_changes:
+        robot = _robot_with(base.robot, robot_changes)
+        # Experiment A's walls are placed with the robot's own kinematics.
+        exp = experiment(name, dataclasses.replace(base, robot=robot))
+    if wall_changes:
+        exp = dataclasses.replace(exp, walls=_replace_walls(exp.name, exp.walls, wall_changes))
+    loop = build_loop(base, ctrl, Environment(exp.walls), exp.reference)
+    params = loop.param_vector()
+    if robot_changes:
+        params[:base.np] = robot.to_vector()
+    run["params"] = params
     return exp, loop, options, run
 
 
@@ -191,10 +340,16 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
         ``"compliance"``, ``"impedance"``, ``"impedance_force"``, ``"admittance"``,
         ``"position"``, or a controller object.
     **overrides
-        Controller gains (``Kp=...``, ``force=...``, ``inner.Kp=...``),
+        Controller gains (``Kp=...``, ``force=...``, ``inner.Kp=...``, ``inner=Compliance()``),
         integration options (``dt``, ``method``/``integrator``, ``newton_iters``,
-        ``log_dt``, ``control_rate``) and run settings (``duration`` [s],
-        ``q0`` [rad], ``compiled``, ``progress``).
+        ``log_dt``, ``control_rate``), run settings (``duration`` [s],
+        ``q0`` [rad], ``compiled``, ``progress``), walls (``wall.stiffness`` [N/m]
+        sets every wall's; ``wall.position`` [m] or ``wall.positions`` for an
+        experiment with one wall; ``walls[i].<field>`` for wall ``i``), and the
+        robot's runtime parameters (``sections[i].<field>``, ``gravity[k]``, or a
+        whole ``robot=RobotParams`` of the same structure), which enter the
+        parameter vector ``p``: none of them needs a rebuild.  ``model=`` runs on
+        another model.  Anything else is a ``ValueError`` naming it.
 
     Returns
     -------
@@ -214,7 +369,8 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     else:
         cl = dataclasses.replace(cl, loop=loop)
     s0 = loop.initial_state(q0)  # type: ignore[arg-type]
-    res = simulate(cl, duration, s0, progress=run.get("progress", False))  # type: ignore[arg-type]
+    res = simulate(cl, duration, s0, run["params"],  # type: ignore[arg-type]
+                   progress=run.get("progress", False))  # type: ignore[arg-type]
     res.metrics = compute_metrics(res, exp)
     res.meta.update({"experiment": exp.name,
                      "gains": {k: v.tolist() for k, v in

@@ -50,3 +50,58 @@ def test_unknown_controller_and_experiment():
         run_experiment("B", "pid")
     with pytest.raises(ValueError, match="unknown experiment 'C'"):
         run_experiment("C", "compliance")
+
+
+def test_wall_override_reaches_the_simulation():
+    """The sensed force is k_e max(0, x - x_e) with the overridden wall (from the logged x)."""
+    res = run_experiment("B", "impedance_force", duration=2.0,
+                         **{"wall.stiffness": 3e3, "wall.position": 0.0300})
+    f_expected = 3e3 * np.maximum(res.x[:, 3] - 0.0300, 0.0)
+    assert res.f_ext[:, 3].max() > 0.1  # it touched the wall
+    np.testing.assert_allclose(res.f_ext[:, 3], f_expected, rtol=1e-12, atol=1e-15)
+    e, *_ = setup("B", "impedance_force", **{"wall.stiffness": 3e3, "wall.position": 0.0300})
+    assert e.walls[0].stiffness == 3e3 and e.walls[0].positions == (0.03,)
+
+
+def test_robot_override_equals_a_model_of_that_robot():
+    """``sections[1].disk_mass`` through p equals a model whose own robot has that mass."""
+    import dataclasses
+
+    from contirobot_casadi.experiments import default_model
+
+    base = default_model()
+    secs = list(base.robot.sections)
+    secs[1] = dataclasses.replace(secs[1], disk_mass=6e-3)
+    other = dataclasses.replace(base, robot=dataclasses.replace(base.robot, sections=tuple(secs)))
+    a = run_experiment("B", "compliance", duration=0.5, **{"sections[1].disk_mass": 6e-3})
+    b = run_experiment("B", "compliance", duration=0.5, model=other)
+    c = run_experiment("B", "compliance", duration=0.5)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert np.abs(a.x - c.x).max() > 1e-6  # the heavier tip moves differently
+
+
+@pytest.mark.parametrize("kw,msg", [
+    ({"inner": 1}, "'inner' must be a Controller"),
+    ({"inner.dt": 1e-4}, "'dt' is a setting of the run, not a gain"),
+    ({"inner.Kz": 1.0}, "the inner Compliance has no gain 'Kz'"),
+    ({"wall.stiff": 1.0}, "a wall has no field 'stiff'"),
+    ({"wall.stiffness": -1.0}, "Wall.stiffness must be > 0"),
+    ({"walls[2].stiffness": 1.0}, "experiment B has 1 wall"),
+    ({"wall.position": (0.03, 0.04)}, "must be one number"),
+    ({"sections[1].youngs_modulus": -1.0}, "youngs_modulus must be >= 0"),
+    ({"sections[5].length": 0.1}, "unknown override 'sections\\[5\\].length'"),
+    ({"sections[1].n_disks": 3}, "the number of disks is structure"),
+    ({"k_ai": "abc"}, "overrides \\['k_ai'\\] of Admittance"),
+    ({"control_rate": "fast"}, "option control_rate = 'fast'"),
+    ({"newton_iters": 2.5}, "option newton_iters = 2.5: expected an integer"),
+])
+def test_bad_overrides_name_the_input(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        setup("B", "admittance", **kw)
+
+
+def test_a_has_two_walls():
+    with pytest.raises(ValueError, match="experiment A has 2 walls"):
+        setup("A", "compliance", **{"wall.position": 0.01})
+    e, *_ = setup("A", "compliance", **{"wall.stiffness": 1e5, "walls[1].positions": (0.1, 0.2)})
+    assert [w.stiffness for w in e.walls] == [1e5, 1e5] and e.walls[1].positions == (0.1, 0.2)
