@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from . import codegen
+from . import codegen, sweep
 from .model import DEFAULT_N_QUAD, build_model
 from .parameters import RobotParams
 from .simulation import SimulationDiverged
@@ -166,6 +166,7 @@ Units: SI (m, rad, s, N); 'contirobot <command> --help' for each command.""")
     p.add_argument("--out", type=Path, help="write .npz, .csv, metrics and a figure here")
     p.set_defaults(func=cmd_simulate)
     _add_build(sub)
+    sweep.add_parser(sub)
     return parser
 
 
