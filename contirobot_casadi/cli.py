@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from . import codegen, sweep
+from . import codegen, study, sweep
 from .model import DEFAULT_N_QUAD, build_model
 from .parameters import RobotParams
 from .simulation import SimulationDiverged
@@ -167,6 +167,7 @@ Units: SI (m, rad, s, N); 'contirobot <command> --help' for each command.""")
     p.set_defaults(func=cmd_simulate)
     _add_build(sub)
     sweep.add_parser(sub)
+    study.add_parser(sub)
     return parser
 
 

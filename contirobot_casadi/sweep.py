@@ -22,8 +22,10 @@ Output folder ``out``:
     ``experiment``, ``controller``, the swept values, ``status``
     (``ok | diverged | error``), ``message``, ``wall_s`` (run time of the point),
     every metric of :func:`~contirobot_casadi.metrics.compute_metrics` and
-    ``tail_force_ptp_N`` (peak-to-peak force over the last 10 % of the run: a
-    sustained oscillation that never diverges shows here).  The whole file is
+    ``tail_force_ptp_N`` (peak-to-peak force over the last 10 % of the run) and
+    ``tail_force_osc_N`` (that range less the net change over it: zero for a
+    force still approaching its end value monotonically, large for a sustained
+    oscillation that never diverges).  The whole file is
     rewritten to a temporary file and moved over the old one with
     :func:`os.replace` after completed batches (at most once a second, and at
     the end), so it is never half-written; floats are written with ``repr``
@@ -301,6 +303,9 @@ def run_point(job: Job) -> dict:
         f = res.f_ext[:, _experiment(job.experiment).force_component]
         tail = f[int(len(f) * (1 - TAIL)):]
         row["tail_force_ptp_N"] = float(np.ptp(tail)) if tail.size else None
+        # what of that range is not a monotone drift: 0 for a force still approaching
+        row["tail_force_osc_N"] = float(np.ptp(tail) - abs(tail[-1] - tail[0])) \
+            if tail.size else None
     row["wall_s"] = time.perf_counter() - t0
     return row
 

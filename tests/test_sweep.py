@@ -9,7 +9,8 @@ import pytest
 from contirobot_casadi.cli import main
 from contirobot_casadi.experiments import run_experiment
 from contirobot_casadi.results import SimulationDiverged
-from contirobot_casadi.sweep import Range, grid_points, parse_param, read_csv, run_sweep
+from contirobot_casadi.sweep import (Range, SweepTable, grid_points, parse_param, read_csv,
+                                     run_sweep)
 
 pytest.importorskip("distributed")
 
@@ -190,3 +191,9 @@ def test_cli_sweep_runs(tmp_path, capsys):
     heavy = RobotParams(sections=(SectionParams(), SectionParams(disk_mass=3e-3)))
     plain = run_experiment("B", "impedance_force", duration=0.5, Dd=40.0, robot=heavy)
     assert rows[0]["Dd"] == 40.0 and rows[0]["peak_force_N"] == plain.metrics["peak_force_N"]
+
+
+def test_sweep_table_column():
+    t = SweepTable([{"a": 1.0, "status": "ok"}, {"a": None, "status": "diverged"}], ["a"])
+    col = t.column("a")
+    assert col[0] == 1.0 and col[1] != col[1] and t.count("diverged") == 1
