@@ -19,7 +19,8 @@ across wall stiffness 1e2 ... 1e6 N/m (five decades) x control rate (continuous,
     compliance and impedance on B get the set-point
     stiffness with which they come to rest pressing with 0.5 N on the nominal
     1e4 N/m wall (:func:`set_point_stiffness`, a static equilibrium solved by
-    Newton's method); with the paper's gains they press with another force.  A's task has no force target, so
+    Newton's method); with the paper's gains they press with another force.
+    A's task has no force target, so
     compliance and impedance run there with the paper's gains only.
 
 Sampled-data runs step the plant with ``dt = 1e-4 s`` (``1/rate`` must be a
@@ -48,7 +49,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .experiments import default_model, experiment
-from .sweep import Job, SweepTable, execute, make_jobs
+from .sweep import Job, SweepTable, execute, interrupted, make_jobs
 
 #: Wall stiffnesses [N/m] and control rates [Hz] (None: continuous) of the full study.
 STIFFNESS = (1e2, 1e3, 1e4, 1e5, 1e6)
@@ -85,7 +86,7 @@ METRICS = {"B": (("stable", "stable (1) / unstable (0)"),
 
 
 def set_point_stiffness(force: float = 0.5, k_e: float = 1e4) -> float:
-    """Task stiffness ``K`` [N/m] with which a set-point controller presses with ``force`` on B's wall.
+    """Task stiffness ``K`` [N/m] with which a set-point controller presses with ``force``.
 
     Compliance and impedance control both come to rest where
     ``J(q)^T (K (x_d - X(q)) - F_e) = 0`` with ``F_e = force`` along the contact
@@ -167,8 +168,10 @@ def _derived(table: SweepTable, labels: Mapping[str, str]) -> list[dict]:
 def best_choice(rows: list[dict], task: str = "B") -> dict[tuple, str]:
     """Per (wall stiffness, control rate): the best controller (and gain set) on ``task``.
 
-    Among stable runs that settle, the shortest settling time; if none settles,
-    the smallest |steady-state force error|; "none stable" when no run is stable.
+    B: among stable runs that settle, the shortest settling time; if none
+    settles, the smallest |steady-state force error|.  A (no force target): among
+    stable runs, the smallest peak force (the gentlest contact).  "none stable"
+    when no run is stable.
     """
     cells: dict[tuple, list] = {}
     for r in rows:
@@ -177,6 +180,13 @@ def best_choice(rows: list[dict], task: str = "B") -> dict[tuple, str]:
     out = {}
     for cell, rs in cells.items():
         stable = [r for r in rs if r.get("stable") == 1.0]
+        if task == "A":
+            if stable:
+                b = min(stable, key=lambda r: r["peak_force_N"])
+                out[cell] = f"{b['controller']} ({b['gains']}) {b['peak_force_N']:.3f} N"
+            else:
+                out[cell] = "none stable"
+            continue
         settled = [r for r in stable if r.get("settling_time_s") is not None]
         if settled:
             b = min(settled, key=lambda r: r["settling_time_s"])
@@ -196,7 +206,7 @@ def _rate_label(r: float | None) -> str:
 
 
 def plot_metric(rows: list[dict], task: str, metric: str, label: str, path: Path) -> Path:
-    """The controllers of ``task`` side by side: stiffness x rate heat maps, one row per gain set."""
+    """The controllers of ``task`` side by side: stiffness x rate maps, a row per gain set."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -262,7 +272,8 @@ def run_environments(out: str | Path, *, quick: bool = False, client: Any = None
     jobs, labels = study_jobs(quick)
     table = execute(jobs, ["wall.stiffness", "control_rate", "dt"], out=out,
                     definition={"study": "environments", "quick": quick}, client=client,
-                    scheduler=scheduler, workers=workers, progress=progress, timeout=timeout)
+                    scheduler=scheduler, workers=workers, progress=progress, timeout=timeout,
+                    batch=2)  # runs of 0.3 s to 20 s: small tasks keep the workers even
     rows = _derived(table, labels)
     figs = []
     for task, metrics in METRICS.items():
@@ -287,16 +298,19 @@ def _write_report(out: Path, rows: list[dict], table: SweepTable, figs: list[Pat
                                               gain_sets("B", c)["tuned"].items())
                          for c in TASKS["B"]) + ").  A run is *stable* when it did not "
              f"diverge and its force varies by less than {100 * STABLE_RIPPLE:g} % of the "
-             "target over the last 10 % of the run (a slow monotone approach counts as stable).", ""]
+             "target over the last 10 % of the run (a slow monotone approach counts as "
+             "stable).", ""]
+    rule = {"B": "Among stable runs that settle within 2 % of 0.5 N: the shortest settling "
+                 "time; where none settles, the smallest steady-state force error.",
+            "A": "Among stable runs: the smallest peak force (the gentlest contact)."}
     for task in ("B", "A"):
-        best = best_choice(rows, task) if task == "B" else {}
+        best = best_choice(rows, task)
         if not best:
             continue
         ks = sorted({k for k, _ in best})
         rates = sorted({r for _, r in best}, key=lambda v: -np.inf if v is None else -v)
         lines += [f"## Where each controller is the best choice (experiment {task}'s task)", "",
-                  "Among stable runs that settle within 2 % of 0.5 N: the shortest settling "
-                  "time; where none settles, the smallest steady-state force error.", "",
+                  rule[task], "",
                   "| control rate | " + " | ".join(f"k_e = {k:.0e} N/m" for k in ks) + " |",
                   "|---|" + "---|" * len(ks)]
         for r in rates:
@@ -313,8 +327,11 @@ def _write_report(out: Path, rows: list[dict], table: SweepTable, figs: list[Pat
 def cmd_study(args: argparse.Namespace) -> int:
     if args.workers is not None and args.scheduler is not None:
         raise ValueError("give --workers (a local cluster) or --scheduler, not both")
-    rows = run_environments(args.out, quick=args.quick, scheduler=args.scheduler,
-                            workers=args.workers or 2, progress=not args.quiet)
+    try:
+        rows = run_environments(args.out, quick=args.quick, scheduler=args.scheduler,
+                                workers=args.workers or 2, progress=not args.quiet)
+    except KeyboardInterrupt:
+        return interrupted(args.out)
     print(f"{len(rows)} runs, {sum(r['status'] == 'diverged' for r in rows)} diverged; "
           f"see {args.out / 'study.md'}")
     return 0

@@ -39,6 +39,10 @@ Output folder ``out``:
     Counts, timing, the best points for the chosen metric, a heat map per pair
     of swept parameters (median over the others) and a line plot per parameter.
 
+Not thread-safe: a process caches models and compiled loops in module globals
+(:mod:`contirobot_casadi.experiments`); run one sweep at a time per process (the
+workers are separate processes, each running one point at a time).
+
 The engine: a ``LocalCluster`` of ``workers`` single-threaded processes (the
 default, needs nothing running), or any Dask cluster: pass ``client=`` (a
 ``distributed.Client``) or, on the command line, ``--scheduler tcp://HOST:PORT``.
@@ -423,7 +427,8 @@ class SweepTable:
 class _Progress:
     """Points done / failed / ETA on stderr: redrawn on a terminal, a line every 10 s elsewhere."""
 
-    def __init__(self, total: int, skipped: int, enabled: bool, stream=sys.stderr) -> None:  # noqa: ANN001
+    def __init__(self, total: int, skipped: int, enabled: bool,
+                 stream=sys.stderr) -> None:  # noqa: ANN001
         self.total, self.skipped, self.enabled, self.stream = total, skipped, enabled, stream
         self.done = self.failed = 0
         self.t0 = self.last = time.perf_counter()
@@ -518,7 +523,7 @@ def execute(jobs: Sequence[Job], names: Sequence[str], *, out: str | Path | None
             from distributed import as_completed
 
             n_workers = max(1, len(c.scheduler_info().get("workers", {})) or workers)
-            size = batch or max(1, min(32, math.ceil(len(todo) / (4 * n_workers))))
+            size = batch or max(1, min(32, math.ceil(len(todo) / (8 * n_workers))))
             if isinstance(size, bool) or not isinstance(size, int) or size < 1:
                 raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
             batches = [todo[i:i + size] for i in range(0, len(todo), size)]
@@ -606,7 +611,9 @@ def run_sweep(experiment: str, controller: str, grid: Mapping[str, object], *,
     fixed : Mapping, optional
         Overrides for every point that are not swept (e.g. ``duration``).
     batch : int, optional
-        Points per Dask task (default: about four tasks per worker, at most 32).
+        Points per Dask task (default: about eight tasks per worker, at most 32
+        points each: few enough that scheduling costs nothing against runs of
+        0.1 s and more, enough that uneven points even out).
     metric : str
         The metric of the summary and figures.
     timeout : float, optional
@@ -809,15 +816,25 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     robot = None if args.robot is None else load_robot(args.robot)
     if args.workers is not None and args.scheduler is not None:
         raise ValueError("give --workers (a local cluster) or --scheduler, not both")
-    table = run_sweep(args.experiment, args.controller, grid, robot=robot, out=args.out,
-                      mode=args.mode, n=args.n, seed=args.seed, fixed=fixed,
-                      workers=args.workers or 2, scheduler=args.scheduler, batch=args.batch,
-                      metric=args.metric, progress=not args.quiet)
+    try:
+        table = run_sweep(args.experiment, args.controller, grid, robot=robot, out=args.out,
+                          mode=args.mode, n=args.n, seed=args.seed, fixed=fixed,
+                          workers=args.workers or 2, scheduler=args.scheduler,
+                          batch=args.batch, metric=args.metric, progress=not args.quiet)
+    except KeyboardInterrupt:
+        return interrupted(args.out)
     tm = table.timing
     print(f"{len(table)} points: {table.count('ok')} ok, {table.count('diverged')} diverged, "
           f"{table.count('error')} error ({tm.get('points_run', 0)} run in "
           f"{tm['wall_s']:.1f} s); see {args.out / 'summary.md'}")
     return 0
+
+
+def interrupted(out: Path) -> int:
+    """Ctrl-C: say where the finished points are and how to resume (exit code 130)."""
+    print(f"\ncontirobot: interrupted; the finished points are in {out / 'results.csv'}: run "
+          "the same command again to resume", file=sys.stderr)
+    return 130
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -857,7 +874,7 @@ examples:
     p.add_argument("--workers", type=int, help="local worker processes (default: 2)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="run on this existing Dask cluster instead")
-    p.add_argument("--batch", type=int, help="points per task (default: about four tasks "
+    p.add_argument("--batch", type=int, help="points per task (default: about eight tasks "
                    "per worker, at most 32)")
     p.add_argument("--metric", default="settling_time_s",
                    help="metric of the summary and figures (default: %(default)s)")

@@ -96,3 +96,14 @@ def test_notebook_is_picked_up_by_the_notebook_tests():
 
     assert NOTEBOOK in NOTEBOOKS
 
+
+
+def test_best_choice_on_a_is_the_gentlest_stable_contact():
+    rows = [{**_row("compliance", "paper", 1e4, None), "experiment": "A", "peak_force_N": 0.4},
+            {**_row("impedance", "paper", 1e4, None), "experiment": "A", "peak_force_N": 0.3},
+            {**_row("impedance", "paper", 1e5, None, stable=0.0), "experiment": "A",
+             "peak_force_N": 0.1},
+            {**_row("compliance", "paper", 1e5, None), "experiment": "A", "peak_force_N": 0.5}]
+    best = best_choice(rows, "A")
+    assert best[(1e4, None)] == "impedance (paper) 0.300 N"
+    assert best[(1e5, None)] == "compliance (paper) 0.500 N"
