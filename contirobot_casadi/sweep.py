@@ -498,6 +498,7 @@ def execute(jobs: Sequence[Job], names: Sequence[str], *, out: str | Path | None
     ``TimeoutError``; the rows so far are written).
     """
     out_dir = None if out is None else Path(out)
+    previous: dict[str, dict] = {}
     done: dict[str, dict] = {}
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -511,11 +512,12 @@ def execute(jobs: Sequence[Job], names: Sequence[str], *, out: str | Path | None
         tmp.write_text(meta)
         os.replace(tmp, meta_path)
         if (out_dir / "results.csv").exists():
-            done = {r["key"]: r for r in read_csv(out_dir / "results.csv")
-                    if r["status"] in ("ok", "diverged")}
+            previous = {r["key"]: r for r in read_csv(out_dir / "results.csv")}
+            done = {k: r for k, r in previous.items() if r["status"] in ("ok", "diverged")}
     todo = [j for j in jobs if j.key not in done]
     todo.sort(key=_structure_order)
-    rows: dict[str, dict] = dict(done)
+    # rows of points outside this grid (an earlier, other grid) stay in the file
+    rows: dict[str, dict] = dict(previous)
     t0 = time.perf_counter()
     timing = {"points": len(jobs), "points_run": len(todo), "skipped": len(jobs) - len(todo)}
     if todo:
@@ -558,7 +560,10 @@ def execute(jobs: Sequence[Job], names: Sequence[str], *, out: str | Path | None
 
 def _save(out_dir: Path, jobs: Sequence[Job], rows: Mapping[str, dict],
           names: Sequence[str]) -> None:
-    ordered = [rows[j.key] for j in jobs if j.key in rows]
+    """This sweep's rows in grid order, then any rows of other grids the file held."""
+    keys = {j.key for j in jobs}
+    ordered = [rows[j.key] for j in jobs if j.key in rows] + \
+        [r for k, r in rows.items() if k not in keys]
     write_csv(out_dir / "results.csv", ordered, _columns(ordered, names))
 
 

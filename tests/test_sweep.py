@@ -82,6 +82,16 @@ def test_resume_skips_finished_points(swept, client):
     assert third.timing["points_run"] == 0
 
 
+def test_a_grid_extended_in_the_same_folder_runs_only_new_points(client, tmp_path):
+    kw = dict(fixed={"duration": 0.5}, client=client, out=tmp_path, progress=False, timeout=300)
+    assert run_sweep("B", "impedance_force", {"Dd": [40.0]}, **kw).timing["points_run"] == 1
+    assert run_sweep("B", "impedance_force", {"Dd": [40.0, 60.0]}, **kw).timing[
+        "points_run"] == 1
+    only = run_sweep("B", "impedance_force", {"Dd": [60.0]}, **kw)
+    assert only.timing["points_run"] == 0 and len(only) == 1
+    assert sorted(r["Dd"] for r in read_csv(tmp_path / "results.csv")) == [40.0, 60.0]
+
+
 def test_another_sweep_in_the_same_folder_is_refused(swept, client):
     _, out = swept
     with pytest.raises(ValueError, match="holds another sweep"):
