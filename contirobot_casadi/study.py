@@ -31,9 +31,10 @@ Outputs in ``DIR``: ``results.csv`` (one row per run, resumable, as for
 tables) and one figure per metric, ``fig_<metric>.png``: the controllers side by
 side, a heat map of wall stiffness x control rate per gain set.
 
-Run time (2 worker processes, a free 2-core machine, loops compiled once into the
-shared cache beforehand): the full study is 200 runs (160 of B, 40 of A); about
-20 minutes, most of it the 5 kHz runs of A (100 s at dt = 2e-4 s).  ``--quick``
+Run time: the full study is 200 runs (160 of B, 40 of A), about 2 CPU-hours of
+simulation on this project's shared development machine, most of it the
+sampled-data runs of A (100 s at dt = 1e-4 s: a million plant steps each) and of
+B (200 000); see the README for the measured wall time.  ``--quick``
 (B only: stiffness 1e3 and 1e5 N/m, continuous and 1 kHz, 3 s runs, 32 runs) takes
 well under a minute once the eight loops are compiled (a first compile is
 10-40 s per loop).

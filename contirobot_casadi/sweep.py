@@ -856,7 +856,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
   LO:HI:N:log    N log-spaced values             -p wall.stiffness=1e2:1e6:5:log
   V1,V2,...      a list (none = continuous)      -p control_rate=none,5000,1000 -p dt=1e-4
 Names: controller gains (k_ai, Kd, inner.Kv, ...), wall.stiffness, wall.position,
-walls[i].positions, dt, control_rate, method, newton_iters, duration,
+dt, control_rate, method, newton_iters, duration,
 sections[i].<field> and gravity[k] (the robot's runtime parameters).
 
 examples:

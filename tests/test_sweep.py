@@ -92,6 +92,23 @@ def test_a_grid_extended_in_the_same_folder_runs_only_new_points(client, tmp_pat
     assert sorted(r["Dd"] for r in read_csv(tmp_path / "results.csv")) == [40.0, 60.0]
 
 
+def test_scheduler_address_connects_to_an_existing_cluster(client, tmp_path):
+    """The --scheduler path: a second client on the running cluster, the same rows."""
+    table = run_sweep("B", "impedance_force", {"Dd": [45.0]}, fixed={"duration": 0.5},
+                      scheduler=client.scheduler.address, out=tmp_path, progress=False,
+                      timeout=300)
+    plain = run_experiment("B", "impedance_force", duration=0.5, Dd=45.0)
+    assert table[0]["final_force_N"] == plain.metrics["final_force_N"]
+
+
+def test_unreachable_scheduler_is_a_clear_error():
+    from contirobot_casadi.sweep import dask_client
+
+    with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
+        with dask_client(scheduler="tcp://127.0.0.1:1", timeout=2):
+            pass
+
+
 def test_another_sweep_in_the_same_folder_is_refused(swept, client):
     _, out = swept
     with pytest.raises(ValueError, match="holds another sweep"):
