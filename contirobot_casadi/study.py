@@ -35,9 +35,9 @@ Run time: the full study is 200 runs (160 of B, 40 of A), about 2 CPU-hours of
 simulation on this project's shared development machine, most of it the
 sampled-data runs of A (100 s at dt = 1e-4 s: a million plant steps each) and of
 B (200 000); see the README for the measured wall time.  ``--quick``
-(B only: stiffness 1e3 and 1e5 N/m, continuous and 1 kHz, 3 s runs, 32 runs) takes
-well under a minute once the eight loops are compiled (a first compile is
-10-40 s per loop).
+(B only: stiffness 1e3 and 1e5 N/m, continuous and 1 kHz, 3 s runs, 32 runs) took
+about two minutes on the same busy machine once its eight loops were compiled (a
+first compile is 10-40 s per loop).
 """
 
 from __future__ import annotations
@@ -244,8 +244,9 @@ def plot_metric(rows: list[dict], task: str, metric: str, label: str, path: Path
             for (a, b), st in status.items():
                 txt = (f"{grid[a, b]:.3g}" if np.isfinite(grid[a, b]) else
                        "div" if st == "diverged" else "err" if st == "error" else "-")
+                light = np.isfinite(grid[a, b]) and (grid[a, b] - vmin) / (vmax - vmin) > 0.6
                 ax.text(b, a, txt, ha="center", va="center", fontsize=6.5,
-                        color="w" if np.isfinite(grid[a, b]) else "C3")
+                        color="C3" if not np.isfinite(grid[a, b]) else "k" if light else "w")
             ax.set_xticks(range(len(ks)), [f"{k:.0e}" for k in ks], fontsize=7, rotation=45)
             ax.set_yticks(range(len(rates)), [_rate_label(v) for v in rates], fontsize=7)
             ax.set_title(f"{c}\n{s} gains", fontsize=8)

@@ -739,13 +739,13 @@ def plot_sweep(table: SweepTable, metric: str) -> list[Path]:
         groups = {v: [value(r) for r in rows if r.get(n) == v] for v in ax_vals}
         xs = ax_vals if numeric else list(range(len(ax_vals)))
         med = [np.nanmedian(g) if np.isfinite(g).any() else np.nan for g in groups.values()]
-        for x, g in zip(xs, groups.values()):
-            ax.plot([x] * len(g), g, ".", color="0.6", ms=4)
+        for i, (x, g) in enumerate(zip(xs, groups.values())):
+            ax.plot([x] * len(g), g, ".", color="0.6", ms=4, label=None if i else "each point")
         ax.plot(xs, med, "o-", color="C0", label="median over the other parameters")
         bad = [x for x, g in zip(xs, groups.values()) if not np.isfinite(g).any()]
         if bad:
             ax.plot(bad, [np.nanmin(med) if np.isfinite(med).any() else 0] * len(bad), "x",
-                    color="C3", label="no ok point (diverged or undefined)")
+                    color="C3", label="no value (diverged, not settled or undefined)")
         if numeric and min(ax_vals) > 0 and max(ax_vals) / min(ax_vals) > 100:
             ax.set_xscale("log")
         if not numeric:
@@ -782,11 +782,16 @@ def plot_sweep(table: SweepTable, metric: str) -> list[Path]:
                         grid[i, j] = np.nanmedian(g)
             ax.set_facecolor("0.85")
             im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+            lo, hi = np.nanmin(grid) if np.isfinite(grid).any() else 0.0, np.nanmax(grid) \
+                if np.isfinite(grid).any() else 1.0
             for i in range(len(bv)):
                 for j in range(len(av)):
-                    txt = "x" if not np.isfinite(grid[i, j]) else f"{grid[i, j]:.3g}"
+                    v = grid[i, j]
+                    txt = "x" if not np.isfinite(v) else f"{v:.3g}"
+                    # dark text on the light (high) end of viridis
+                    light = np.isfinite(v) and hi > lo and (v - lo) / (hi - lo) > 0.6
                     ax.text(j, i, txt, ha="center", va="center", fontsize=7,
-                            color="C3" if txt == "x" else "w")
+                            color="C3" if txt == "x" else "k" if light else "w")
             ax.set_xticks(range(len(av)), [_label(v) for v in av], fontsize=7)
             ax.set_yticks(range(len(bv)), [_label(v) for v in bv], fontsize=7)
             ax.set_xlabel(a)
