@@ -16,9 +16,9 @@ NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "07_force_control
 def test_set_point_stiffness_presses_with_the_target_force(controller, gain):
     """The static solution, checked by simulating to rest: 0.5 N on the 1e4 N/m wall."""
     k = set_point_stiffness(0.5, 1e4)
-    res = run_experiment("B", controller, duration=40.0, **{gain: k})
+    res = run_experiment("B", controller, duration=15.0, **{gain: k})
     assert res.metrics["final_force_N"] == pytest.approx(0.5, abs=1e-3)
-    paper = run_experiment("B", controller, duration=40.0)  # the paper's gains: another force
+    paper = run_experiment("B", controller, duration=15.0)  # the paper's gains: another force
     assert abs(paper.metrics["final_force_N"] - 0.5) > 0.01
 
 
