@@ -24,17 +24,23 @@ across wall stiffness 1e2 ... 1e6 N/m (five decades) x control rate (continuous,
     compliance and impedance run there with the paper's gains only.
 
 Sampled-data runs step the plant with ``dt = 1e-4 s`` (``1/rate`` must be a
-multiple of ``dt``); continuous ones use the experiment's own step.
+multiple of ``dt``); continuous ones use the experiment's own step (A: 5 ms, B:
+0.5 ms), which was validated at the paper's 1e4 N/m wall, not at 1e6 N/m: there
+a continuous run's contact force may be under-resolved (compliance on A shows a
+45 N peak at 1e6 N/m that no sampled run reproduces; not investigated further).
 
 Outputs in ``DIR``: ``results.csv`` (one row per run, resumable, as for
 :mod:`contirobot_casadi.sweep`), ``study.md`` (how to read it, the best-choice
 tables) and one figure per metric, ``fig_<metric>.png``: the controllers side by
 side, a heat map of wall stiffness x control rate per gain set.
 
-Run time: the full study is 200 runs (160 of B, 40 of A), about 2 CPU-hours of
-simulation on this project's shared development machine, most of it the
-sampled-data runs of A (100 s at dt = 1e-4 s: a million plant steps each) and of
-B (200 000); see the README for the measured wall time.  ``--quick``
+Run time: the full study is 200 runs (160 of B, 40 of A), most of the cost in the
+sampled-data runs of A (100 s at dt = 1e-4 s: a million plant steps each) and of B
+(200 000 each).  Measured with 2 local workers on a shared 2-core machine (load
+average 6-9 from other work): 34 min of wall time (10.7 min, interrupted with
+Ctrl-C, then 23.5 min resumed; the batches in flight at the interrupt were lost),
+with every loop already in the compile cache.  A free machine should need well
+under half of that; a cluster divides it by its worker count.  ``--quick``
 (B only: stiffness 1e3 and 1e5 N/m, continuous and 1 kHz, 3 s runs, 32 runs) took
 about two minutes on the same busy machine once its eight loops were compiled (a
 first compile is 10-40 s per loop).
@@ -352,7 +358,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                        "compliance and impedance on A's) across wall stiffness 1e2-1e6 N/m x "
                        "control rate (continuous, 5 kHz, 1 kHz, 500 Hz) x the paper's and "
                        "tuned gains: OUT/results.csv, OUT/study.md, one figure per metric. "
-                       "The full study is 200 runs, about 20 min on two free cores; --quick "
+                       "The full study is 200 runs (34 min measured on two busy cores); --quick "
                        "is 32 short runs.")
     q.add_argument("--out", type=Path, required=True, help="output folder (resumable)")
     q.add_argument("--quick", action="store_true", help="a small grid of short B runs")
