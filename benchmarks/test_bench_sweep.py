@@ -27,7 +27,7 @@ def _sweep(client):
     table = run_sweep("B", "admittance", GRID, fixed=FIXED, client=client, progress=False,
                       timeout=600)
     assert len(table) == N_POINTS and table.count("ok") == N_POINTS
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, sum(r["wall_s"] for r in table)
 
 
 def _cluster_time(n_workers):
@@ -52,19 +52,23 @@ def test_sweep_scaling_and_engine_overhead(benchmark):
     for p in points:
         run_experiment("B", "admittance", **FIXED, **p)
     plain = time.perf_counter() - t0
-    one, start1 = _cluster_time(1)
-    two, start2 = benchmark.pedantic(_cluster_time, args=(2,), rounds=1, iterations=1)
+    (one, in_worker), start1 = _cluster_time(1)
+    (two, _), start2 = benchmark.pedantic(_cluster_time, args=(2,), rounds=1, iterations=1)
     speedup = one / two
     overhead = (one - plain) / N_POINTS
+    # what the points took inside the worker: the rest of `one` is the engine itself
+    engine = (one - in_worker) / N_POINTS
     benchmark.group = "sweep"
     benchmark.extra_info.update(
         points=N_POINTS, plain_loop_s=plain, one_worker_s=one, two_workers_s=two,
         speedup=speedup, engine_overhead_per_point_s=overhead,
-        overhead_pct=100 * (one - plain) / plain, cluster_start_1_s=start1,
+        overhead_pct=100 * (one - plain) / plain, in_worker_s=in_worker,
+        engine_only_per_point_s=engine, cluster_start_1_s=start1,
         cluster_start_2_s=start2, idle_machine=idle, load_avg=os.getloadavg()[0])
     print(f"\n32 points of B (5 s each): plain loop {plain:.2f} s, 1 worker {one:.2f} s, "
           f"2 workers {two:.2f} s: speed-up {speedup:.2f}x; engine overhead "
-          f"{1e3 * overhead:.1f} ms per point ({100 * (one - plain) / plain:.1f} %); "
+          f"{1e3 * overhead:.1f} ms per point ({100 * (one - plain) / plain:.1f} %), of which "
+          f"{1e3 * engine:.1f} ms outside the point's own run; "
           f"cluster start-up and warm-up {start1:.1f} s / {start2:.1f} s; load "
           f"{os.getloadavg()[0]:.2f}")
     if idle:
