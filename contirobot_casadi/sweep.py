@@ -479,6 +479,44 @@ def dask_client(client: Any = None, *, scheduler: str | None = None, workers: in
         yield c
 
 
+@contextlib.contextmanager
+def _folder_lock(out_dir: Path) -> Iterator[None]:
+    """One sweep writes a folder at a time: ``.lock`` holds the writer's host and pid.
+
+    A lock left by a process that no longer runs on this host (a crash, a kill)
+    is taken over.
+    """
+    import socket
+
+    path = out_dir / ".lock"
+    me = f"{socket.gethostname()} {os.getpid()}"
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            host, _, pid = path.read_text().partition(" ")
+            alive = True
+            if host == socket.gethostname() and pid.strip().isdigit():
+                try:
+                    os.kill(int(pid), 0)
+                except ProcessLookupError:
+                    alive = False
+                except PermissionError:
+                    pass
+            if alive:
+                raise ValueError(f"another sweep (host {host}, pid {pid.strip()}) is writing "
+                                 f"{out_dir}; wait for it or give another --out") from None
+            path.unlink(missing_ok=True)  # stale: its writer is gone
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(me)
+        break
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
 def _structure_order(job: Job) -> tuple:
     """Sort key putting points that share a compiled loop next to each other."""
     v = job.values
@@ -494,10 +532,23 @@ def execute(jobs: Sequence[Job], names: Sequence[str], *, out: str | Path | None
     """Run ``jobs`` on Dask, write ``out/results.csv`` as batches finish, resume from it.
 
     ``definition`` is stored in ``out/sweep.json``; a folder holding another
-    definition is refused.  ``timeout`` [s] bounds the whole run (then
-    ``TimeoutError``; the rows so far are written).
+    definition, or being written by another running sweep, is refused.
+    ``timeout`` [s] bounds the whole run (then ``TimeoutError``; the rows so far
+    are written).
     """
     out_dir = None if out is None else Path(out)
+    if out_dir is None:
+        return _execute(jobs, names, None, definition, client, scheduler, workers, batch,
+                        progress, timeout)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _folder_lock(out_dir):
+        return _execute(jobs, names, out_dir, definition, client, scheduler, workers, batch,
+                        progress, timeout)
+
+
+def _execute(jobs: Sequence[Job], names: Sequence[str], out_dir: Path | None,
+             definition: Mapping | None, client: Any, scheduler: str | None, workers: int,
+             batch: int | None, progress: bool, timeout: float | None) -> SweepTable:
     previous: dict[str, dict] = {}
     done: dict[str, dict] = {}
     if out_dir is not None:

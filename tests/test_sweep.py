@@ -224,3 +224,23 @@ def test_sweep_table_column():
     t = SweepTable([{"a": 1.0, "status": "ok"}, {"a": None, "status": "diverged"}], ["a"])
     col = t.column("a")
     assert col[0] == 1.0 and col[1] != col[1] and t.count("diverged") == 1
+
+
+def test_one_sweep_writes_a_folder_at_a_time(tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from contirobot_casadi.sweep import _folder_lock
+
+    lock = tmp_path / ".lock"
+    lock.write_text(f"{socket.gethostname()} {os.getpid()}")  # a live writer: this process
+    with pytest.raises(ValueError, match="another sweep .* is writing"):
+        run_sweep("B", "admittance", {"k_ai": [0.2]}, client=_NoCluster(), out=tmp_path)
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True).stdout.strip()
+    lock.write_text(f"{socket.gethostname()} {gone}")  # its writer has exited: stale
+    with _folder_lock(tmp_path):
+        assert lock.read_text() == f"{socket.gethostname()} {os.getpid()}"
+    assert not lock.exists()
