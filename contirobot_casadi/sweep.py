@@ -34,7 +34,8 @@ Output folder ``out``:
     What the sweep is (experiment, controller, robot, fixed settings).
     Re-running into the same folder with the same definition skips the points
     whose rows are ``ok`` or ``diverged`` (``error`` rows are retried): resume
-    after a crash or Ctrl-C.  Another definition is refused.
+    after a crash or Ctrl-C.  Another definition is refused, and so is a second
+    sweep while one is writing the folder (``.lock``: host and pid of the writer).
 ``summary.md`` and ``fig_*.png``
     Counts, timing, the best points for the chosen metric, a heat map per pair
     of swept parameters (median over the others) and a line plot per parameter.
