@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from . import __version__, codegen, fmu
+from . import __version__, codegen, fmu, study, sweep
 from .controllers import CONTROLLERS, Controller
 from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
@@ -571,6 +571,8 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
     _add_cache_option(p)
     p.set_defaults(func=cmd_cache)
     fmu.add_parser(sub)  # contirobot export-fmu
+    sweep.add_parser(sub)  # contirobot sweep
+    study.add_parser(sub)  # contirobot study environments
     return parser
 
 

@@ -29,7 +29,7 @@ _RAW_FLOAT = re.compile(r"\d\.\d*(0{6,}|9{6,})\d\b")
 
 
 def test_notebooks_are_committed_without_outputs():
-    assert len(NOTEBOOKS) == 5
+    assert len(NOTEBOOKS) >= 6
     for path in NOTEBOOKS:
         book = nbformat.read(path, as_version=4)
         for cell in book.cells:
