@@ -1,12 +1,17 @@
 """Symbolic Euler-Lagrange dynamics: energies, M, C, G (paper eqs. 7-10, corrected: docs/MODEL.md).
 
-``M(q) qdd + C(q, qd) qd + G(q) + D qd = tau - J(q)^T F_e``.
+``M(xi) xidd + C(xi, xid) xid + G(xi) + D xid = tau - J(xi)^T F_e`` in the regular
+coordinates ``xi`` (:mod:`contirobot_casadi.kinematics`), where every term is analytic at
+the straight pose; :mod:`contirobot_casadi.model` maps them to the paper's ``q``.
 
 Arc-length integrals use Gauss-Legendre quadrature with ``n_quad`` points per
-section.  ``M`` is assembled as a sum of ``J_k^T J_k`` products at the quadrature
-points and disks (leaner than differentiating the kinetic energy twice); the
-kinetic energy is built separately from point velocities, so that the tests can
-check ``M = d^2 KE / d qd^2`` against an independent expression.
+section.  The translational part of ``M`` is a sum of ``J_k^T J_k`` products at the
+quadrature points, disks and tendons (leaner than differentiating the kinetic energy
+twice); the rotational part comes from the absolute angular velocity of the physical
+cross-section frames, summed per section in closed form (:func:`rotational_energy`).
+The kinetic energy in ``q`` (:func:`kinetic_energy`) is built independently, from
+``omega = vee(Rdot R^T)`` of the paper's frames, so that the tests can check
+``M = d^2 KE / d qd^2`` against it.
 """
 
 from __future__ import annotations
@@ -53,52 +58,50 @@ def _point(q: ca.SX, pv: SymbolicParams, frames, i: int, frac: float) -> ca.SX:
 
 @dataclass(frozen=True)
 class LumpedInertia:
-    """The robot's inertia as weighted points plus constant joint inertias.
+    """The robot's translational inertia as weighted points, in the regular coordinates.
 
-    The kinetic energy is ``1/2 sum_k w_k |y_k'|^2 + 1/2 qd^T diag(r) qd`` where
-    each ``y_k(q)`` is a point (a quadrature node or a disk, 3-vector) or a
-    secondary-backbone length (scalar), and ``r`` holds the rotational terms
-    whose coefficients do not depend on ``q``.  For such a system the
-    Christoffel symbols reduce to ``C = sum_k w_k J_k^T Jdot_k`` (a standard
-    identity; the test compares it with the Christoffel sum of dM/dq), which
-    is far leaner than differentiating ``M``.
+    The translational kinetic energy is ``1/2 sum_k w_k |y_k'|^2`` where each
+    ``y_k(xi)`` is a point (a quadrature node or a disk, 3-vector) or a
+    secondary-backbone length (scalar).  For such a system the Christoffel
+    symbols reduce to ``C = sum_k w_k J_k^T Jdot_k`` (a standard identity; the
+    test compares it with the Christoffel sum of dM/dq), which is far leaner
+    than differentiating ``M``.  The rotational energy is :func:`rotational_energy`.
 
     Attributes
     ----------
-    points : list of (SX, SX)
+    points : tuple of (SX, SX)
         ``(w_k, y_k)``: weight [kg] and point [m] or length [m].
-    gravity_points : list of (SX, SX)
+    gravity_points : tuple of (SX, SX)
         ``(m_k, y_k)``: the masses gravity acts on [kg] and their positions [m].
-    joint_inertia : SX (2n,)
-        The constant diagonal ``r`` [kg m^2].
     section_points : tuple of tuples of (SX, SX)
         The mass points ``(m_k, x_k)`` of each section (quadrature nodes and disks).
     tendons : tuple of (SX, SX)
         ``(w, L_ij)``: the sliding secondary backbones.
-    frames : list of (SX, SX)
-        ``(R, o)`` at the base and at the end of every section.
+    frames : tuple of (SX, SX)
+        Physical frames ``(R, o)`` at the base and at the end of every section.
     """
 
     points: tuple
     gravity_points: tuple
-    joint_inertia: ca.SX
     section_points: tuple = ()
     tendons: tuple = ()
     frames: tuple = ()
 
 
-def lumped_inertia(q: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> LumpedInertia:
+def lumped_inertia(xi: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> LumpedInertia:
     """Quadrature nodes, disks and tendons of every section as a :class:`LumpedInertia`."""
-    frames = kin.section_frames(q, pv)
-    lengths = kin.tendon_lengths(q, pv)
-    pts, grav, rot, per_section, tendons = [], [], [], [], []
+    frames = kin.xi_frames(xi, pv)
+    lengths = kin.xi_tendon_lengths(xi, pv)
+    pts, grav, per_section, tendons = [], [], [], []
     for i in range(pv.n_sections):
         sec = pv.section(i)
         length = sec.length
         rho_a = sec.density * sec.backbone_area
-        masses = [(N_BACKBONES * rho_a * w * length, _point(q, pv, frames, i, frac))
+        masses = [(N_BACKBONES * rho_a * w * length,
+                   kin.xi_point_on_section(xi, pv, i, float(frac), frames))
                   for frac, w in zip(samples.quad_s[i], samples.quad_w[i])]
-        masses += [(sec.disk_mass, _point(q, pv, frames, i, frac)) for frac in samples.disk_s[i]]
+        masses += [(sec.disk_mass, kin.xi_point_on_section(xi, pv, i, float(frac), frames))
+                   for frac in samples.disk_s[i]]
         per_section.append(tuple(masses))
         pts += masses
         grav += masses
@@ -106,14 +109,106 @@ def lumped_inertia(q: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> LumpedI
         slides = [(rho_a * length, lengths[3 * i + j]) for j in range(3)]
         tendons += slides
         pts += slides
-        # Backbone rotation: theta(s) = s theta / L integrates to L/3; phi: polar moment 2 I_a.
-        rho_i = sec.density * sec.backbone_second_moment
-        rot.append(N_BACKBONES * rho_i * length / 3.0
-                   + sec.disk_inertia * float(np.sum(samples.disk_s[i] ** 2)))
-        rot.append(N_BACKBONES * rho_i * 2.0 * length)
     return LumpedInertia(points=tuple(pts), gravity_points=tuple(grav),
-                         joint_inertia=ca.vertcat(*rot), section_points=tuple(per_section),
-                         tendons=tuple(tendons), frames=tuple(frames))
+                         section_points=tuple(per_section), tendons=tuple(tendons),
+                         frames=tuple(frames))
+
+
+def rotary_samples(pv: SymbolicParams, samples: ArcSamples, i: int) -> list[tuple]:
+    """``(sigma, a, c)`` of every rotating body of section ``i``: its arc fraction, its
+    moment about the bending axes ``a`` and polar minus bending ``c`` [kg m^2].
+
+    A body of inertia ``diag(a, a, a + c)`` in its physical frame has the rotational
+    energy ``1/2 (a |omega|^2 + c (omega . t)^2)``, ``t`` its axis.  Backbone
+    cross-sections: ``a = c = n_b rho I_a w_k L`` (polar moment ``2 I_a``); disks
+    ``a = I_D``, ``c = I_p - I_D``.
+    """
+    sec = pv.section(i)
+    a_line = N_BACKBONES * sec.density * sec.backbone_second_moment * sec.length
+    out = [(float(frac), a_line * w, a_line * w)
+           for frac, w in zip(samples.quad_s[i], samples.quad_w[i])]
+    out += [(float(frac), sec.disk_inertia, sec.disk_polar_inertia - sec.disk_inertia)
+            for frac in samples.disk_s[i]]
+    return out
+
+
+def rotational_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples
+                      ) -> ca.SX:
+    """Rotational kinetic energy [J] of every cross-section and disk, from ``(xi, xid)``.
+
+    The cross-section at arc fraction ``sigma`` of section ``i`` turns, relative to the
+    section's base frame, by ``Q(sigma k)`` (:func:`kinematics.xi_section_transform`),
+    ``k = (-xi_y, xi_x, 0)``; its angular velocity in that frame is
+    ``omega' = Omega + sigma J_l(sigma k) w``, ``w = kdot = (-xid_y, xid_x, 0)``,
+    ``J_l(v) = I + f [v]x + g [v]x^2`` (the left Jacobian of SO(3);
+    ``f = (1 - cos u)/u^2``, ``g = (u - sin u)/u^3``, ``u = sigma theta``), ``Omega`` the
+    base frame's own angular velocity.  With ``d = xi . xid`` and
+    ``m = xi_x xid_y - xi_y xid_x`` this is
+    ``omega' = Omega + sigma (1 - u^2 g) w + sigma^3 g d k + sigma^2 f m e_z``, and the
+    axis is ``t = cos u e_z + sigma sinc(u) (xi_x, xi_y, 0)``, so
+    ``t . omega' = t . Omega - sigma^2 f m``.  Summed over the section's bodies
+    (:func:`rotary_samples`), ``1/2 sum a |omega'|^2 + c (t . omega')^2`` needs only
+    per-section sums of even functions of ``theta`` (the ``A``, ``B`` below), not one
+    angular velocity per body.  ``Omega`` is carried from section to section:
+    ``Omega_{i+1} = Q(k_i)^T Omega_i + J_l(k_i)^T w_i``.
+    """
+    energy = ca.SX(0)
+    omega = ca.SX.zeros(3)  # angular velocity of section i's base frame, in that frame
+    for i in range(pv.n_sections):
+        x, y = xi[2 * i], xi[2 * i + 1]
+        xd, yd = xid[2 * i], xid[2 * i + 1]
+        t2 = x * x + y * y
+        a_sums = [ca.SX(0)] * 7
+        b_sums = [ca.SX(0)] * 6
+        for sig, a, c in rotary_samples(pv, samples, i):
+            sinc_u, f, g, cos_u = kin.even_factors(sig * sig * t2)
+            h = 1.0 - sig * sig * t2 * g
+            terms_a = (1.0, sig * h, sig ** 3 * g, sig ** 2 * f, sig ** 2 * h * h,
+                       2 * sig ** 4 * h * g + sig ** 6 * g * g * t2, sig ** 4 * f * f)
+            terms_b = (cos_u * cos_u, sig * sinc_u * cos_u, sig ** 2 * sinc_u * sinc_u,
+                       sig ** 2 * f * cos_u, sig ** 3 * f * sinc_u, sig ** 4 * f * f)
+            a_sums = [acc + a * term for acc, term in zip(a_sums, terms_a)]
+            b_sums = [acc + c * term for acc, term in zip(b_sums, terms_b)]
+        a0, a1, a2, a3, a4, a5, a6 = a_sums
+        b0, b1, b2, b3, b4, b5 = b_sums
+        w = ca.vertcat(-yd, xd, 0)
+        k = ca.vertcat(-y, x, 0)
+        d = x * xd + y * yd
+        m = x * yd - y * xd
+        om_z = omega[2]
+        rho = x * omega[0] + y * omega[1]
+        energy += 0.5 * (a0 * ca.dot(omega, omega)
+                         + 2.0 * (a1 * ca.dot(omega, w) + a2 * d * ca.dot(omega, k)
+                                  + a3 * m * om_z)
+                         + a4 * (xd * xd + yd * yd) + a5 * d * d + a6 * m * m
+                         + b0 * om_z * om_z + 2.0 * b1 * om_z * rho + b2 * rho * rho
+                         - 2.0 * m * (b3 * om_z + b4 * rho) + b5 * m * m)
+        if i + 1 < pv.n_sections:
+            rot, _ = kin.xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length)
+            _, f1, g1, _ = kin.even_factors(t2)
+            # J_l(k)^T w = w - f k x w + g k x (k x w), k x w = m e_z, k x (k x w) = d k - theta^2 w
+            jt_w = (1.0 - g1 * t2) * w + g1 * d * k - f1 * m * ca.vertcat(0, 0, 1)
+            omega = ca.mtimes(rot.T, omega) + jt_w
+    return energy
+
+
+def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples
+                     ) -> tuple[ca.SX, ca.SX]:
+    """``(M_rot, C_rot xid)`` of :func:`rotational_energy`: ``d^2 T/d xid^2`` and
+    ``(d^2 T / d xid d xi) xid - dT/dxi`` (the Euler-Lagrange terms, by automatic
+    differentiation of the per-section closed form)."""
+    energy = rotational_energy(xi, xid, pv, samples)
+    grad_v = ca.gradient(energy, xid)
+    m_rot = ca.jacobian(grad_v, xid)
+    c_qd = ca.jtimes(grad_v, xi, xid) - ca.gradient(energy, xi)
+    return m_rot, c_qd
+
+
+def rotational_coriolis_matrix(xi: ca.SX, xid: ca.SX, m_rot: ca.SX) -> ca.SX:
+    """Christoffel matrix of ``M_rot(xi)``:
+    ``C_ij = 1/2 sum_k (dM_ij/dxi_k + dM_ik/dxi_j - dM_jk/dxi_i) xid_k``."""
+    jac = ca.jacobian(ca.mtimes(m_rot, xid), xi)
+    return 0.5 * (ca.jtimes(m_rot, xi, xid) + jac - jac.T)
 
 
 def _vee(m: ca.SX) -> ca.SX:
@@ -158,7 +253,7 @@ def generalized_forces(q: ca.SX, lumped: LumpedInertia, forces: list[list[ca.SX]
 
 
 def mass_matrix_composite(q: ca.SX, lumped: LumpedInertia) -> ca.SX:
-    """Generalised inertia ``M(q) = sum_k w_k J_k^T J_k + diag(r)`` (2n, 2n), in O(n^2).
+    """Translational inertia ``M(q) = sum_k w_k J_k^T J_k`` (2n, 2n), in O(n^2).
 
     Summing ``J_k^T J_k`` point by point costs O(n^3): a point of section i has
     2i nonzero Jacobian columns.  Instead, as in the composite-rigid-body
@@ -209,12 +304,12 @@ def mass_matrix_composite(q: ca.SX, lumped: LumpedInertia) -> ca.SX:
     for w, length in lumped.tendons:
         g = ca.jacobian(length, q)
         mass += w * ca.mtimes(g.T, g)
-    return mass + ca.diag(lumped.joint_inertia)
+    return mass
 
 
 def mass_matrix_pointwise(q: ca.SX, lumped: LumpedInertia) -> ca.SX:
-    """``sum_k w_k J_k^T J_k + diag(r)`` point by point (O(n^3)): the reference for tests."""
-    m = ca.diag(lumped.joint_inertia)
+    """``sum_k w_k J_k^T J_k`` point by point (O(n^3)): the reference for tests."""
+    m = ca.SX.zeros(q.numel(), q.numel())
     for w, y in lumped.points:
         jac = ca.jacobian(y, q)
         m += w * ca.mtimes(jac.T, jac)
@@ -247,12 +342,18 @@ def coriolis_vector_composite(q: ca.SX, qd: ca.SX, lumped: LumpedInertia) -> ca.
 def gravity_vector_composite(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX:
     """``G(q) = dPE/dq`` (2n,) [N m]: backbone bending plus ``-sum_k m_k J_k^T g``, in O(n)."""
     forces = [[-w * pv.gravity for w, _ in pts] for pts in lumped.section_points]
-    g = generalized_forces(q, lumped, forces)
+    return generalized_forces(q, lumped, forces) + bending_forces(q, pv)
+
+
+def bending_forces(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
+    """``dV_bend/dxi`` (2n,) [N m]: ``V_bend = sum_i n_b E I_a |xi_i|^2 / (2 L_i)``
+    (``|xi_i| = theta_i``)."""
+    out = []
     for i in range(pv.n_sections):
         sec = pv.section(i)
-        g[2 * i] += N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment \
-            * q[2 * i] / sec.length
-    return g
+        k = N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment / sec.length
+        out += [k * xi[2 * i], k * xi[2 * i + 1]]
+    return ca.vertcat(*out)
 
 
 def coriolis_vector_pointwise(q: ca.SX, qd: ca.SX, lumped: LumpedInertia) -> ca.SX:
@@ -265,11 +366,7 @@ def coriolis_vector_pointwise(q: ca.SX, qd: ca.SX, lumped: LumpedInertia) -> ca.
 
 def gravity_vector_pointwise(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX:
     """``G(q)`` point by point: bending plus ``-sum_k m_k J_k^T g``."""
-    g = ca.SX.zeros(q.numel())
-    for i in range(pv.n_sections):
-        sec = pv.section(i)
-        g[2 * i] += N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment \
-            * q[2 * i] / sec.length
+    g = bending_forces(q, pv)
     for m_k, y in lumped.gravity_points:
         g -= m_k * ca.mtimes(ca.jacobian(y, q).T, pv.gravity)
     return g
@@ -305,27 +402,58 @@ def gravity_vector(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX
 
 
 def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> ca.SX:
-    """Kinetic energy (scalar) [J], from point velocities as in paper eq. 9, corrected."""
+    """Kinetic energy (scalar) [J] in the paper's ``(q, qd)``, built independently of ``M``.
+
+    Translation from point velocities of the paper's kinematics; rotation from the
+    absolute angular velocity ``omega = vee(Rdot R^T)`` of every cross-section and disk,
+    ``1/2 omega^T R I_b R^T omega``, where the physical frame of arc length ``s`` of
+    section ``i`` is the paper's frame there times ``Rz(-Phi_i)`` (docs/MODEL.md) and
+    ``I_b = diag(I, I, I_polar)``; sliding of the secondary backbones (paper eq. 9,
+    corrected).  The tests compare ``d^2 KE / d qd^2`` with ``M``.
+    """
     n = pv.n_sections
     frames = kin.section_frames(q, pv)
     ldot = ca.jtimes(kin.tendon_lengths(q, pv), q, qd)
     ke = ca.SX(0)
+    big_phi = ca.SX(0)
     for i in range(n):
         sec = pv.section(i)
         length = sec.length
         rho_a = sec.density * sec.backbone_area
         rho_i = sec.density * sec.backbone_second_moment
-        thd, phd = qd[2 * i], qd[2 * i + 1]
+        big_phi = big_phi + q[2 * i + 1]
+        r_prev = frames[i][0]
+
+        def spin(frac: float, bend: ca.SX, polar: ca.SX) -> ca.SX:
+            r_loc, _ = kin.section_transform(q[2 * i], q[2 * i + 1], length, frac * length)
+            rot = ca.mtimes([r_prev, r_loc, kin.rot_z(-big_phi)])
+            omega = _vee(ca.mtimes(ca.reshape(ca.jtimes(ca.vec(rot), q, qd), 3, 3), rot.T))
+            body = ca.mtimes(rot.T, omega)
+            return 0.5 * (bend * (body[0] ** 2 + body[1] ** 2) + polar * body[2] ** 2)
+
         for frac, w in zip(samples.quad_s[i], samples.quad_w[i]):
             v = ca.jtimes(_point(q, pv, frames, i, frac), q, qd)
-            th_s = frac * thd
-            ke += 0.5 * N_BACKBONES * w * length * (
-                rho_a * ca.dot(v, v) + rho_i * th_s ** 2 + 2.0 * rho_i * phd ** 2)
+            ke += 0.5 * N_BACKBONES * w * length * rho_a * ca.dot(v, v)
+            ke += spin(frac, N_BACKBONES * w * length * rho_i,
+                       N_BACKBONES * w * length * 2.0 * rho_i)
         for frac in samples.disk_s[i]:
             v = ca.jtimes(_point(q, pv, frames, i, frac), q, qd)
-            ke += 0.5 * (sec.disk_mass * ca.dot(v, v) + sec.disk_inertia * (frac * thd) ** 2)
+            ke += 0.5 * sec.disk_mass * ca.dot(v, v)
+            ke += spin(frac, sec.disk_inertia, sec.disk_polar_inertia)
         ld = ldot[3 * i:3 * i + 3]
         ke += 0.5 * rho_a * length * ca.dot(ld, ld)
+    return ke
+
+
+def kinetic_energy_xi(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples,
+                      lumped: LumpedInertia | None = None) -> ca.SX:
+    """Kinetic energy [J] in the regular coordinates: ``1/2 sum_k w_k |y_k'|^2`` over the
+    points of :func:`lumped_inertia` plus :func:`rotational_energy`."""
+    lumped = lumped_inertia(xi, pv, samples) if lumped is None else lumped
+    ke = rotational_energy(xi, xid, pv, samples)
+    for w, y in lumped.points:
+        v = ca.jtimes(y, xi, xid)
+        ke += 0.5 * w * ca.dot(v, v)
     return ke
 
 
@@ -347,13 +475,43 @@ def potential_energy(q: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> ca.SX
     return pe
 
 
-def damping_matrix(pv: SymbolicParams) -> ca.SX:
-    """Diagonal joint viscous damping ``D`` (2n, 2n) [N m s/rad]."""
-    d = []
-    for i in range(pv.n_sections):
+def damping_matrix_xi(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
+    """Viscous damping ``D(xi)`` (2n, 2n) [N m s/rad] of the dissipation
+    ``1/2 sum_i (d_bend thetad_i^2 + d_plane theta_i^2 Phid_i^2)``.
+
+    Per section ``d_bend e_r e_r^T + d_plane e_t e_t^T`` with ``e_r = xi_i / theta_i``;
+    on a straight section, where ``e_r`` is undefined, the mean
+    ``(d_bend + d_plane) / 2 I`` (it is continuous there if ``d_bend = d_plane``: an
+    isotropic bending damping).
+    """
+    n = pv.n_sections
+    d = ca.SX.zeros(2 * n, 2 * n)
+    for i in range(n):
         sec = pv.section(i)
-        d += [sec.damping_bend, sec.damping_plane]
-    return ca.diag(ca.vertcat(*d))
+        x, y = xi[2 * i], xi[2 * i + 1]
+        t2 = x * x + y * y
+        straight = t2 == 0
+        t2s = ca.if_else(straight, 1.0, t2)
+        rr = ca.if_else(straight, 0.5 * ca.SX.eye(2),
+                        ca.vertcat(ca.horzcat(x * x, x * y), ca.horzcat(x * y, y * y)) / t2s)
+        d[2 * i:2 * i + 2, 2 * i:2 * i + 2] = sec.damping_plane * ca.SX.eye(2) \
+            + (sec.damping_bend - sec.damping_plane) * rr
+    return d
+
+
+def damping_matrix(q: ca.SX, pv: SymbolicParams) -> ca.SX:
+    """The same damping in the paper's coordinates, ``T^T diag(d_bend, d_plane theta^2) T``
+    (2n, 2n), ``T = d(theta, Phi)/dq`` (smooth in ``q``)."""
+    n = pv.n_sections
+    d = ca.SX.zeros(2 * n, 2 * n)
+    for i in range(n):
+        sec = pv.section(i)
+        d[2 * i, 2 * i] = sec.damping_bend
+        # Phi_i = sum_{k<=i} phi_k: d(Phid_i^2) couples every phi_k, k <= i.
+        for j in range(i + 1):
+            for k in range(i + 1):
+                d[2 * j + 1, 2 * k + 1] += sec.damping_plane * q[2 * i] ** 2
+    return d
 
 
 def cholesky_solve(a: ca.SX, b: ca.SX) -> ca.SX:

@@ -6,6 +6,17 @@ wraps them into named ``casadi.Function`` objects.
 Conventions (docs/MODEL.md): ``q = [theta_1, phi_1, ..., theta_n, phi_n]``; the transform of
 section ``i`` is ``[Rz(phi_i) 0; 0 1] [Ry(theta_i) P_i; 0 1]`` with
 ``P_i = L_i [(1 - cos theta_i)/theta_i, 0, sin theta_i / theta_i]``.
+
+These are the paper's frames: a change of ``phi_i`` spins them about their own axis.
+The *physical* (non-twisting) frame at the end of section ``i`` differs from the paper's
+by ``Rz(Phi_i)``, ``Phi_i = sum_{k<=i} phi_k``: relative to the previous physical frame it
+is ``Rz(Phi_i) Ry(theta_i) Rz(-Phi_i)``, a rotation by ``theta_i`` about
+``(-sin Phi_i, cos Phi_i, 0)``.  Positions are the same in both descriptions.
+
+The *regular* coordinates ``xi = [xi_1; ...; xi_n]``, ``xi_i = theta_i (cos Phi_i,
+sin Phi_i)`` (Della Santina et al., RA-L 2020), describe the same shapes without the
+singularity of ``(theta, phi)`` at a straight section: every ``*_xi`` function below is
+an analytic function of ``xi`` (of ``theta^2``, never of ``sqrt``).
 """
 
 from __future__ import annotations
@@ -53,6 +64,35 @@ def arc_factors(u: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     versine = ca.if_else(small, u * _series(u, 2), 2.0 * sh * sh / u_safe)
     sinc_u = ca.if_else(small, _series(u, 1), sin_u / u_safe)
     return versine, sinc_u, cos_u, sin_u
+
+
+def even_factors(u2: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``sin(u)/u``, ``(1 - cos u)/u^2``, ``(u - sin u)/u^3`` and ``cos u`` as functions of ``u^2``.
+
+    All four are even in ``u``, so they are analytic functions of ``u2 = u^2 >= 0``: the
+    regular coordinates use them without a square root at ``u = 0``.  Below
+    :data:`SERIES_THRESHOLD` they are Taylor series in ``u2`` (the third has no accurate
+    closed form there: ``u - sin u`` cancels), and the closed form gets a safe argument
+    (CasADi's ``if_else`` evaluates both branches).
+    """
+    small = u2 < SERIES_THRESHOLD ** 2
+    u = ca.sqrt(ca.if_else(small, 1.0, u2))
+    sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
+    sin_u = 2.0 * sh * ch
+    cos_closed = 1.0 - 2.0 * sh * sh
+    sinc_u = ca.if_else(small, _series_u2(u2, 1), sin_u / u)
+    vers2 = ca.if_else(small, _series_u2(u2, 2), 2.0 * sh * sh / (u * u))
+    third = ca.if_else(small, _series_u2(u2, 3), (u - sin_u) / (u * u * u))
+    cos_u = ca.if_else(small, 1.0 - u2 * _series_u2(u2, 2), cos_closed)
+    return sinc_u, vers2, third, cos_u
+
+
+def _series_u2(u2: ca.SX, first_factorial: int) -> ca.SX:
+    """sum_k (-1)^k u2^k / (2k + first_factorial)!, in Horner form (:func:`_series` in u^2)."""
+    acc = ca.SX(0)
+    for k in reversed(range(_SERIES_TERMS)):
+        acc = (-1) ** k / math.factorial(2 * k + first_factorial) + u2 * acc
+    return acc
 
 
 def versine_over(u: ca.SX) -> ca.SX:
@@ -147,6 +187,121 @@ def tendon_lengths(q: ca.SX, pv: SymbolicParams) -> ca.SX:
             out.append(sec.length - sec.pitch_radius * q[2 * i]
                        * ca.cos(phi_sum + j * sec.tendon_spacing))
     return ca.vertcat(*out)
+
+
+# ----------------------------------------------------------------- regular coordinates
+def _skew(v: ca.SX) -> ca.SX:
+    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]),
+                      ca.horzcat(-v[1], v[0], 0))
+
+
+def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
+                         ) -> tuple[ca.SX, ca.SX]:
+    """Physical rotation and position of arc fraction ``sigma`` of a section, from ``xi_i``.
+
+    With ``k = (-xi_y, xi_x, 0)`` (``|k| = theta``), ``v = sigma k`` and ``u = sigma theta``:
+    ``R = I + sinc(u) [v]x + (1 - cos u)/u^2 [v]x^2`` (Rodrigues; ``Rz(Phi) Ry(u) Rz(-Phi)``)
+    and ``P = L sigma [sigma (1 - cos u)/u^2 xi, sinc(u)]``, in the section's base frame.
+
+    Parameters
+    ----------
+    xi_i : SX (2,)
+        The section's regular coordinates [rad].
+    length : SX
+        Section length [m].
+    sigma : SX or float
+        Arc fraction ``s / L`` in [0, 1].
+
+    Returns
+    -------
+    R : SX (3, 3)
+    P : SX (3,) [m]
+    """
+    x, y = xi_i[0], xi_i[1]
+    t2 = x * x + y * y
+    sinc_u, vers2, _, cos_u = even_factors(sigma * sigma * t2)
+    v = sigma * ca.vertcat(-y, x, 0)
+    kx = _skew(v)
+    rot = ca.SX.eye(3) + sinc_u * kx + vers2 * ca.mtimes(kx, kx)
+    pos = length * sigma * ca.vertcat(sigma * vers2 * x, sigma * vers2 * y, sinc_u)
+    return rot, pos
+
+
+def xi_frames(xi: ca.SX, pv: SymbolicParams) -> list[tuple[ca.SX, ca.SX]]:
+    """Physical frames ``(R, o)`` at the base and at the end of every section, from ``xi``."""
+    frames = [(ca.SX.eye(3), ca.SX.zeros(3))]
+    for i in range(pv.n_sections):
+        r_prev, x_prev = frames[-1]
+        r_loc, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length)
+        frames.append((ca.mtimes(r_prev, r_loc), x_prev + ca.mtimes(r_prev, p_loc)))
+    return frames
+
+
+def xi_point_on_section(xi: ca.SX, pv: SymbolicParams, i: int, sigma: ca.SX | float,
+                        frames: list[tuple[ca.SX, ca.SX]] | None = None) -> ca.SX:
+    """Position (3,) [m] in the base frame of arc fraction ``sigma`` of section ``i``."""
+    frames = xi_frames(xi, pv) if frames is None else frames
+    r_prev, x_prev = frames[i]
+    _, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, sigma)
+    return x_prev + ca.mtimes(r_prev, p_loc)
+
+
+def xi_forward_kinematics(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
+    """Section end points ``X`` (3n,) [m] from the regular coordinates."""
+    return ca.vertcat(*[x for _, x in xi_frames(xi, pv)[1:]])
+
+
+def xi_tendon_lengths(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
+    """Secondary-backbone lengths (3n,) [m], linear in ``xi``:
+    ``L_ij = L_i - r_d (xi_x cos((j - 1) beta) - xi_y sin((j - 1) beta))``."""
+    out = []
+    for i in range(pv.n_sections):
+        sec = pv.section(i)
+        x, y = xi[2 * i], xi[2 * i + 1]
+        for j in range(N_TENDONS):
+            a = j * sec.tendon_spacing
+            out.append(sec.length - sec.pitch_radius * (x * ca.cos(a) - y * ca.sin(a)))
+    return ca.vertcat(*out)
+
+
+def xi_from_q(q: ca.SX) -> ca.SX:
+    """Regular coordinates ``xi_i = theta_i (cos Phi_i, sin Phi_i)``, ``Phi_i = sum_{k<=i} phi_k``."""
+    out, phi_sum = [], ca.SX(0)
+    for i in range(q.numel() // 2):
+        phi_sum = phi_sum + q[2 * i + 1]
+        out += [q[2 * i] * ca.cos(phi_sum), q[2 * i] * ca.sin(phi_sum)]
+    return ca.vertcat(*out)
+
+
+def q_from_xi(xi: ca.SX, xid: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """The paper's ``(q, qd)`` of a regular state ``(xi, xid)``.
+
+    ``theta_i = |xi_i| >= 0``; ``Phi_i = atan2(xi_y, xi_x)`` and
+    ``phi_i = Phi_i - Phi_{i-1}`` wrapped to ``(-pi, pi]``; ``thetad_i = e_r . xid_i``,
+    ``Phid_i = e_t . xid_i / theta_i``.  On a straight section (``xi_i = 0``) ``phi_i`` is
+    undefined: the convention is ``phi_i = 0`` and ``phid_i = 0`` (``Phi_i = Phi_{i-1}``),
+    and ``thetad_i`` is the rate along the previous section's bending plane.
+    """
+    n = xi.numel() // 2
+    q, qd = [], []
+    big_phi, big_phid = ca.SX(0), ca.SX(0)
+    for i in range(n):
+        x, y = xi[2 * i], xi[2 * i + 1]
+        xd, yd = xid[2 * i], xid[2 * i + 1]
+        t2 = x * x + y * y
+        straight = t2 == 0
+        theta = ca.sqrt(t2)
+        t_safe = ca.if_else(straight, 1.0, theta)
+        phi_abs = ca.if_else(straight, big_phi, ca.atan2(y, x))
+        c = ca.if_else(straight, ca.cos(big_phi), x / t_safe)
+        s = ca.if_else(straight, ca.sin(big_phi), y / t_safe)
+        thetad = c * xd + s * yd
+        phid_abs = ca.if_else(straight, big_phid, (c * yd - s * xd) / t_safe)
+        rel = phi_abs - big_phi
+        q += [theta, ca.atan2(ca.sin(rel), ca.cos(rel))]
+        qd += [thetad, phid_abs - big_phid]
+        big_phi, big_phid = phi_abs, phid_abs
+    return ca.vertcat(*q), ca.vertcat(*qd)
 
 
 def inverse_kinematics(x: ca.SX, pv: SymbolicParams) -> tuple[ca.SX, ca.SX]:

@@ -25,7 +25,7 @@ import numpy as np
 
 from . import dynamics as dyn
 from . import kinematics as kin
-from .parameters import N_TENDONS, RobotParams, SymbolicParams, n_params
+from .parameters import N_BACKBONES, N_TENDONS, RobotParams, SymbolicParams, n_params
 
 #: Gauss-Legendre points per section: the smallest order whose successor changes
 #: M and G of the default robot by < 1e-9 relative (tests/test_dynamics.py shows it).
@@ -241,6 +241,61 @@ def _function(name: str, inputs: dict[str, ca.SX], outputs: dict[str, ca.SX]) ->
     return ca.Function(name, list(inputs.values()), outs, list(inputs), list(outputs))
 
 
+def bending_energy_weights(pv: SymbolicParams) -> ca.SX:
+    """Per entry of ``xi`` (2n,), ``n_b E I_a / (2 L)``: ``V_bend = sum w xi^2`` [J/rad^2]."""
+    out = []
+    for i in range(pv.n_sections):
+        sec = pv.section(i)
+        k = N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment / (2.0 * sec.length)
+        out += [k, k]
+    return ca.vertcat(*out)
+
+
+def _forward_dynamics_q(q: ca.SX, qd: ca.SX, tau: ca.SX, f_ext: ca.SX, p: ca.SX,
+                        fd_xi: ca.Function) -> ca.SX:
+    """``qdd`` (2n,) of the paper's coordinates, computed through ``xi`` (docs/MODEL.md).
+
+    Per section, with ``Phi_i = sum_{k<=i} phi_k``, ``e_r = (cos Phi_i, sin Phi_i)`` and
+    ``e_t = (-sin Phi_i, cos Phi_i)``: ``tau`` maps to ``(tau_theta, tau_Phi)``
+    (``tau_Phi_i = tau_phi_i - tau_phi_{i+1}``) and to
+    ``tau_xi = e_r tau_theta + e_t tau_Phi / theta``; then ``xidd = FD_xi`` and
+    ``thetadd = e_r . xidd + theta Phid^2``, ``Phidd = (e_t . xidd - 2 thetad Phid)/theta``.
+    On a straight section (``theta_i = 0`` exactly) ``tau_Phi_i`` does no work and is
+    ignored, ``phidd_i = 0`` by convention (``Phidd_i = Phidd_{i-1}``), and ``thetadd_i``
+    is the limit ``theta_i -> 0`` at fixed ``Phi_i``.
+    """
+    n = q.numel() // 2
+    xi_q = kin.xi_from_q(q)
+    xid_q = ca.mtimes(ca.jacobian(xi_q, q), qd)
+    big_phi, big_phid = [], []
+    acc, accd = ca.SX(0), ca.SX(0)
+    for i in range(n):
+        acc, accd = acc + q[2 * i + 1], accd + qd[2 * i + 1]
+        big_phi.append(acc)
+        big_phid.append(accd)
+    geo = []
+    tau_xi = []
+    for i in range(n):
+        theta = q[2 * i]
+        straight = theta == 0
+        t_safe = ca.if_else(straight, 1.0, theta)
+        c, s = ca.cos(big_phi[i]), ca.sin(big_phi[i])
+        tau_big_phi = tau[2 * i + 1] - (tau[2 * i + 3] if i + 1 < n else 0.0)
+        tang = ca.if_else(straight, 0.0, tau_big_phi / t_safe)
+        tau_xi += [c * tau[2 * i] - s * tang, s * tau[2 * i] + c * tang]
+        geo.append((theta, straight, t_safe, c, s))
+    xidd = fd_xi(xi_q, xid_q, ca.vertcat(*tau_xi), f_ext, p)
+    out, prev = [], ca.SX(0)
+    for i, (theta, straight, t_safe, c, s) in enumerate(geo):
+        ax, ay = xidd[2 * i], xidd[2 * i + 1]
+        thdd = c * ax + s * ay + theta * big_phid[i] ** 2
+        phidd_abs = ca.if_else(straight, prev,
+                               (-s * ax + c * ay - 2.0 * qd[2 * i] * big_phid[i]) / t_safe)
+        out += [thdd, phidd_abs - prev]
+        prev = phidd_abs
+    return ca.vertcat(*out)
+
+
 def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) -> Model:
     """Build every symbolic function of the robot's structure once.
 
@@ -284,16 +339,45 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
     frames = kin.section_frames(q, pv)
     backbone = ca.vertcat(*[kin.point_on_section(q, pv, i, sigma[i] * pv.section(i).length,
                                                  frames) for i in range(n)])
-    lumped = dyn.lumped_inertia(q, pv, samples)
-    m = dyn.mass_matrix(q, lumped)
-    c = dyn.coriolis_matrix(q, qd, lumped)
-    c_qd = dyn.coriolis_vector(q, qd, lumped)
-    g = dyn.gravity_vector(q, pv, lumped)
+    # The dynamics are built in the regular coordinates xi, where they are analytic at the
+    # straight pose, and mapped to the paper's q through xi(q) (docs/MODEL.md).
+    xi = ca.SX.sym("xi", nq)
+    xid = ca.SX.sym("xid", nq)
+    xidd = ca.SX.sym("xidd", nq)
+    lumped = dyn.lumped_inertia(xi, pv, samples)
+    m_rot, c_rot = dyn.rotational_terms(xi, xid, pv, samples)
+    m_xi = dyn.mass_matrix(xi, lumped) + m_rot
+    c_qd_xi = dyn.coriolis_vector(xi, xid, lumped) + c_rot
+    c_xi = dyn.coriolis_matrix(xi, xid, lumped) + dyn.rotational_coriolis_matrix(xi, xid, m_rot)
+    g_xi = dyn.gravity_vector(xi, pv, lumped)
+    x_xi = kin.xi_forward_kinematics(xi, pv)
+    jac_xi = ca.jacobian(x_xi, xi)
+    bias_xi = c_qd_xi + g_xi + ca.mtimes(dyn.damping_matrix_xi(xi, pv), xid) \
+        + ca.mtimes(jac_xi.T, f_ext)
+    ke_xi = dyn.kinetic_energy_xi(xi, xid, pv, samples, lumped)
+    pe_xi = ca.dot(bending_energy_weights(pv), xi * xi) \
+        - sum((m_k * ca.dot(pv.gravity, y) for m_k, y in lumped.gravity_points), ca.SX(0))
+    q_of_xi, qd_of_xi = kin.q_from_xi(xi, xid)
+
+    # q -> xi and the paper's functions by composition: M = A^T M_xi A, A = dxi/dq, ...
+    xi_q = kin.xi_from_q(q)
+    a_q = ca.jacobian(xi_q, q)
+    xid_q = ca.mtimes(a_q, qd)
+    fm = ca.Function("m_xi", [xi, p], [m_xi])
+    m_at = fm(xi_q, p)
+    m = ca.mtimes([a_q.T, m_at, a_q])
+    c_qd = ca.mtimes(a_q.T, ca.Function("cqd_xi", [xi, xid, p], [c_qd_xi])(xi_q, xid_q, p)
+                     + ca.mtimes(m_at, dyn._velocity_product(xi_q, q, qd)))
+    c = ca.mtimes(a_q.T, ca.mtimes(ca.Function("c_xi", [xi, xid, p], [c_xi])(xi_q, xid_q, p), a_q)
+                  + ca.mtimes(m_at, ca.jtimes(a_q, q, qd)))
+    g = ca.mtimes(a_q.T, ca.Function("g_xi", [xi, p], [g_xi])(xi_q, p))
     pe = dyn.potential_energy(q, pv, samples)
     ke = dyn.kinetic_energy(q, qd, pv, samples)
-    d_qd = ca.mtimes(dyn.damping_matrix(pv), qd)
+    d_qd = ca.mtimes(dyn.damping_matrix(q, pv), qd)
     bias = c_qd + g + d_qd + ca.mtimes(jac.T, f_ext)
-    qdd_fd = dyn.cholesky_solve(m, tau - bias)
+    fd_xi_fun = ca.Function("fd_xi", [xi, xid, tau, f_ext, p],
+                            [dyn.cholesky_solve(m_xi, tau - bias_xi)])
+    qdd_fd = _forward_dynamics_q(q, qd, tau, f_ext, p, fd_xi_fun)
     tau_id = ca.mtimes(m, qdd) + bias
 
     fns = [
@@ -315,6 +399,27 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
                   {"qdd": qdd_fd}),
         _function("inverse_dynamics", {"q": q, "qd": qd, "qdd": qdd, "f_ext": f_ext, "p": p},
                   {"tau": tau_id}),
+        # The regular coordinates: conversions, and every function of the dynamics in xi.
+        _function("xi_from_q", {"q": q, "qd": qd, "p": p}, {"xi": xi_q, "xid": xid_q}),
+        _function("q_from_xi", {"xi": xi, "xid": xid, "p": p}, {"q": q_of_xi, "qd": qd_of_xi}),
+        _function("xi_jacobian", {"q": q, "p": p}, {"A": a_q}),
+        _function("fk_xi", {"xi": xi, "p": p}, {"x": x_xi}),
+        _function("jacobian_xi", {"xi": xi, "p": p}, {"J": jac_xi}),
+        _function("jacobian_dot_xi", {"xi": xi, "xid": xid, "p": p},
+                  {"Jdot": ca.jtimes(jac_xi, xi, xid)}),
+        _function("tendon_lengths_xi", {"xi": xi, "p": p}, {"l": kin.xi_tendon_lengths(xi, pv)}),
+        _function("mass_matrix_xi", {"xi": xi, "p": p}, {"M": m_xi}),
+        _function("coriolis_matrix_xi", {"xi": xi, "xid": xid, "p": p}, {"C": c_xi}),
+        _function("coriolis_xi", {"xi": xi, "xid": xid, "p": p}, {"C_qd": c_qd_xi}),
+        _function("gravity_xi", {"xi": xi, "p": p}, {"G": g_xi}),
+        _function("kinetic_energy_xi", {"xi": xi, "xid": xid, "p": p}, {"T": ke_xi}),
+        _function("potential_energy_xi", {"xi": xi, "p": p}, {"V": pe_xi}),
+        _function("forward_dynamics_xi",
+                  {"xi": xi, "xid": xid, "tau": tau, "f_ext": f_ext, "p": p},
+                  {"xidd": dyn.cholesky_solve(m_xi, tau - bias_xi)}),
+        _function("inverse_dynamics_xi",
+                  {"xi": xi, "xid": xid, "xidd": xidd, "f_ext": f_ext, "p": p},
+                  {"tau": ca.mtimes(m_xi, xidd) + bias_xi}),
         ca.Function("default_params", [], [ca.DM(robot.to_vector())], [], ["p"]),
     ]
     return Model(robot=robot, n_quad=int(n_quad),

@@ -57,7 +57,10 @@ class SectionParams:
     disk_mass : float
         Mass ``m_D`` of one disk [kg].
     disk_inertia : float
-        Moment of inertia ``I_D`` of one disk about its bending axis [kg m^2].
+        Moment of inertia ``I_D`` of one disk about its two bending axes [kg m^2].
+    disk_polar_inertia : float or None
+        Polar moment ``I_p`` of one disk, about the backbone [kg m^2]; ``None`` (the
+        default) means ``2 I_D``, a thin disk.  A rigid body needs ``I_p <= 2 I_D``.
     pitch_radius : float
         Distance ``r_d`` of the secondary backbones from the primary one [m].
     tendon_spacing : float
@@ -72,8 +75,10 @@ class SectionParams:
         Backbone Young's modulus ``E`` [Pa]; 0 gives a section with no
         bending stiffness.
     damping_bend, damping_plane : float
-        Joint viscous damping on ``theta_i`` and ``phi_i`` [N m s/rad]
-        (default 0: the paper neglects friction).
+        Viscous damping of the bending rate ``thetad_i`` and of the bending plane's
+        sideways rate ``theta_i Phid_i`` [N m s/rad], dissipating
+        ``1/2 (d_bend thetad^2 + d_plane theta^2 Phid^2)`` (docs/MODEL.md; default 0:
+        the paper neglects friction).
     """
 
     length: float = 0.05
@@ -88,19 +93,26 @@ class SectionParams:
     youngs_modulus: float = 60e9
     damping_bend: float = 0.0
     damping_plane: float = 0.0
+    disk_polar_inertia: float | None = None
 
     #: Names of the runtime parameters of one section, in ``p`` order.
     RUNTIME_FIELDS = ("length", "backbone_area", "backbone_second_moment", "density",
                       "youngs_modulus", "pitch_radius", "tendon_spacing", "disk_mass",
-                      "disk_inertia", "damping_bend", "damping_plane")
+                      "disk_inertia", "damping_bend", "damping_plane", "disk_polar_inertia")
 
     def __post_init__(self) -> None:
         own = "SectionParams"
         positive = {"length", "backbone_area", "backbone_second_moment", "density",
                     "pitch_radius"}
         for name in self.RUNTIME_FIELDS:
+            if name == "disk_polar_inertia" and self.disk_polar_inertia is None:
+                continue
             _check_real(own, name, getattr(self, name), positive=name in positive,
                         nonnegative=name not in positive and name != "tendon_spacing")
+        if self.polar_inertia > 2.0 * self.disk_inertia * (1.0 + 1e-12):
+            raise ValueError(f"{own}.disk_polar_inertia ({self.polar_inertia!r} kg m^2) must "
+                             f"be <= 2 disk_inertia ({2.0 * self.disk_inertia!r} kg m^2): no "
+                             "rigid body has a larger polar moment")
         n = self.n_disks
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"{own}.n_disks must be an integer >= 0, got {n!r}")
@@ -114,6 +126,16 @@ class SectionParams:
         d = _check_real("SectionParams", "diameter", diameter, positive=True)
         return cls(backbone_area=math.pi * d ** 2 / 4.0,
                    backbone_second_moment=math.pi * d ** 4 / 64.0, **kw)  # type: ignore[arg-type]
+
+    @property
+    def polar_inertia(self) -> float:
+        """The disk's polar moment ``I_p`` [kg m^2]: ``disk_polar_inertia``, or ``2 I_D``."""
+        return 2.0 * float(self.disk_inertia) if self.disk_polar_inertia is None \
+            else float(self.disk_polar_inertia)
+
+    def runtime_value(self, name: str) -> float:
+        """The value of runtime field ``name`` as it enters ``p`` (defaults resolved)."""
+        return self.polar_inertia if name == "disk_polar_inertia" else float(getattr(self, name))
 
     @property
     def mass(self) -> float:
@@ -191,7 +213,7 @@ class RobotParams:
 
     def to_vector(self) -> np.ndarray:
         """The runtime parameter vector ``p`` (see :func:`param_names`)."""
-        vals = [float(getattr(s, f)) for s in self.sections for f in SectionParams.RUNTIME_FIELDS]
+        vals = [s.runtime_value(f) for s in self.sections for f in SectionParams.RUNTIME_FIELDS]
         return np.array(vals + list(self.gravity), dtype=float)
 
     def param_names(self) -> list[str]:
@@ -209,6 +231,8 @@ class RobotParams:
         secs = []
         for i, s in enumerate(self.sections):
             vals = dict(zip(SectionParams.RUNTIME_FIELDS, arr[i * k:(i + 1) * k].tolist()))
+            if s.disk_polar_inertia is None and vals["disk_polar_inertia"] == s.polar_inertia:
+                vals["disk_polar_inertia"] = None  # still the default 2 I_D
             secs.append(SectionParams(n_disks=s.n_disks, **vals))
         return RobotParams(sections=tuple(secs), gravity=tuple(arr[-3:].tolist()))  # type: ignore[arg-type]
 

@@ -13,10 +13,26 @@ from contirobot_casadi.model import DEFAULT_N_QUAD
 
 
 def test_mass_matrix_symmetric_positive_definite(model_n, rng):
+    # Positive definite in xi everywhere, the straight pose included; in (theta, phi) it is
+    # singular exactly where a section is straight: turning its bending plane there (phi_i
+    # up, phi_{i+1} down, every physical frame fixed) moves nothing.
+    nq = model_n.nq
     for q in random_configs(rng, model_n.n_sections):
         m = model_n.mass_matrix(q)
         assert_close(m, m.T, EXACT, "M - M^T")
-        assert np.linalg.eigvalsh(m).min() > 0
+        xi = np.array(model_n.functions["xi_from_q"](q, np.zeros(nq), model_n.p)[0]).ravel()
+        m_xi = np.array(model_n.functions["mass_matrix_xi"](xi, model_n.p))
+        assert_close(m_xi, m_xi.T, EXACT, "M_xi - M_xi^T")
+        assert np.linalg.eigvalsh(m_xi).min() > 0
+        straight = [i for i in range(model_n.n_sections) if q[2 * i] == 0.0]
+        if not straight:
+            assert np.linalg.eigvalsh(m).min() > 0
+        for i in straight:
+            turn = np.zeros(nq)
+            turn[2 * i + 1] = 1.0
+            if 2 * i + 3 < nq:
+                turn[2 * i + 3] = -1.0
+            assert np.abs(m @ turn).max() <= EXACT * np.abs(m).max()
 
 
 def test_mass_matrix_is_hessian_of_kinetic_energy(model_n, rng):
@@ -114,7 +130,8 @@ def test_forward_and_inverse_dynamics_agree(model_n, rng):
         dataclasses.replace(s, damping_bend=1e-4, damping_plane=2e-4)
         for s in model_n.robot.sections))
     model = build_model(robot)
-    for q in random_configs(rng, model.n_sections, count=3):
+    # Away from the straight pose, where M(q) is invertible (it is tested there below).
+    for q in random_configs(rng, model.n_sections, count=3, with_zero=False):
         qd = rng.normal(size=model.nq)
         tau = rng.normal(size=model.nq) * 1e-3
         f = rng.normal(size=model.nx) * 0.1
@@ -123,7 +140,8 @@ def test_forward_and_inverse_dynamics_agree(model_n, rng):
 
 
 def test_power_balance(model2, rng):
-    # d(KE + PE)/dt = qd^T (tau - D qd - J^T f): M, C, G, J and FD consistent together.
+    # d(KE + PE)/dt = tau . qd - dissipation - f . J qd: M, C, G, D, J and FD consistent
+    # together.  Dissipation (docs/MODEL.md): sum_i d_bend thetad_i^2 + d_plane theta_i^2 Phid_i^2.
     robot = dataclasses.replace(model2.robot, sections=tuple(
         dataclasses.replace(s, damping_bend=1e-4, damping_plane=3e-5)
         for s in model2.robot.sections))
@@ -136,8 +154,10 @@ def test_power_balance(model2, rng):
     energy = lambda q_, qd_: model.kinetic_energy(q_, qd_) + model.potential_energy(q_)  # noqa
     h = 1e-6
     de = (energy(q + h * qd, qd + h * qdd) - energy(q - h * qd, qd - h * qdd)) / (2 * h)
-    d = np.diag([1e-4, 3e-5, 1e-4, 3e-5])
-    power = qd @ (tau - d @ qd - model.jacobian(q).T @ f)
+    big_phid = np.cumsum(qd[1::2])
+    dissipation = sum(1e-4 * qd[2 * i] ** 2 + 3e-5 * q[2 * i] ** 2 * big_phid[i] ** 2
+                      for i in range(2))
+    power = qd @ (tau - model.jacobian(q).T @ f) - dissipation
     assert abs(de - power) <= 1e-6 * abs(power)
 
 
@@ -190,6 +210,7 @@ def test_composite_and_pointwise_formulations_agree(n, rng):
     p = ca.SX.sym("p", n_params(n))
     pv = SymbolicParams(p, n)
     lumped = dyn.lumped_inertia(q, pv, dyn.ArcSamples.build(robot.disks, DEFAULT_N_QUAD))
+    # (q stands for xi here: both formulations take the regular coordinates)
     pairs = {"M": (dyn.mass_matrix_composite(q, lumped), dyn.mass_matrix_pointwise(q, lumped)),
              "Cqd": (dyn.coriolis_vector_composite(q, qd, lumped),
                      dyn.coriolis_vector_pointwise(q, qd, lumped)),
@@ -205,3 +226,194 @@ def test_composite_and_pointwise_formulations_agree(n, rng):
             scale = max(np.abs(rb).max(), np.abs(np.array(m_fun(qv, robot.to_vector()))).max()
                         * np.abs(qdv).max() ** 2) if name == "Cqd" else None
             assert_close(ra, rb, EXACT, name, scale=scale)
+
+
+# ------------------------------------------------------------------ rotary inertia
+def _disk_only_robot(n, **kw):
+    """Sections whose only inertia is one disk's rotation at the section end."""
+    sec = SectionParams(length=0.05, n_disks=1, disk_mass=0.0, disk_inertia=1e-3, density=1e-9,
+                        **kw)
+    return RobotParams(sections=(sec,) * n, gravity=(0.0, 0.0, 0.0))
+
+
+def test_issue_closed_form_two_end_disks():
+    # Issue 9: in one bending plane the disks turn by theta_1 and theta_1 + theta_2, so
+    # KE = I_D/2 (thd_1^2 + (thd_1 + thd_2)^2): the theta block of M / I_D is [[2, 1], [1, 1]].
+    model = build_model(_disk_only_robot(2))
+    q = [0.3, 0.0, 0.2, 0.0]
+    m = model.mass_matrix(q) / 1e-3
+    assert_close(m[np.ix_([0, 2], [0, 2])], [[2.0, 1.0], [1.0, 1.0]], 1e-9, "theta block")
+    assert abs(model.kinetic_energy(q, [1.0, 0.0, 0.0, 0.0]) - 1e-3) <= 1e-12
+
+
+@pytest.mark.parametrize("polar", [None, 1.2e-3])
+def test_end_disk_chain_closed_form(polar, rng):
+    # A disk at the end of every section of a three-section chain, bent in different
+    # planes and moved in every phi: analytic.end_disk_chain_mass_matrix composes the
+    # hand-derived single-section angular velocity thetad n + Phid (e_z - t).
+    model = build_model(_disk_only_robot(3, disk_polar_inertia=polar))
+    i_p = 2e-3 if polar is None else polar
+    for _ in range(4):
+        q = rng.uniform(-1.5, 1.5, 6)
+        expect = analytic.end_disk_chain_mass_matrix(q, 1e-3, i_p)
+        # the backbones' 1e-9 density and sliding are ~1e-15 of it
+        assert_close(model.mass_matrix(q), expect, 1e-9, "end-disk chain M")
+        qd = rng.normal(size=6)
+        assert abs(model.kinetic_energy(q, qd)
+                   - analytic.end_disk_chain_energy(q, qd, 1e-3, i_p)) \
+            <= 1e-9 * analytic.end_disk_chain_energy(q, qd, 1e-3, i_p)
+
+
+def _xi_state(model, q, qd):
+    xi, xid = model.functions["xi_from_q"](q, qd, model.p)
+    return np.array(xi).ravel(), np.array(xid).ravel()
+
+
+def test_regular_and_paper_kinetic_energies_agree(model_n, rng):
+    # KE_xi (lumped points and the per-section closed form of the rotation) against KE(q)
+    # (point velocities and omega = vee(Rdot R^T) of every body): two derivations.  And
+    # M_xi against d^2 KE(q) / d qd^2 mapped by A = dxi/dq where A is invertible.
+    nq = model_n.nq
+    eye = np.eye(nq)
+    for q in random_configs(rng, model_n.n_sections, count=4):
+        qd = rng.normal(size=nq)
+        xi, xid = _xi_state(model_n, q, qd)
+        ke_xi = float(model_n.functions["kinetic_energy_xi"](xi, xid, model_n.p))
+        assert abs(ke_xi - model_n.kinetic_energy(q, qd)) <= EXACT * ke_xi
+        if np.all(np.abs(q[0::2]) > 1e-3):
+            ke = lambda v: model_n.kinetic_energy(q, v)  # noqa: E731
+            hess = np.array([[ke(eye[i] + eye[j]) - ke(eye[i]) - ke(eye[j]) if i != j
+                              else 2 * ke(eye[i]) for j in range(nq)] for i in range(nq)])
+            a_inv = np.linalg.inv(np.array(model_n.functions["xi_jacobian"](q, model_n.p)))
+            m_xi = np.array(model_n.functions["mass_matrix_xi"](xi, model_n.p))
+            assert_close(m_xi, a_inv.T @ hess @ a_inv, 1e-9, "M_xi vs A^-T d2KE/dqd2 A^-1")
+
+
+def test_regular_coriolis_gravity(model_n, rng):
+    # In xi, at random states and exactly at the straight pose: C_xi is the Christoffel
+    # matrix of finite-difference dM_xi/dxi, C_xi xid its product, G_xi = dV_xi/dxi, and
+    # V_xi(xi(q)) = V(q) (which is built from the paper's kinematics).
+    f = model_n.functions
+    nq, p = model_n.nq, model_n.p
+    mxi = lambda x: np.array(f["mass_matrix_xi"](x, p))  # noqa: E731
+    for q in random_configs(rng, model_n.n_sections, count=3):
+        xi, _ = _xi_state(model_n, q, np.zeros(nq))
+        xid = rng.normal(size=nq)
+        dm = np.array([(mxi(xi + e) - mxi(xi - e)) / (2 * FD_STEP)
+                       for e in FD_STEP * np.eye(nq)])
+        christoffel = 0.5 * (np.einsum("kij,k->ij", dm, xid) + np.einsum("jik,k->ij", dm, xid)
+                             - np.einsum("ijk,k->ij", dm, xid))
+        c = np.array(f["coriolis_matrix_xi"](xi, xid, p))
+        scale = max(np.abs(christoffel).max(), np.abs(mxi(xi)).max() * np.abs(xid).max())
+        assert_close(c, christoffel, FD, "C_xi vs Christoffel", scale=scale)
+        cqd = np.array(f["coriolis_xi"](xi, xid, p)).ravel()
+        assert_close(cqd, c @ xid, EXACT, "C_xi xid", scale=scale * np.abs(xid).max())
+        v = lambda x: float(f["potential_energy_xi"](x, p))  # noqa: E731
+        grad = np.array([(v(xi + e) - v(xi - e)) / (2 * FD_STEP) for e in FD_STEP * np.eye(nq)])
+        assert_close(np.array(f["gravity_xi"](xi, p)).ravel(), grad, FD, "G_xi vs dV/dxi")
+        assert abs(v(xi) - model_n.potential_energy(q)) <= EXACT * max(abs(v(xi)), 1e-12)
+
+
+def test_regular_dynamics_smooth_at_straight_pose(model2):
+    # Every xi function at xi = 0 is the mean of its values at +-h along each axis, to
+    # O(h^2): no kink, no NaN where the series branches take over.
+    f, p = model2.functions, model2.p
+    h = 1e-5
+    xi0 = np.array([0.0, 0.0, 0.3, -0.2])
+    xid = np.array([0.3, -0.2, 0.5, 0.1])
+    tau = np.array([1e-3, -2e-3, 5e-4, 1e-4])
+    funcs = {"M": lambda x: f["mass_matrix_xi"](x, p),
+             "Cqd": lambda x: f["coriolis_xi"](x, xid, p),
+             "C": lambda x: f["coriolis_matrix_xi"](x, xid, p),
+             "G": lambda x: f["gravity_xi"](x, p), "J": lambda x: f["jacobian_xi"](x, p),
+             "FD": lambda x: f["forward_dynamics_xi"](x, xid, tau, np.zeros(6), p)}
+    for base in (xi0, np.zeros(4)):
+        for k in range(4):
+            e = np.zeros(4)
+            e[k] = h
+            for name, fn in funcs.items():
+                mid, lo, hi = (np.array(fn(x)) for x in (base, base - e, base + e))
+                assert_close(mid, 0.5 * (lo + hi), 1e-8, f"{name} at {base}, axis {k}")
+
+
+def test_paper_forward_dynamics_at_straight_pose(model2, rng):
+    # docs/MODEL.md: at theta_i = 0 the (theta, phi) forward dynamics ignores the torque
+    # on the undefined bending plane, sets phidd_i = 0 and returns the theta -> 0 limit of
+    # thetadd_i (at fixed Phi_i).  Compare with theta_i = +-1e-7 and a zero plane torque.
+    qd = np.array([0.3, 0.4, -0.2, 0.7])
+    f = rng.normal(size=6) * 0.05
+    for i in (0, 1):
+        q = np.array([0.4, 0.3, -0.6, 0.8])
+        q[2 * i] = 0.0
+        tau = np.array([2e-3, 1e-3, -1e-3, 4e-4])
+        qdd = model2.forward_dynamics(q, qd, tau, f)
+        assert np.all(np.isfinite(qdd)) and qdd[2 * i + 1] == 0.0
+        # tau_phi_j = sum_{i>=j} tau_Phi_i: adding 1 to tau_phi_0..i changes tau_Phi_i
+        # alone, which does no work at the straight pose
+        tau_plane = tau.copy()
+        tau_plane[1:2 * i + 2:2] += 1.0
+        assert_close(model2.forward_dynamics(q, qd, tau_plane, f), qdd, EXACT, "plane torque")
+        no_plane = tau.copy()  # tau_Phi_i = 0, the other tau_Phi kept
+        no_plane[1:2 * i + 2:2] -= tau[2 * i + 1] - (tau[2 * i + 3] if i == 0 else 0.0)
+        # The limit: the difference to theta_i = eps shrinks like eps (it is the stiff
+        # elastic term, ~1e5 rad/s^2 per rad, so compare rates of convergence).
+        others = [k for k in range(4) if k not in (2 * i + 1, 2 * i + 3)]
+        for sign in (1.0, -1.0):
+            errs = []
+            for eps in (1e-6, 1e-7):
+                q_eps = q.copy()
+                q_eps[2 * i] = sign * eps
+                errs.append(np.abs(model2.forward_dynamics(q_eps, qd, no_plane, f)[others]
+                                   - qdd[others]).max())
+            assert errs[1] <= 0.12 * errs[0] + 1e-12 * np.abs(qdd).max()
+            assert errs[1] <= 1e-3 * np.abs(qdd).max()
+
+
+def _integrate_free_xi(model, xi0, xid0, t_end):
+    x = ca.SX.sym("x", 2 * model.nq)
+    xi, xid = x[:model.nq], x[model.nq:]
+    xidd = model.functions["forward_dynamics_xi"](xi, xid, ca.DM.zeros(model.nq),
+                                                  ca.DM.zeros(model.nx), model.p)
+    ts = np.linspace(0, t_end, 41)
+    sim = ca.integrator("free", "cvodes", {"x": x, "ode": ca.vertcat(xid, xidd)}, 0.0, ts,
+                        {"abstol": 1e-13, "reltol": 1e-12, "max_num_steps": 200000})
+    return np.array(sim(x0=np.concatenate([xi0, xid0]))["xf"])
+
+
+def test_energy_conserved_through_the_straight_pose():
+    # Started exactly straight with an out-of-plane rate, the robot swings through the
+    # straight pose in xi: the total energy is conserved there too.
+    robot = RobotParams.uniform(2, gravity=(9.81, 0.0, -4.0))
+    model = build_model(robot)
+    xs = _integrate_free_xi(model, np.zeros(4), np.array([3.0, -2.0, 0.0, 4.0]), 0.2)
+    f = model.functions
+    e = [float(f["kinetic_energy_xi"](x[:4], x[4:], model.p)
+               + f["potential_energy_xi"](x[:4], model.p)) for x in xs.T]
+    swing = np.ptp([float(f["potential_energy_xi"](x[:4], model.p)) for x in xs.T])
+    assert swing > 1e-5
+    assert np.ptp(e) <= ENERGY_DRIFT * swing + 1e-15
+
+
+def test_disk_polar_inertia_parameter():
+    # A runtime parameter: p grows by one entry per section; default 2 I_D; validated.
+    sec = SectionParams(disk_inertia=4e-8)
+    assert sec.polar_inertia == 8e-8
+    robot = RobotParams(sections=(sec, SectionParams(disk_polar_inertia=3e-8)))
+    p = robot.to_vector()
+    names = robot.param_names()
+    assert p[names.index("sections[0].disk_polar_inertia")] == 8e-8
+    assert p[names.index("sections[1].disk_polar_inertia")] == 3e-8
+    assert robot.with_vector(p) == robot
+    with pytest.raises(ValueError, match="disk_polar_inertia .* must be <= 2 disk_inertia"):
+        SectionParams(disk_inertia=1e-8, disk_polar_inertia=3e-8)
+    with pytest.raises(ValueError, match="disk_polar_inertia must be >= 0"):
+        SectionParams(disk_polar_inertia=-1e-9)
+    # It changes M through p alone (no rebuild): only the phi entries of a bent section.
+    model = build_model(RobotParams.uniform(1))
+    q = [0.7, 0.2]
+    p2 = model.p.copy()
+    p2[model.robot.param_names().index("sections[0].disk_polar_inertia")] = 0.0
+    dm = np.array(model.functions["mass_matrix"](q, p2)) - model.mass_matrix(q)
+    u = 0.7 * np.arange(1, 6) / 5
+    assert_close(dm, np.diag([0.0, -1e-7 * np.sum((1 - np.cos(u)) ** 2)]), 1e-9, "dM/dI_p",
+                 scale=1e-7)

@@ -151,3 +151,120 @@ def test_bad_inputs(model2, bad, msg):
         model2.fk(bad)
     with pytest.raises(ValueError, match=msg):
         model2.mass_matrix(bad)
+
+
+# ------------------------------------------------------------------ regular coordinates
+def _xi(model, q, qd=None):
+    qd = np.zeros(model.nq) if qd is None else qd
+    xi, xid = model.functions["xi_from_q"](q, qd, model.p)
+    return np.array(xi).ravel(), np.array(xid).ravel()
+
+
+def test_even_factors_match_closed_forms():
+    # Series below the threshold and closed forms above agree with numpy's closed forms in
+    # long double (without cancellation: 2 sin^2(u/2) for 1 - cos u; u - sin u only
+    # where long double still resolves it) on both sides of the switch.
+    import casadi as ca
+
+    from contirobot_casadi.kinematics import SERIES_THRESHOLD, even_factors
+
+    u2 = ca.SX.sym("u2")
+    fn = ca.Function("f", [u2], list(even_factors(u2)))
+    for u in [1e-4, 0.05, 0.9 * SERIES_THRESHOLD, 1.1 * SERIES_THRESHOLD, 0.7, 2.0, 3.0]:
+        ul = np.longdouble(u)
+        expect = [np.sin(ul) / ul, 2 * np.sin(ul / 2) ** 2 / ul ** 2,
+                  (ul - np.sin(ul)) / ul ** 3, np.cos(ul)]
+        got = [float(v) for v in fn(u * u)]
+        keep = slice(None) if u >= 0.05 else [0, 1, 3]
+        assert np.allclose(np.array(got)[keep], np.array([float(e) for e in expect])[keep],
+                           rtol=1e-13, atol=0), u
+    assert [float(v) for v in fn(0.0)] == [1.0, 0.5, 1 / 6, 1.0]
+
+
+def test_regular_positions_equal_paper_positions(model_n, rng):
+    # Positions do not depend on the description: X(xi(q)) = X(q), and so do the
+    # backbone points and the tendon lengths (linear in xi).
+    import casadi as ca
+
+    from contirobot_casadi import kinematics as kin
+    from contirobot_casadi.parameters import SymbolicParams
+
+    m = model_n
+    n = m.n_sections
+    xi_s = ca.SX.sym("xi", 2 * n)
+    pv = SymbolicParams(ca.DM(m.p), n)
+    pts = ca.Function("pts", [xi_s], [ca.vertcat(*[
+        kin.xi_point_on_section(xi_s, pv, i, sig) for i in range(n) for sig in (0.3, 0.8)])])
+    for q in random_configs(rng, n):
+        xi, _ = _xi(m, q)
+        assert_close(np.array(m.functions["fk_xi"](xi, m.p)).ravel(), m.fk(q), EXACT, "fk")
+        assert_close(np.array(m.functions["tendon_lengths_xi"](xi, m.p)).ravel(),
+                     m.tendon_lengths(q), EXACT, "tendons")
+        ref = np.concatenate([np.array(m.functions["backbone"](q, np.full(n, s), m.p))
+                              .reshape(n, 3) for s in (0.3, 0.8)], axis=1).reshape(-1)
+        assert_close(np.array(pts(xi)).ravel(), ref, EXACT, "backbone points")
+
+
+def test_physical_frames(model_n, rng):
+    # The physical frame at each section end is the paper's frame times Rz(-Phi_i)
+    # (docs/MODEL.md): the paper's frame spins with phi, the robot's does not.
+    import casadi as ca
+
+    from contirobot_casadi import kinematics as kin
+    from contirobot_casadi.parameters import SymbolicParams
+
+    m = model_n
+    n = m.n_sections
+    q_s, xi_s = ca.SX.sym("q", 2 * n), ca.SX.sym("xi", 2 * n)
+    pv = SymbolicParams(ca.DM(m.p), n)
+    paper = ca.Function("paper", [q_s], [ca.vertcat(*[r for r, _ in kin.section_frames(q_s, pv)])])
+    phys = ca.Function("phys", [xi_s], [ca.vertcat(*[r for r, _ in kin.xi_frames(xi_s, pv)])])
+    for q in random_configs(rng, n):
+        xi, _ = _xi(m, q)
+        rp, rx = np.array(paper(q)), np.array(phys(xi))
+        big_phi = np.cumsum(q[1::2])
+        for i in range(1, n + 1):
+            c, s = math.cos(-big_phi[i - 1]), math.sin(-big_phi[i - 1])
+            rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+            assert_close(rx[3 * i:3 * i + 3], rp[3 * i:3 * i + 3] @ rz, EXACT, f"frame {i}")
+        # a straight section does not turn anything: the frame after it is the one before
+        for i in range(n):
+            if q[2 * i] == 0.0:
+                assert_close(rx[3 * i + 3:3 * i + 6], rx[3 * i:3 * i + 3], EXACT, "straight")
+
+
+def test_conversions_between_coordinates(model_n, rng):
+    m = model_n
+    f, n = m.functions, m.n_sections
+    for q in random_configs(rng, n, with_zero=False):
+        qd = rng.normal(size=m.nq)
+        xi, xid = _xi(m, q, qd)
+        # xi_i = theta_i (cos Phi_i, sin Phi_i), by hand
+        big_phi = np.cumsum(q[1::2])
+        assert_close(xi, np.ravel(np.column_stack([q[0::2] * np.cos(big_phi),
+                                                   q[0::2] * np.sin(big_phi)])), EXACT, "xi")
+        # its rate is A qd, A = dxi/dq by finite differences
+        a = central_diff(lambda v: _xi(m, v)[0], q)
+        assert_close(np.array(f["xi_jacobian"](q, m.p)), a, FD, "A")
+        assert_close(xid, a @ qd, FD, "xid")
+        # back: theta >= 0, phi wrapped to (-pi, pi], the same shape and rates
+        q2, qd2 = (np.array(v).ravel() for v in f["q_from_xi"](xi, xid, m.p))
+        assert np.all(q2[0::2] >= 0) and np.all(np.abs(q2[1::2]) <= math.pi)
+        assert_close(m.fk(q2), m.fk(q), EXACT, "fk(q(xi))")
+        assert_close(_xi(m, q2, qd2)[1], xid, 1e-10, "rates back")
+        flip = q[0::2] < 0  # theta < 0 is theta > 0 in the opposite plane
+        assert np.allclose(q2[0::2], np.abs(q[0::2]), rtol=EXACT)
+        assert np.allclose(qd2[0::2], np.where(flip, -qd[0::2], qd[0::2]), rtol=1e-10)
+
+
+def test_straight_section_conversion_convention(model2):
+    # xi_i = 0: phi_i = 0 and phid_i = 0 (Phi_i = Phi_{i-1}); thetad_i is the rate along
+    # the previous bending plane.
+    f, p = model2.functions, model2.p
+    xi = np.array([0.3 * math.cos(0.5), 0.3 * math.sin(0.5), 0.0, 0.0])
+    xid = np.array([0.1, -0.2, 0.4 * math.cos(0.5), 0.4 * math.sin(0.5)])
+    q, qd = (np.array(v).ravel() for v in f["q_from_xi"](xi, xid, p))
+    assert q[3] == 0.0 and qd[3] == 0.0
+    assert np.isclose(q[1], 0.5) and np.isclose(qd[2], 0.4)
+    q, qd = (np.array(v).ravel() for v in f["q_from_xi"](np.zeros(4), np.zeros(4), p))
+    assert np.array_equal(q, np.zeros(4)) and np.array_equal(qd, np.zeros(4))

@@ -10,7 +10,16 @@ INPUTS = {"fk": ["q", "p"], "jacobian": ["q", "p"], "jacobian_dot": ["q", "qd", 
           "mass_matrix": ["q", "p"], "coriolis_matrix": ["q", "qd", "p"], "gravity": ["q", "p"],
           "kinetic_energy": ["q", "qd", "p"], "potential_energy": ["q", "p"],
           "forward_dynamics": ["q", "qd", "tau", "f_ext", "p"],
-          "inverse_dynamics": ["q", "qd", "qdd", "f_ext", "p"], "default_params": []}
+          "inverse_dynamics": ["q", "qd", "qdd", "f_ext", "p"], "default_params": [],
+          "coriolis": ["q", "qd", "p"], "backbone": ["q", "sigma", "p"],
+          "xi_from_q": ["q", "qd", "p"], "q_from_xi": ["xi", "xid", "p"], "xi_jacobian": ["q", "p"],
+          "fk_xi": ["xi", "p"], "jacobian_xi": ["xi", "p"], "jacobian_dot_xi": ["xi", "xid", "p"],
+          "tendon_lengths_xi": ["xi", "p"], "mass_matrix_xi": ["xi", "p"],
+          "coriolis_matrix_xi": ["xi", "xid", "p"], "coriolis_xi": ["xi", "xid", "p"],
+          "gravity_xi": ["xi", "p"], "kinetic_energy_xi": ["xi", "xid", "p"],
+          "potential_energy_xi": ["xi", "p"],
+          "forward_dynamics_xi": ["xi", "xid", "tau", "f_ext", "p"],
+          "inverse_dynamics_xi": ["xi", "xid", "xidd", "f_ext", "p"]}
 
 
 @pytest.mark.parametrize("n", [1, 3])
@@ -21,9 +30,11 @@ def test_functions_and_input_names(n):
         assert f.name_in() == inputs, name
         for i, arg in enumerate(inputs):
             size = {"q": 2 * n, "qd": 2 * n, "qdd": 2 * n, "tau": 2 * n, "x": 3 * n,
+                    "xi": 2 * n, "xid": 2 * n, "xidd": 2 * n, "sigma": n,
                     "f_ext": 3 * n, "f_tendon": 3 * n, "p": n_params(n)}[arg]
             assert f.numel_in(i) == size, (name, arg)
     assert np.array_equal(np.array(model.functions["default_params"]()["p"]).ravel(), model.p)
+    assert set(model.functions) == set(INPUTS)
 
 
 def test_model_is_immutable_data(model2):
