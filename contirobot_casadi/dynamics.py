@@ -161,7 +161,7 @@ def rotational_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSam
         a_sums = [ca.SX(0)] * 7
         b_sums = [ca.SX(0)] * 6
         for sig, a, c in rotary_samples(pv, samples, i):
-            sinc_u, f, g, cos_u = kin.even_factors(sig * sig * t2)
+            sinc_u, f, g, cos_u = kin.even_factors(t2, sig)
             h = 1.0 - sig * sig * t2 * g
             terms_a = (1.0, sig * h, sig ** 3 * g, sig ** 2 * f, sig ** 2 * h * h,
                        2 * sig ** 4 * h * g + sig ** 6 * g * g * t2, sig ** 4 * f * f)

@@ -66,25 +66,27 @@ def arc_factors(u: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     return versine, sinc_u, cos_u, sin_u
 
 
-def even_factors(u2: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """``sin(u)/u``, ``(1 - cos u)/u^2``, ``(u - sin u)/u^3`` and ``cos u`` as functions of ``u^2``.
+def even_factors(t2: ca.SX, sigma: float = 1.0) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``sin(u)/u``, ``(1 - cos u)/u^2``, ``(u - sin u)/u^3`` and ``cos u`` at ``u = sigma theta``.
 
-    All four are even in ``u``, so they are analytic functions of ``u2 = u^2 >= 0``: the
-    regular coordinates use them without a square root at ``u = 0``.  Below
-    :data:`SERIES_THRESHOLD` they are Taylor series in ``u2`` (the third has no accurate
-    closed form there: ``u - sin u`` cancels), and the closed form gets a safe argument
-    (CasADi's ``if_else`` evaluates both branches).
+    All four are even in ``u``, so they are analytic functions of ``t2 = theta^2 >= 0``:
+    the regular coordinates use them without a square root at ``theta = 0``.  Below
+    :data:`SERIES_THRESHOLD` they are Taylor series in ``u^2 = sigma^2 t2`` (the third has
+    no accurate closed form there: ``u - sin u`` cancels).  The closed form gets a safe
+    argument (CasADi's ``if_else`` evaluates both branches): ``theta`` is taken as
+    ``sqrt(t2)`` only where ``t2 >= SERIES_THRESHOLD^2``, which holds wherever
+    ``u >= SERIES_THRESHOLD`` since ``sigma <= 1``, and is the same expression for every
+    ``sigma`` (one square root per section).
     """
+    u2 = sigma * sigma * t2
     small = u2 < SERIES_THRESHOLD ** 2
-    u = ca.sqrt(ca.if_else(small, 1.0, u2))
+    u = sigma * ca.sqrt(ca.if_else(t2 < SERIES_THRESHOLD ** 2, 1.0, t2))
     sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
     sin_u = 2.0 * sh * ch
-    cos_closed = 1.0 - 2.0 * sh * sh
     sinc_u = ca.if_else(small, _series_u2(u2, 1), sin_u / u)
     vers2 = ca.if_else(small, _series_u2(u2, 2), 2.0 * sh * sh / (u * u))
     third = ca.if_else(small, _series_u2(u2, 3), (u - sin_u) / (u * u * u))
-    cos_u = ca.if_else(small, 1.0 - u2 * _series_u2(u2, 2), cos_closed)
-    return sinc_u, vers2, third, cos_u
+    return sinc_u, vers2, third, 1.0 - u2 * vers2
 
 
 def _series_u2(u2: ca.SX, first_factorial: int) -> ca.SX:
@@ -219,7 +221,7 @@ def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
     """
     x, y = xi_i[0], xi_i[1]
     t2 = x * x + y * y
-    sinc_u, vers2, _, cos_u = even_factors(sigma * sigma * t2)
+    sinc_u, vers2, _, _ = even_factors(t2, sigma)
     v = sigma * ca.vertcat(-y, x, 0)
     kx = _skew(v)
     rot = ca.SX.eye(3) + sinc_u * kx + vers2 * ca.mtimes(kx, kx)

@@ -1,3 +1,4 @@
+import itertools
 import math
 
 import numpy as np
@@ -168,17 +169,19 @@ def test_even_factors_match_closed_forms():
 
     from contirobot_casadi.kinematics import SERIES_THRESHOLD, even_factors
 
-    u2 = ca.SX.sym("u2")
-    fn = ca.Function("f", [u2], list(even_factors(u2)))
-    for u in [1e-4, 0.05, 0.9 * SERIES_THRESHOLD, 1.1 * SERIES_THRESHOLD, 0.7, 2.0, 3.0]:
+    t2 = ca.SX.sym("t2")
+    fns = {sig: ca.Function("f", [t2], list(even_factors(t2, sig))) for sig in (1.0, 0.3)}
+    for u, sig in itertools.product([1e-4, 0.05, 0.9 * SERIES_THRESHOLD, 1.1 * SERIES_THRESHOLD,
+                                     0.7, 2.0, 3.0], (1.0, 0.3)):
+        fn = lambda v: fns[sig]((v / sig) ** 2)  # noqa: E731
         ul = np.longdouble(u)
         expect = [np.sin(ul) / ul, 2 * np.sin(ul / 2) ** 2 / ul ** 2,
                   (ul - np.sin(ul)) / ul ** 3, np.cos(ul)]
-        got = [float(v) for v in fn(u * u)]
+        got = [float(v) for v in fn(u)]
         keep = slice(None) if u >= 0.05 else [0, 1, 3]
         assert np.allclose(np.array(got)[keep], np.array([float(e) for e in expect])[keep],
                            rtol=1e-13, atol=0), u
-    assert [float(v) for v in fn(0.0)] == [1.0, 0.5, 1 / 6, 1.0]
+    assert [float(v) for v in fns[1.0](0.0)] == [1.0, 0.5, 1 / 6, 1.0]
 
 
 def test_regular_positions_equal_paper_positions(model_n, rng):
