@@ -29,13 +29,18 @@ from .model import Model
 class ControlContext:
     """Symbolic quantities a control law may use (computed once, on demand).
 
+    The closed loop (:func:`contirobot_casadi.loop.build_loop`) integrates in the regular
+    coordinates ``xi`` (``coordinates="regular"``): then ``q``, ``qd`` hold ``xi``,
+    ``xid``, and ``J``, ``M``, ``C_qd``, ``G`` and the ``tau`` a law returns are those of
+    ``xi``.  Task-space laws are the same in either coordinates.
+
     Attributes
     ----------
     model : Model
     t : SX
         Time [s].
     q, qd : SX (2n,)
-        Configuration [rad] and its rate [rad/s].
+        Configuration [rad] and its rate [rad/s], in :attr:`coordinates`.
     z : SX
         The controller's own state.
     p : SX
@@ -46,6 +51,8 @@ class ControlContext:
         The environment's walls (symbolic ``k_e`` [N/m] and ``x_e(t)`` [m]).
     x_d : SX (3n,)
         Desired task-space position [m].
+    coordinates : {"paper", "regular"}
+        Whether ``q`` is the paper's ``(theta, phi)`` or the regular ``xi``.
     """
 
     model: Model
@@ -57,8 +64,11 @@ class ControlContext:
     f_ext: ca.SX
     walls: list
     x_d: ca.SX
+    coordinates: str = "paper"
 
     def _f(self, name: str, *args: ca.SX) -> ca.SX:
+        if self.coordinates == "regular":
+            name = f"{name}_xi"
         return self.model.functions[name](*args, self.p)
 
     @cached_property

@@ -192,11 +192,6 @@ def tendon_lengths(q: ca.SX, pv: SymbolicParams) -> ca.SX:
 
 
 # ----------------------------------------------------------------- regular coordinates
-def _skew(v: ca.SX) -> ca.SX:
-    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]),
-                      ca.horzcat(-v[1], v[0], 0))
-
-
 def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
                          ) -> tuple[ca.SX, ca.SX]:
     """Physical rotation and position of arc fraction ``sigma`` of a section, from ``xi_i``.
@@ -221,10 +216,13 @@ def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
     """
     x, y = xi_i[0], xi_i[1]
     t2 = x * x + y * y
-    sinc_u, vers2, _, _ = even_factors(t2, sigma)
-    v = sigma * ca.vertcat(-y, x, 0)
-    kx = _skew(v)
-    rot = ca.SX.eye(3) + sinc_u * kx + vers2 * ca.mtimes(kx, kx)
+    sinc_u, vers2, _, cos_u = even_factors(t2, sigma)
+    # [v]x^2 = v v^T - u^2 I, so R = cos u I + sinc(u) [v]x + f(u) v v^T, entry by entry
+    sx, sy = sigma * x, sigma * y
+    fxy = -vers2 * sx * sy
+    rot = ca.vertcat(ca.horzcat(cos_u + vers2 * sy * sy, fxy, sinc_u * sx),
+                     ca.horzcat(fxy, cos_u + vers2 * sx * sx, sinc_u * sy),
+                     ca.horzcat(-sinc_u * sx, -sinc_u * sy, cos_u))
     pos = length * sigma * ca.vertcat(sigma * vers2 * x, sigma * vers2 * y, sinc_u)
     return rot, pos
 

@@ -4,6 +4,11 @@ A :class:`ClosedLoop` is built once per structure (:func:`build_loop`); gains,
 wall positions and stiffnesses, the reference and the robot's physical
 parameters are its runtime parameter vector ``P``, so none of them needs a
 rebuild.  :mod:`contirobot_casadi.simulation` compiles and steps it.
+
+The loop integrates the robot in the regular coordinates ``xi`` (docs/MODEL.md), where
+the dynamics are analytic at the straight pose: its state is ``s = [xi; xid; z]``.
+:meth:`ClosedLoop.initial_state` takes the paper's ``(q0, qd0)``, and
+:meth:`ClosedLoop.to_paper` converts logged states and torques back.
 """
 
 from __future__ import annotations
@@ -75,7 +80,8 @@ class ClosedLoop:
     functions : Mapping[str, casadi.Function]
         ``rhs(t, s, u, P)`` (continuous closed loop, ``u`` an unused scalar),
         ``plant(t, s_plant, tau, P)``, ``control(t, s, P) -> (tau, zdot)`` and
-        ``outputs(t, s, P) -> (x, x_d, f_ext, tau)``.  ``s = [q; qd; z]``.
+        ``outputs(t, s, P) -> (x, x_d, f_ext, tau)``.  ``s = [xi; xid; z]`` and ``tau``
+        is the generalised force of ``xi`` (:meth:`to_paper` maps it to ``q``).
     """
 
     model: Model
@@ -101,10 +107,69 @@ class ClosedLoop:
                                *[gains[k].ravel() for k in gains]])
 
     def initial_state(self, q0: Sequence[float], qd0: Sequence[float] | None = None) -> np.ndarray:
-        """``s0 = [q0; qd0; z0]``."""
+        """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``."""
         q = as_vector("q0", q0, self.model.nq)
         qd = np.zeros(self.model.nq) if qd0 is None else as_vector("qd0", qd0, self.model.nq)
-        return np.concatenate([q, qd, self.controller.initial_state()])
+        xi, xid = self.model.functions["xi_from_q"](q, qd, self.model.p)
+        return np.concatenate([np.array(xi).ravel(), np.array(xid).ravel(),
+                               self.controller.initial_state()])
+
+    def to_paper(self, states: np.ndarray, outputs: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Logged rows ``[xi; xid; z]`` (N, ns) as ``[q; qd; z]``, and ``tau`` in the outputs.
+
+        ``q`` is continuous in time: the first row has ``theta_i >= 0`` (a section straight
+        from the start takes the previous section's plane, ``phi_i = 0``); after it, each
+        section keeps the bending plane ``Phi_i`` (mod pi) closest to the previous row's,
+        so a section that swings through straight in one plane changes the sign of
+        ``theta_i``, as an integration in ``(theta, phi)`` would.  While a section is
+        exactly straight it keeps its last plane, with ``phid_i = 0`` relative to it.
+        ``outputs`` (N, 3 * 3n + 2n), rows ``(x, x_d, f_ext, tau)``, gets
+        ``tau_q = (dxi/dq)^T tau_xi`` at that ``q`` (``tau_Phi_i = theta_i e_t . tau_xi``).
+        """
+        nq, n = self.model.nq, self.model.n_sections
+        s = np.array(states, dtype=float, ndmin=2)
+        xi, xid = s[:, :nq], s[:, nq:2 * nq]
+        x, y, xd, yd = xi[:, 0::2], xi[:, 1::2], xid[:, 0::2], xid[:, 1::2]
+        straight = (x == 0) & (y == 0)
+        # the line of the bending plane, mod pi, carried over straight rows, then unwrapped
+        line = np.where(straight, np.nan, np.arctan2(y, x))
+        big_phi = np.empty_like(line)
+        for i in range(n):
+            col = line[:, i]
+            # rows straight from the start take the previous section's plane (phi_i = 0)
+            seed = col[0] if not np.isnan(col[0]) else (big_phi[0, i - 1] if i else 0.0)
+            idx = np.maximum.accumulate(np.where(np.isnan(col), -1, np.arange(col.size)))
+            filled = np.concatenate([[seed], np.where(idx < 0, seed, col[np.maximum(idx, 0)])])
+            big_phi[:, i] = np.unwrap(filled, period=np.pi)[1:]
+        c, sn = np.cos(big_phi), np.sin(big_phi)
+        theta = c * x + sn * y
+        thetad = c * xd + sn * yd
+        t_safe = np.where(straight, 1.0, theta)
+        tang = -sn * xd + c * yd
+        big_phid = np.where(straight, np.nan, tang / t_safe)
+        for i in range(n):  # a straight section turns with the previous one: phid_i = 0
+            prev = big_phid[:, i - 1] if i else np.zeros(len(s))
+            big_phid[:, i] = np.where(straight[:, i], prev, big_phid[:, i])
+        lead = np.zeros((len(s), 1))
+        phi = np.diff(np.hstack([lead, big_phi]), axis=1)
+        phid = np.diff(np.hstack([lead, big_phid]), axis=1)
+        q = np.empty((len(s), nq))
+        qd = np.empty((len(s), nq))
+        q[:, 0::2], q[:, 1::2], qd[:, 0::2], qd[:, 1::2] = theta, phi, thetad, phid
+        out_s = np.hstack([q, qd, s[:, 2 * nq:]])
+        if outputs is None:
+            return out_s, None
+        y_out = np.array(outputs, dtype=float, ndmin=2).copy()
+        nx = self.model.nx
+        tau = y_out[:, 3 * nx:3 * nx + nq]
+        t_theta = c * tau[:, 0::2] + sn * tau[:, 1::2]
+        t_big_phi = theta * (-sn * tau[:, 0::2] + c * tau[:, 1::2])
+        tau_q = np.empty_like(tau)
+        tau_q[:, 0::2] = t_theta
+        tau_q[:, 1::2] = np.cumsum(t_big_phi[:, ::-1], axis=1)[:, ::-1]  # sum over i >= j
+        y_out[:, 3 * nx:3 * nx + nq] = tau_q
+        return out_s, y_out
 
     def structure_digest(self) -> str:
         """Hash of what the generated code depends on (not the runtime values)."""
@@ -161,26 +226,26 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
 
     t = ca.SX.sym("t")
     s = ca.SX.sym("s", 2 * nq + nz)
-    q, qd, z = s[:nq], s[nq:2 * nq], s[2 * nq:]
+    xi, xid, z = s[:nq], s[nq:2 * nq], s[2 * nq:]
     sizes = [model.np, n_env, 2 * nq + nx] + [gains[k].size for k in gains]
     prm = ca.SX.sym("P", int(sum(sizes)))
     parts = ca.vertsplit(prm, list(np.concatenate([[0], np.cumsum(sizes)]).astype(int)))
     p, env_p, ref_p = parts[0], parts[1], parts[2]
     g_sym = dict(zip(gains, parts[3:]))
 
-    f_fun = model.functions["fk"]
+    f_fun = model.functions["fk_xi"]
     q_path = ref_p[:nq] + ref_p[nq:2 * nq] * t
-    x_d = f_fun(q_path, p) + ref_p[2 * nq:]
-    x = f_fun(q, p)
+    x_d = model.functions["fk"](q_path, p) + ref_p[2 * nq:]
+    x = f_fun(xi, p)
     f_ext = environment.force(x, t, env_p)
-    ctx = ControlContext(model=model, t=t, q=q, qd=qd, z=z, p=p, f_ext=f_ext,
-                         walls=environment.symbolic(env_p, t), x_d=x_d)
+    ctx = ControlContext(model=model, t=t, q=xi, qd=xid, z=z, p=p, f_ext=f_ext,
+                         walls=environment.symbolic(env_p, t), x_d=x_d, coordinates="regular")
     tau, zdot = controller.law(ctx, g_sym, x_d)
     if zdot.numel() != nz:
         raise ValueError(f"{type(controller).__name__}.law returned {zdot.numel()} state "
                          f"derivatives for {nz} states")
-    fd = model.functions["forward_dynamics"]
-    qdd = fd(q, qd, tau, f_ext, p)
+    fd = model.functions["forward_dynamics_xi"]
+    xidd = fd(xi, xid, tau, f_ext, p)
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
@@ -195,7 +260,7 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         return ca.Function(name, ins, [ca.cse(o) for o in outs], names_in, names_out)
 
     fns = {
-        "rhs": fn("rhs", [t, s, empty, prm], [ca.vertcat(qd, qdd, zdot)],
+        "rhs": fn("rhs", [t, s, empty, prm], [ca.vertcat(xid, xidd, zdot)],
                   ["t", "s", "u", "P"], ["sdot"]),
         "plant": fn("plant", [t, sp, tau_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
                     ["t", "s", "u", "P"], ["sdot"]),

@@ -96,7 +96,7 @@ class SimulationDiverged(RuntimeError):
 def result_from_log(loop, ts: np.ndarray, y: np.ndarray) -> SimResult:  # noqa: ANN001 - ClosedLoop
     """A :class:`SimResult` from logged ``[t; s]`` rows ``ts`` and output rows ``y``."""
     nq, nx = loop.model.nq, loop.model.nx
-    s = ts[:, 1:]
+    s, y = loop.to_paper(ts[:, 1:], y)  # the loop integrates xi; results are in (theta, phi)
     cuts = np.cumsum([nx, nx, nx])
     x, x_d, f_ext, tau = np.split(y, cuts, axis=1)
     return SimResult(t=ts[:, 0], q=s[:, :nq], qd=s[:, nq:2 * nq], z=s[:, 2 * nq:], x=x,

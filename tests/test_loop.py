@@ -1,0 +1,78 @@
+"""The symbolic closed loop: integration in the regular coordinates, conversions at its edges,
+and runs of every controller from the straight pose."""
+import math
+
+import numpy as np
+import pytest
+from tolerances import EXACT, assert_close
+
+from contirobot_casadi.experiments import run_experiment, setup
+
+
+@pytest.fixture(scope="module")
+def loop_b():
+    return setup("B", "admittance")[1]
+
+
+def test_initial_state_is_regular(loop_b):
+    # s0 = [xi0; xid0; z0]: xi_i = theta_i (cos Phi_i, sin Phi_i), xid = A qd0.
+    q0 = np.array([0.3, 0.4, 0.5, -0.2])
+    qd0 = np.array([0.1, -0.2, 0.3, 0.4])
+    s0 = loop_b.initial_state(q0, qd0)
+    big_phi = np.cumsum(q0[1::2])
+    assert_close(s0[:4], [0.3 * math.cos(0.4), 0.3 * math.sin(0.4),
+                          0.5 * math.cos(0.2), 0.5 * math.sin(0.2)], EXACT, "xi0")
+    # xid by hand: thetad e_r + theta Phid e_t
+    big_phid = np.cumsum(qd0[1::2])
+    xid = np.ravel([[qd0[2 * i] * math.cos(big_phi[i])
+                     - q0[2 * i] * big_phid[i] * math.sin(big_phi[i]),
+                     qd0[2 * i] * math.sin(big_phi[i])
+                     + q0[2 * i] * big_phid[i] * math.cos(big_phi[i])] for i in range(2)])
+    assert_close(s0[4:8], xid, EXACT, "xid0")
+    assert np.array_equal(s0[8:], loop_b.controller.initial_state())
+    back, _ = loop_b.to_paper(s0[None, :])
+    assert_close(back[0, :4], q0, EXACT, "q back")
+    assert_close(back[0, 4:8], qd0, 1e-12, "qd back")
+
+
+def test_to_paper_is_continuous_through_straight(loop_b):
+    # One section swings through straight in a fixed plane (the line at 0.7 rad) while the
+    # other stays straight: it starts bent toward 0.7 - pi with theta > 0, then theta
+    # changes sign, phi stays put, nothing jumps.
+    t = np.linspace(-1.0, 1.0, 21)  # t = 0 is exactly straight
+    nz = loop_b.controller.n_states
+    s = np.zeros((t.size, 8 + nz))
+    s[:, 0], s[:, 1] = 0.3 * t * math.cos(0.7), 0.3 * t * math.sin(0.7)
+    s[:, 4], s[:, 5] = 0.3 * math.cos(0.7), 0.3 * math.sin(0.7)
+    tau_xi = np.array([1e-3, 2e-3, -1e-3, 5e-4])
+    y = np.zeros((t.size, 3 * 6 + 4))
+    y[:, 18:] = tau_xi
+    q, y2 = loop_b.to_paper(s, y)
+    assert q[0, 0] > 0 and q[-1, 0] < 0  # theta >= 0 on the first row, then continuous
+    assert_close(q[:, 0], -0.3 * t, EXACT, "theta_1")
+    assert_close(q[:, 1], np.full(t.size, 0.7 - math.pi), EXACT, "phi_1")
+    assert_close(q[:, 4], np.full(t.size, -0.3), EXACT, "thetad_1")
+    assert np.abs(q[:, 2:4]).max() < 1e-15 and np.abs(q[:, 5]).max() < 1e-14
+    assert np.all(np.abs(q[:, 6:8]) < 1e-15)  # the straight section 2 turns with section 1
+    # tau_q = A(q)^T tau_xi, A = dxi/dq from the model at each q
+    f = loop_b.model.functions
+    for k in (0, 10, 20):
+        a = np.array(f["xi_jacobian"](q[k, :4], loop_b.model.p))
+        assert_close(y2[k, 18:], a.T @ tau_xi, EXACT, f"tau row {k}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment,controller", [
+    ("A", "compliance"), ("A", "impedance"), ("B", "impedance_force"), ("B", "admittance")])
+def test_every_controller_starts_at_the_straight_pose(experiment, controller):
+    # Issue 9: from exactly straight the (theta, phi) model was singular (experiment A's
+    # compliance diverged at t = 0).  In xi the run is finite, and its tip path is the
+    # one from theta = 1e-6 to 1e-6 m.
+    straight = run_experiment(experiment, controller, q0=(0.0, 0.0, 0.0, 0.0), duration=1.5)
+    near = run_experiment(experiment, controller, q0=(1e-6, 0.0, 1e-6, 0.0), duration=1.5)
+    for res in (straight, near):
+        assert np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.q))
+        assert np.all(np.isfinite(res.tau))
+    assert np.ptp(straight.x[:, 3]) > 1e-3  # it really moves
+    assert np.abs(straight.x[:, 3:] - near.x[:, 3:]).max() <= 1e-6
+    assert np.array_equal(straight.q[0], np.zeros(4))
