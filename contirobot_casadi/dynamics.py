@@ -56,6 +56,79 @@ def _point(q: ca.SX, pv: SymbolicParams, frames, i: int, frac: float) -> ca.SX:
     return kin.point_on_section(q, pv, i, frac * pv.section(i).length, frames)
 
 
+class Chain:
+    """Derivatives with respect to ``xi`` of expressions built on a :class:`kin.FactorTable`.
+
+    An expression ``e(xi, F, F1)`` with ``F = F(t2_i)`` the factors of section ``i``
+    (``t2_i = |xi_i|^2``) and ``F1 = dF/dt2``, ``F2 = d^2F/dt2^2``: its total derivative
+    along ``v`` is ``de/dxi v + de/dF (F1 2 xi_i . v_i) + de/dF1 (F2 2 xi_i . v_i)``.
+    That is two derivatives at most (``F2`` is not differentiated again), which is what
+    ``M`` (one) and ``C xid`` (two) need; :meth:`finalize` puts the factors' values in,
+    after which the expressions are ordinary functions of ``xi`` for any further
+    differentiation (the integrators' Jacobians).
+    """
+
+    def __init__(self, xi: ca.SX, table: kin.FactorTable) -> None:
+        self.xi, self.table = xi, table
+        m = len(table.entries)
+        self.f0 = ca.vertcat(*[e[2] for e in table.entries]) if m else ca.SX(0, 1)
+        self.f1 = ca.SX.sym("arc_d1", 3 * m)
+        self.f2 = ca.SX.sym("arc_d2", 3 * m)
+        self._args = ca.vertcat(xi, self.f0, self.f1)
+
+    def _t2_rate(self, v: ca.SX) -> ca.SX:
+        """``d t2 / dt`` of every factor entry (3 per entry) along ``v``."""
+        rates = []
+        for i, _, _, _ in self.table.entries:
+            rate = 2.0 * ca.dot(self.xi[2 * i:2 * i + 2], v[2 * i:2 * i + 2])
+            rates += [rate] * 3
+        return ca.vertcat(*rates) if rates else ca.SX(0, 1)
+
+    def jtimes(self, expr: ca.SX, v: ca.SX) -> ca.SX:
+        """Total directional derivative of ``expr`` along ``v`` (xi-rate)."""
+        rate = self._t2_rate(v)
+        return ca.jtimes(expr, self._args, ca.vertcat(v, self.f1 * rate, self.f2 * rate))
+
+    def jacobian(self, expr: ca.SX) -> ca.SX:
+        """Total Jacobian ``d expr / d xi``."""
+        nq = self.xi.numel()
+        cols = [self.jtimes(expr, ca.DM(np.eye(nq)[:, j])) for j in range(nq)]
+        return ca.horzcat(*[ca.vec(c) for c in cols])
+
+    def gradient(self, scalar: ca.SX) -> ca.SX:
+        """Total gradient (2n,) of a scalar."""
+        g = ca.gradient(scalar, self._args)
+        nq = self.xi.numel()
+        out = g[:nq]
+        for k, (i, _, _, _) in enumerate(self.table.entries):
+            for c in range(3):
+                w = g[nq + 3 * k + c] * self.f1[3 * k + c] \
+                    + g[nq + 3 * len(self.table.entries) + 3 * k + c] * self.f2[3 * k + c]
+                out[2 * i:2 * i + 2] += 2.0 * w * self.xi[2 * i:2 * i + 2]
+        return out
+
+    def finalize(self, expr: ca.SX) -> ca.SX:
+        """``expr`` with the factors and their derivatives in terms of ``xi``.
+
+        With ``F = (c_1, c_2, c_3)`` of :func:`kin.even_family` at ``u^2 = sigma^2 t2``:
+        ``dc_k/dt2 = sigma^2 (k c_{k+2} - c_{k+1})/2`` and, once more,
+        ``d^2c_k/dt2^2 = sigma^4 (k (k+2) c_{k+4} - (2k+1) c_{k+3} + c_{k+2})/4``.
+        """
+        if not self.table.entries:
+            return expr
+        vals, d1, d2 = [], [], []
+        for _, sig, _, t2 in self.table.entries:
+            c = [None] + kin.even_family(t2, sig, 7)  # c[k] = c_k
+            s2 = sig * sig
+            for k in (1, 2, 3):
+                vals.append(c[k])
+                d1.append(0.5 * s2 * (k * c[k + 2] - c[k + 1]))
+                d2.append(0.25 * s2 * s2 * (k * (k + 2) * c[k + 4] - (2 * k + 1) * c[k + 3]
+                                            + c[k + 2]))
+        return ca.substitute(expr, ca.vertcat(self.f0, self.f1, self.f2),
+                             ca.vertcat(*vals, *d1, *d2))
+
+
 @dataclass(frozen=True)
 class LumpedInertia:
     """The robot's translational inertia as weighted points, in the regular coordinates.
@@ -79,6 +152,9 @@ class LumpedInertia:
         ``(w, L_ij)``: the sliding secondary backbones.
     frames : tuple of (SX, SX)
         Physical frames ``(R, o)`` at the base and at the end of every section.
+    chain : Chain
+        How to differentiate all of these with respect to ``xi`` (they are built on a
+        :class:`kinematics.FactorTable`); every public function here finalizes its result.
     """
 
     points: tuple
@@ -86,11 +162,13 @@ class LumpedInertia:
     section_points: tuple = ()
     tendons: tuple = ()
     frames: tuple = ()
+    chain: Chain | None = None
 
 
 def lumped_inertia(xi: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> LumpedInertia:
     """Quadrature nodes, disks and tendons of every section as a :class:`LumpedInertia`."""
-    frames = kin.xi_frames(xi, pv)
+    table = kin.FactorTable()
+    frames = kin.xi_frames(xi, pv, table)
     lengths = kin.xi_tendon_lengths(xi, pv)
     pts, grav, per_section, tendons = [], [], [], []
     for i in range(pv.n_sections):
@@ -98,9 +176,10 @@ def lumped_inertia(xi: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> Lumped
         length = sec.length
         rho_a = sec.density * sec.backbone_area
         masses = [(N_BACKBONES * rho_a * w * length,
-                   kin.xi_point_on_section(xi, pv, i, float(frac), frames))
+                   kin.xi_point_on_section(xi, pv, i, float(frac), frames, table))
                   for frac, w in zip(samples.quad_s[i], samples.quad_w[i])]
-        masses += [(sec.disk_mass, kin.xi_point_on_section(xi, pv, i, float(frac), frames))
+        masses += [(sec.disk_mass,
+                    kin.xi_point_on_section(xi, pv, i, float(frac), frames, table))
                    for frac in samples.disk_s[i]]
         per_section.append(tuple(masses))
         pts += masses
@@ -109,9 +188,14 @@ def lumped_inertia(xi: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> Lumped
         slides = [(rho_a * length, lengths[3 * i + j]) for j in range(3)]
         tendons += slides
         pts += slides
+    # Every factor the rotational energy needs is one of these (same arc fractions).
+    for i in range(pv.n_sections):
+        x, y = xi[2 * i], xi[2 * i + 1]
+        for sig, _, _ in rotary_samples(pv, samples, i):
+            table.factors(i, sig, x * x + y * y)
     return LumpedInertia(points=tuple(pts), gravity_points=tuple(grav),
                          section_points=tuple(per_section), tendons=tuple(tendons),
-                         frames=tuple(frames))
+                         frames=tuple(frames), chain=Chain(xi, table))
 
 
 def rotary_samples(pv: SymbolicParams, samples: ArcSamples, i: int) -> list[tuple]:
@@ -121,7 +205,8 @@ def rotary_samples(pv: SymbolicParams, samples: ArcSamples, i: int) -> list[tupl
     A body of inertia ``diag(a, a, a + c)`` in its physical frame has the rotational
     energy ``1/2 (a |omega|^2 + c (omega . t)^2)``, ``t`` its axis.  Backbone
     cross-sections: ``a = c = n_b rho I_a w_k L`` (polar moment ``2 I_a``); disks
-    ``a = I_D``, ``c = I_p - I_D``.
+    ``a = I_D``, ``c = I_p - I_D``.  (The reference for tests; :func:`_rotary_sums`
+    groups the same bodies.)
     """
     sec = pv.section(i)
     a_line = N_BACKBONES * sec.density * sec.backbone_second_moment * sec.length
@@ -132,8 +217,74 @@ def rotary_samples(pv: SymbolicParams, samples: ArcSamples, i: int) -> list[tupl
     return out
 
 
-def rotational_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples
-                      ) -> ca.SX:
+def _rotary_sums(pv: SymbolicParams, samples: ArcSamples, i: int, t2: ca.SX,
+                 table: kin.FactorTable | None) -> list[ca.SX]:
+    """The 13 per-section sums ``A_0..A_6, B_0..B_5`` of :func:`rotational_energy`.
+
+    The bodies come in two groups of common ``(a, c)`` up to a numeric weight (the
+    backbone's Gauss nodes, the disks), so each distinct term is summed once per group
+    with numeric weights and scaled once.
+    """
+    sec = pv.section(i)
+    a_line = N_BACKBONES * sec.density * sec.backbone_second_moment * sec.length
+    groups = [(a_line, a_line, list(zip(samples.quad_s[i], samples.quad_w[i]))),
+              (sec.disk_inertia, sec.disk_polar_inertia - sec.disk_inertia,
+               [(frac, 1.0) for frac in samples.disk_s[i]])]
+    a_sums = [ca.SX(0)] * 7
+    b_sums = [ca.SX(0)] * 6
+    for a, c, bodies in groups:
+        if not bodies:
+            continue
+        inner = [ca.SX(0)] * 11
+        for sig, wt in bodies:
+            sig, wt = float(sig), float(wt)
+            sinc_u, f, g, cos_u = kin.even_factors(t2, sig) if table is None \
+                else table.factors(i, sig, t2)
+            # 1 - u^2 g = sinc(u)
+            terms = (1.0, sig * sinc_u, sig ** 3 * g, sig ** 2 * f, sig ** 2 * sinc_u * sinc_u,
+                     2 * sig ** 4 * sinc_u * g + sig ** 6 * g * g * t2, sig ** 4 * f * f,
+                     cos_u * cos_u, sig * sinc_u * cos_u, sig ** 2 * f * cos_u,
+                     sig ** 3 * f * sinc_u)
+            inner = [acc + wt * term for acc, term in zip(inner, terms)]
+        a_sums = [acc + a * inner[j] for j, acc in enumerate(a_sums)]
+        b_sums = [acc + c * inner[j] for j, acc in zip((7, 8, 4, 9, 10, 6), b_sums)]
+    return a_sums + b_sums
+
+
+def _rotary_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, sums: list, ends: list
+                   ) -> ca.SX:
+    """:func:`rotational_energy` from the per-section sums and end factors ``(f, g)``."""
+    energy = ca.SX(0)
+    omega = ca.SX.zeros(3)  # angular velocity of section i's base frame, in that frame
+    for i in range(pv.n_sections):
+        x, y = xi[2 * i], xi[2 * i + 1]
+        xd, yd = xid[2 * i], xid[2 * i + 1]
+        t2 = x * x + y * y
+        a0, a1, a2, a3, a4, a5, a6, b0, b1, b2, b3, b4, b5 = sums[i]
+        w = ca.vertcat(-yd, xd, 0)
+        k = ca.vertcat(-y, x, 0)
+        d = x * xd + y * yd
+        m = x * yd - y * xd
+        om_z = omega[2]
+        rho = x * omega[0] + y * omega[1]
+        energy += 0.5 * (a0 * ca.dot(omega, omega)
+                         + 2.0 * (a1 * ca.dot(omega, w) + a2 * d * ca.dot(omega, k)
+                                  + a3 * m * om_z)
+                         + a4 * (xd * xd + yd * yd) + a5 * d * d + a6 * m * m
+                         + b0 * om_z * om_z + 2.0 * b1 * om_z * rho + b2 * rho * rho
+                         - 2.0 * m * (b3 * om_z + b4 * rho) + b5 * m * m)
+        if i + 1 < pv.n_sections:
+            sinc1, f1, g1 = ends[i]
+            fac = (sinc1, f1, g1, 1.0 - t2 * f1)
+            rot, _ = kin.xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, 1.0, fac)
+            # J_l(k)^T w = w - f k x w + g k x (k x w), k x w = m e_z, k x (k x w) = d k - theta^2 w
+            jt_w = (1.0 - g1 * t2) * w + g1 * d * k - f1 * m * ca.vertcat(0, 0, 1)
+            omega = ca.mtimes(rot.T, omega) + jt_w
+    return energy
+
+
+def rotational_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples,
+                      table: kin.FactorTable | None = None) -> ca.SX:
     """Rotational kinetic energy [J] of every cross-section and disk, from ``(xi, xid)``.
 
     The cross-section at arc fraction ``sigma`` of section ``i`` turns, relative to the
@@ -152,56 +303,59 @@ def rotational_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSam
     angular velocity per body.  ``Omega`` is carried from section to section:
     ``Omega_{i+1} = Q(k_i)^T Omega_i + J_l(k_i)^T w_i``.
     """
-    energy = ca.SX(0)
-    omega = ca.SX.zeros(3)  # angular velocity of section i's base frame, in that frame
+    sums, ends = [], []
     for i in range(pv.n_sections):
-        x, y = xi[2 * i], xi[2 * i + 1]
-        xd, yd = xid[2 * i], xid[2 * i + 1]
-        t2 = x * x + y * y
-        a_sums = [ca.SX(0)] * 7
-        b_sums = [ca.SX(0)] * 6
-        for sig, a, c in rotary_samples(pv, samples, i):
-            sinc_u, f, g, cos_u = kin.even_factors(t2, sig)
-            h = 1.0 - sig * sig * t2 * g
-            terms_a = (1.0, sig * h, sig ** 3 * g, sig ** 2 * f, sig ** 2 * h * h,
-                       2 * sig ** 4 * h * g + sig ** 6 * g * g * t2, sig ** 4 * f * f)
-            terms_b = (cos_u * cos_u, sig * sinc_u * cos_u, sig ** 2 * sinc_u * sinc_u,
-                       sig ** 2 * f * cos_u, sig ** 3 * f * sinc_u, sig ** 4 * f * f)
-            a_sums = [acc + a * term for acc, term in zip(a_sums, terms_a)]
-            b_sums = [acc + c * term for acc, term in zip(b_sums, terms_b)]
-        a0, a1, a2, a3, a4, a5, a6 = a_sums
-        b0, b1, b2, b3, b4, b5 = b_sums
-        w = ca.vertcat(-yd, xd, 0)
-        k = ca.vertcat(-y, x, 0)
-        d = x * xd + y * yd
-        m = x * yd - y * xd
-        om_z = omega[2]
-        rho = x * omega[0] + y * omega[1]
-        energy += 0.5 * (a0 * ca.dot(omega, omega)
-                         + 2.0 * (a1 * ca.dot(omega, w) + a2 * d * ca.dot(omega, k)
-                                  + a3 * m * om_z)
-                         + a4 * (xd * xd + yd * yd) + a5 * d * d + a6 * m * m
-                         + b0 * om_z * om_z + 2.0 * b1 * om_z * rho + b2 * rho * rho
-                         - 2.0 * m * (b3 * om_z + b4 * rho) + b5 * m * m)
-        if i + 1 < pv.n_sections:
-            rot, _ = kin.xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length)
-            _, f1, g1, _ = kin.even_factors(t2)
-            # J_l(k)^T w = w - f k x w + g k x (k x w), k x w = m e_z, k x (k x w) = d k - theta^2 w
-            jt_w = (1.0 - g1 * t2) * w + g1 * d * k - f1 * m * ca.vertcat(0, 0, 1)
-            omega = ca.mtimes(rot.T, omega) + jt_w
-    return energy
+        t2 = xi[2 * i] ** 2 + xi[2 * i + 1] ** 2
+        sums.append(_rotary_sums(pv, samples, i, t2, table))
+        fac = kin.even_factors(t2) if table is None else table.factors(i, 1.0, t2)
+        ends.append(fac[:3])
+    return _rotary_energy(xi, xid, pv, sums, ends)
 
 
-def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples
-                     ) -> tuple[ca.SX, ca.SX]:
+def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples,
+                     lumped: LumpedInertia | None = None) -> tuple[ca.SX, ca.SX]:
     """``(M_rot, C_rot xid)`` of :func:`rotational_energy`: ``d^2 T/d xid^2`` and
-    ``(d^2 T / d xid d xi) xid - dT/dxi`` (the Euler-Lagrange terms, by automatic
-    differentiation of the per-section closed form)."""
-    energy = rotational_energy(xi, xid, pv, samples)
+    ``(d^2 T / d xid d xi) xid - dT/dxi`` (the Euler-Lagrange terms).
+
+    By automatic differentiation of the energy written on symbols for the per-section
+    sums (functions of ``theta_i^2`` only) and the section-end factors, whose derivatives
+    with respect to ``theta^2`` are formed once, by the chain rule through ``lumped``'s
+    factor table.
+    """
+    lumped = lumped_inertia(xi, pv, samples) if lumped is None else lumped
+    chain = lumped.chain
+    n = pv.n_sections
+    sym = ca.SX.sym("rot_sums", 16 * n)  # 13 sums and (sinc, f, g) at the end, per section
+    sums = [[sym[16 * i + j] for j in range(13)] for i in range(n)]
+    ends = [[sym[16 * i + 13 + j] for j in range(3)] for i in range(n)]
+    energy = _rotary_energy(xi, xid, pv, sums, ends)
+    values, slopes = [], []
+    for i in range(n):
+        t2s = ca.SX.sym("t2")
+        x, y = xi[2 * i], xi[2 * i + 1]
+        t2 = x * x + y * y
+        own = ca.vertcat(*_rotary_sums(pv, samples, i, t2s, chain.table),
+                         *chain.table.factors(i, 1.0, t2s)[:3])
+        # d/dt2 = explicit + through the factors (F' = chain.f1 of the same entries)
+        slope = ca.jacobian(own, t2s)
+        fac = ca.vertcat(chain.f0)
+        slope += ca.mtimes(ca.jacobian(own, fac), chain.f1)
+        values.append(ca.substitute(own, t2s, t2))
+        slopes.append(ca.substitute(slope, t2s, t2))
+    values, slopes = ca.vertcat(*values), ca.vertcat(*slopes)
+    rate = ca.vertcat(*[ca.repmat(2.0 * ca.dot(xi[2 * i:2 * i + 2], xid[2 * i:2 * i + 2]), 16, 1)
+                        for i in range(n)])
     grad_v = ca.gradient(energy, xid)
     m_rot = ca.jacobian(grad_v, xid)
-    c_qd = ca.jtimes(grad_v, xi, xid) - ca.gradient(energy, xi)
-    return m_rot, c_qd
+    args = ca.vertcat(xi, sym)
+    dgrad = ca.jtimes(grad_v, args, ca.vertcat(xid, slopes * rate))
+    g_all = ca.gradient(energy, args)
+    g_xi = g_all[:2 * n]
+    for i in range(n):
+        w = ca.dot(g_all[2 * n + 16 * i:2 * n + 16 * (i + 1)], slopes[16 * i:16 * (i + 1)])
+        g_xi[2 * i:2 * i + 2] += 2.0 * w * xi[2 * i:2 * i + 2]
+    out = ca.substitute([m_rot, dgrad - g_xi], [sym], [values])
+    return chain.finalize(out[0]), chain.finalize(out[1])
 
 
 def rotational_coriolis_matrix(xi: ca.SX, xid: ca.SX, m_rot: ca.SX) -> ca.SX:
@@ -220,11 +374,12 @@ def joint_twists(q: ca.SX, lumped: LumpedInertia) -> list[tuple[ca.SX, ca.SX]]:
     """World twist ``(v_j, w_j)`` of every joint: the rigid motion, per unit ``qd_j``, of
     everything beyond the joint's section, ``dx/dq_j = v_j + w_j x x``."""
     twists = []
+    eye = np.eye(q.numel())
     for j in range(q.numel()):
         rot, org = lumped.frames[j // 2 + 1]
-        d_rot = ca.reshape(ca.jacobian(ca.vec(rot), q[j]), 3, 3)
+        d_rot = ca.reshape(lumped.chain.jtimes(ca.vec(rot), ca.DM(eye[:, j])), 3, 3)
         w = _vee(ca.mtimes(d_rot, rot.T))
-        twists.append((ca.jacobian(org, q[j]) - ca.cross(w, org), w))
+        twists.append((lumped.chain.jtimes(org, ca.DM(eye[:, j])) - ca.cross(w, org), w))
     return twists
 
 
@@ -239,17 +394,18 @@ def generalized_forces(q: ca.SX, lumped: LumpedInertia, forces: list[list[ca.SX]
     n = len(lumped.section_points)
     twists = joint_twists(q, lumped)
     out = [ca.SX(0)] * q.numel()
+    eye = np.eye(q.numel())
     force, moment = ca.SX.zeros(3), ca.SX.zeros(3)  # of the points beyond section a
     for a in reversed(range(n)):
         pts = lumped.section_points[a]
         for j in (2 * a, 2 * a + 1):
             v, w = twists[j]
-            own = sum((ca.dot(ca.jacobian(x, q[j]), f) for (_, x), f in zip(pts, forces[a])),
-                      ca.SX(0))
+            own = sum((ca.dot(lumped.chain.jtimes(x, ca.DM(eye[:, j])), f)
+                       for (_, x), f in zip(pts, forces[a])), ca.SX(0))
             out[j] = own + ca.dot(v, force) + ca.dot(w, moment)
         for (_, x), f in zip(pts, forces[a]):
             force, moment = force + f, moment + ca.cross(x, f)
-    return ca.vertcat(*out)
+    return lumped.chain.finalize(ca.vertcat(*out))
 
 
 def mass_matrix_composite(q: ca.SX, lumped: LumpedInertia) -> ca.SX:
@@ -286,7 +442,7 @@ def mass_matrix_composite(q: ca.SX, lumped: LumpedInertia) -> ca.SX:
     for a in range(n):
         pts = lumped.section_points[a]
         own = (2 * a, 2 * a + 1)
-        d = [[ca.jacobian(x, q[j]) for j in own] for _, x in pts]
+        d = [[lumped.chain.jtimes(x, ca.DM(np.eye(nq)[:, j])) for j in own] for _, x in pts]
         for jj, j in enumerate(own):
             lin = sum((w * d[k][jj] for k, (w, _) in enumerate(pts)), ca.SX.zeros(3))
             ang = sum((w * ca.cross(x, d[k][jj]) for k, (w, x) in enumerate(pts)), ca.SX.zeros(3))
@@ -304,25 +460,25 @@ def mass_matrix_composite(q: ca.SX, lumped: LumpedInertia) -> ca.SX:
     for w, length in lumped.tendons:
         g = ca.jacobian(length, q)
         mass += w * ca.mtimes(g.T, g)
-    return mass
+    return lumped.chain.finalize(mass)
 
 
 def mass_matrix_pointwise(q: ca.SX, lumped: LumpedInertia) -> ca.SX:
     """``sum_k w_k J_k^T J_k`` point by point (O(n^3)): the reference for tests."""
     m = ca.SX.zeros(q.numel(), q.numel())
     for w, y in lumped.points:
-        jac = ca.jacobian(y, q)
+        jac = lumped.chain.jacobian(y)
         m += w * ca.mtimes(jac.T, jac)
-    return m
+    return lumped.chain.finalize(m)
 
 
 def coriolis_matrix(q: ca.SX, qd: ca.SX, lumped: LumpedInertia) -> ca.SX:
     """Christoffel Coriolis matrix ``C(q, qd) = sum_k w_k J_k^T Jdot_k`` (2n, 2n)."""
     c = ca.SX.zeros(q.numel(), q.numel())
     for w, y in lumped.points:
-        jac = ca.jacobian(y, q)
-        c += w * ca.mtimes(jac.T, ca.jtimes(jac, q, qd))
-    return c
+        jac = lumped.chain.jacobian(y)
+        c += w * ca.mtimes(jac.T, lumped.chain.jtimes(jac, qd))
+    return lumped.chain.finalize(c)
 
 
 def _velocity_product(y: ca.SX, q: ca.SX, qd: ca.SX) -> ca.SX:
@@ -332,11 +488,13 @@ def _velocity_product(y: ca.SX, q: ca.SX, qd: ca.SX) -> ca.SX:
 
 def coriolis_vector_composite(q: ca.SX, qd: ca.SX, lumped: LumpedInertia) -> ca.SX:
     """``C(q, qd) qd = sum_k w_k J_k^T (Jdot_k qd)`` (2n,), without forming ``C`` or the J_k."""
-    forces = [[w * _velocity_product(x, q, qd) for w, x in pts] for pts in lumped.section_points]
+    ch = lumped.chain
+    forces = [[w * ch.jtimes(ch.jtimes(x, qd), qd) for w, x in pts]
+              for pts in lumped.section_points]
     v = generalized_forces(q, lumped, forces)
     for w, length in lumped.tendons:
         v += w * ca.jacobian(length, q).T * _velocity_product(length, q, qd)
-    return v
+    return ch.finalize(v)
 
 
 def gravity_vector_composite(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX:
@@ -359,17 +517,18 @@ def bending_forces(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
 def coriolis_vector_pointwise(q: ca.SX, qd: ca.SX, lumped: LumpedInertia) -> ca.SX:
     """``sum_k w_k J_k^T (Jdot_k qd)`` point by point (O(n^2) with a larger constant)."""
     v = ca.SX.zeros(q.numel())
+    ch = lumped.chain
     for w, y in lumped.points:
-        v += w * ca.mtimes(ca.jacobian(y, q).T, _velocity_product(y, q, qd))
-    return v
+        v += w * ca.mtimes(ch.jacobian(y).T, ch.jtimes(ch.jtimes(y, qd), qd))
+    return ch.finalize(v)
 
 
 def gravity_vector_pointwise(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX:
     """``G(q)`` point by point: bending plus ``-sum_k m_k J_k^T g``."""
     g = bending_forces(q, pv)
     for m_k, y in lumped.gravity_points:
-        g -= m_k * ca.mtimes(ca.jacobian(y, q).T, pv.gravity)
-    return g
+        g -= m_k * ca.mtimes(lumped.chain.jacobian(y).T, pv.gravity)
+    return lumped.chain.finalize(g)
 
 
 #: From this many sections on, M, C qd and G use the composite (distal-moment)
@@ -450,11 +609,11 @@ def kinetic_energy_xi(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSam
     """Kinetic energy [J] in the regular coordinates: ``1/2 sum_k w_k |y_k'|^2`` over the
     points of :func:`lumped_inertia` plus :func:`rotational_energy`."""
     lumped = lumped_inertia(xi, pv, samples) if lumped is None else lumped
-    ke = rotational_energy(xi, xid, pv, samples)
+    ke = rotational_energy(xi, xid, pv, samples, lumped.chain.table)
     for w, y in lumped.points:
-        v = ca.jtimes(y, xi, xid)
+        v = lumped.chain.jtimes(y, xid)
         ke += 0.5 * w * ca.dot(v, v)
-    return ke
+    return lumped.chain.finalize(ke)
 
 
 def potential_energy(q: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> ca.SX:

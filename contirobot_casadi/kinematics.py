@@ -66,33 +66,60 @@ def arc_factors(u: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     return versine, sinc_u, cos_u, sin_u
 
 
+#: Below this ``u`` the even factors of the regular coordinates (:func:`even_family`) are
+#: Taylor series in ``u^2``.  Above it their higher members come from the recursion
+#: ``c_{k+2} = (1/k! - c_k)/u^2``, which loses about (k+2)!/(k! u^2) per step: at 0.3 the
+#: members up to c_6 (second derivatives of sinc and f) stay at the 1e-12 level.
+FAMILY_THRESHOLD = 0.3
+#: Terms of those series: the first neglected one at u = 0.3 is below 0.09^7/15! ~ 4e-20.
+_FAMILY_TERMS = 7
+
+
+def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
+    """``c_1 .. c_count`` at ``u = sigma theta``: ``c_k(u) = sum_j (-1)^j u^(2j) / (2j + k)!``.
+
+    ``c_1 = sin(u)/u``, ``c_2 = (1 - cos u)/u^2``, ``c_3 = (u - sin u)/u^3``, and
+    ``c_{k+2} = (1/k! - c_k)/u^2``; every ``c_k`` is even in ``u``, an analytic function of
+    ``t2 = theta^2 >= 0`` (no square root at ``theta = 0``), with
+    ``d c_k / d(u^2) = (k c_{k+2} - c_{k+1}) / 2``, so that derivatives of any order are
+    members of the family.  Below :data:`FAMILY_THRESHOLD` they are Taylor series in
+    ``u^2 = sigma^2 t2``.  The closed forms get a safe argument (CasADi's ``if_else``
+    evaluates both branches): ``theta`` is ``sqrt(t2)`` only where
+    ``t2 >= FAMILY_THRESHOLD^2``, which holds wherever ``u >= FAMILY_THRESHOLD`` since
+    ``sigma <= 1``, and it is the same expression for every ``sigma`` (one square root
+    per section).
+    """
+    u2 = sigma * sigma * t2
+    small = u2 < FAMILY_THRESHOLD ** 2
+    u = sigma * ca.sqrt(ca.if_else(t2 < FAMILY_THRESHOLD ** 2, 1.0, t2))
+    inv_u = 1.0 / u  # one division: the others are products
+    inv_uu = inv_u * inv_u
+    sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
+    closed = [2.0 * sh * ch * inv_u, 2.0 * sh * sh * inv_uu]
+    while len(closed) < count:
+        k = len(closed) - 1  # c_{k+2} from c_k, k = 1, 2, ...
+        closed.append((1.0 / math.factorial(k) - closed[k - 1]) * inv_uu)
+    # The series of the top two members; below them the downward recursion
+    # c_k = 1/k! - u^2 c_{k+2}, which is stable where u is small.
+    series = {k: _series_u2(u2, k, _FAMILY_TERMS) for k in (count - 1, count) if k >= 1}
+    for k in range(count - 2, 0, -1):
+        series[k] = 1.0 / math.factorial(k) - u2 * series[k + 2]
+    return [ca.if_else(small, series[k + 1], closed[k]) for k in range(count)]
+
+
 def even_factors(t2: ca.SX, sigma: float = 1.0) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     """``sin(u)/u``, ``(1 - cos u)/u^2``, ``(u - sin u)/u^3`` and ``cos u`` at ``u = sigma theta``.
 
-    All four are even in ``u``, so they are analytic functions of ``t2 = theta^2 >= 0``:
-    the regular coordinates use them without a square root at ``theta = 0``.  Below
-    :data:`SERIES_THRESHOLD` they are Taylor series in ``u^2 = sigma^2 t2`` (the third has
-    no accurate closed form there: ``u - sin u`` cancels).  The closed form gets a safe
-    argument (CasADi's ``if_else`` evaluates both branches): ``theta`` is taken as
-    ``sqrt(t2)`` only where ``t2 >= SERIES_THRESHOLD^2``, which holds wherever
-    ``u >= SERIES_THRESHOLD`` since ``sigma <= 1``, and is the same expression for every
-    ``sigma`` (one square root per section).
+    The first three members of :func:`even_family`; ``cos u = 1 - u^2 (1 - cos u)/u^2``.
     """
-    u2 = sigma * sigma * t2
-    small = u2 < SERIES_THRESHOLD ** 2
-    u = sigma * ca.sqrt(ca.if_else(t2 < SERIES_THRESHOLD ** 2, 1.0, t2))
-    sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
-    sin_u = 2.0 * sh * ch
-    sinc_u = ca.if_else(small, _series_u2(u2, 1), sin_u / u)
-    vers2 = ca.if_else(small, _series_u2(u2, 2), 2.0 * sh * sh / (u * u))
-    third = ca.if_else(small, _series_u2(u2, 3), (u - sin_u) / (u * u * u))
-    return sinc_u, vers2, third, 1.0 - u2 * vers2
+    c1, c2, c3 = even_family(t2, sigma, 3)
+    return c1, c2, c3, 1.0 - sigma * sigma * t2 * c2
 
 
-def _series_u2(u2: ca.SX, first_factorial: int) -> ca.SX:
+def _series_u2(u2: ca.SX, first_factorial: int, terms: int = _SERIES_TERMS) -> ca.SX:
     """sum_k (-1)^k u2^k / (2k + first_factorial)!, in Horner form (:func:`_series` in u^2)."""
     acc = ca.SX(0)
-    for k in reversed(range(_SERIES_TERMS)):
+    for k in reversed(range(terms)):
         acc = (-1) ** k / math.factorial(2 * k + first_factorial) + u2 * acc
     return acc
 
@@ -192,8 +219,34 @@ def tendon_lengths(q: ca.SX, pv: SymbolicParams) -> ca.SX:
 
 
 # ----------------------------------------------------------------- regular coordinates
-def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
-                         ) -> tuple[ca.SX, ca.SX]:
+class FactorTable:
+    """Symbols that stand for the even factors of every sampled arc, to differentiate cheaply.
+
+    The dynamics differentiate every point twice with respect to ``xi``; through the
+    factors' series and closed forms, automatic differentiation would repeat that work
+    for each of the ``2n`` directions.  Instead each distinct ``(section, sigma)`` gets
+    three symbols ``F = (sinc, f, g)`` (:func:`even_factors`; ``cos u = 1 - u^2 f``), the
+    expressions are built on them, and :class:`contirobot_casadi.dynamics.Chain`
+    differentiates through ``F(theta^2)`` by the chain rule, with ``dF/dtheta^2`` formed once.
+    """
+
+    def __init__(self) -> None:
+        self.entries: list[tuple[int, float, ca.SX, ca.SX]] = []  # (i, sigma, symbols, t2)
+        self._index: dict[tuple[int, float], int] = {}
+
+    def factors(self, i: int, sigma: float, t2: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """``(sinc, f, g, cos)`` of arc fraction ``sigma`` of section ``i`` as symbols."""
+        key = (i, float(sigma))
+        if key not in self._index:
+            self._index[key] = len(self.entries)
+            self.entries.append((i, float(sigma), ca.SX.sym(f"arc{i}_{len(self.entries)}", 3),
+                                 t2))
+        sym = self.entries[self._index[key]][2]
+        return sym[0], sym[1], sym[2], 1.0 - sigma * sigma * t2 * sym[1]
+
+
+def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0,
+                         factors: tuple | None = None) -> tuple[ca.SX, ca.SX]:
     """Physical rotation and position of arc fraction ``sigma`` of a section, from ``xi_i``.
 
     With ``k = (-xi_y, xi_x, 0)`` (``|k| = theta``), ``v = sigma k`` and ``u = sigma theta``:
@@ -208,6 +261,9 @@ def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
         Section length [m].
     sigma : SX or float
         Arc fraction ``s / L`` in [0, 1].
+    factors : tuple, optional
+        ``(sinc, f, g, cos)`` to use (symbols of a :class:`FactorTable`); default
+        :func:`even_factors`.
 
     Returns
     -------
@@ -216,7 +272,7 @@ def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
     """
     x, y = xi_i[0], xi_i[1]
     t2 = x * x + y * y
-    sinc_u, vers2, _, cos_u = even_factors(t2, sigma)
+    sinc_u, vers2, _, cos_u = even_factors(t2, sigma) if factors is None else factors
     # [v]x^2 = v v^T - u^2 I, so R = cos u I + sinc(u) [v]x + f(u) v v^T, entry by entry
     sx, sy = sigma * x, sigma * y
     fxy = -vers2 * sx * sy
@@ -227,22 +283,33 @@ def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0
     return rot, pos
 
 
-def xi_frames(xi: ca.SX, pv: SymbolicParams) -> list[tuple[ca.SX, ca.SX]]:
+def _table_factors(table: FactorTable | None, xi: ca.SX, i: int, sigma: float):
+    if table is None:
+        return None
+    x, y = xi[2 * i], xi[2 * i + 1]
+    return table.factors(i, sigma, x * x + y * y)
+
+
+def xi_frames(xi: ca.SX, pv: SymbolicParams, table: FactorTable | None = None
+              ) -> list[tuple[ca.SX, ca.SX]]:
     """Physical frames ``(R, o)`` at the base and at the end of every section, from ``xi``."""
     frames = [(ca.SX.eye(3), ca.SX.zeros(3))]
     for i in range(pv.n_sections):
         r_prev, x_prev = frames[-1]
-        r_loc, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length)
+        r_loc, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, 1.0,
+                                            _table_factors(table, xi, i, 1.0))
         frames.append((ca.mtimes(r_prev, r_loc), x_prev + ca.mtimes(r_prev, p_loc)))
     return frames
 
 
 def xi_point_on_section(xi: ca.SX, pv: SymbolicParams, i: int, sigma: ca.SX | float,
-                        frames: list[tuple[ca.SX, ca.SX]] | None = None) -> ca.SX:
+                        frames: list[tuple[ca.SX, ca.SX]] | None = None,
+                        table: FactorTable | None = None) -> ca.SX:
     """Position (3,) [m] in the base frame of arc fraction ``sigma`` of section ``i``."""
-    frames = xi_frames(xi, pv) if frames is None else frames
+    frames = xi_frames(xi, pv, table) if frames is None else frames
     r_prev, x_prev = frames[i]
-    _, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, sigma)
+    _, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, sigma,
+                                    _table_factors(table, xi, i, sigma))
     return x_prev + ca.mtimes(r_prev, p_loc)
 
 

@@ -345,7 +345,7 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
     xid = ca.SX.sym("xid", nq)
     xidd = ca.SX.sym("xidd", nq)
     lumped = dyn.lumped_inertia(xi, pv, samples)
-    m_rot, c_rot = dyn.rotational_terms(xi, xid, pv, samples)
+    m_rot, c_rot = dyn.rotational_terms(xi, xid, pv, samples, lumped)
     m_xi = dyn.mass_matrix(xi, lumped) + m_rot
     c_qd_xi = dyn.coriolis_vector(xi, xid, lumped) + c_rot
     c_xi = dyn.coriolis_matrix(xi, xid, lumped) + dyn.rotational_coriolis_matrix(xi, xid, m_rot)
@@ -355,8 +355,8 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
     bias_xi = c_qd_xi + g_xi + ca.mtimes(dyn.damping_matrix_xi(xi, pv), xid) \
         + ca.mtimes(jac_xi.T, f_ext)
     ke_xi = dyn.kinetic_energy_xi(xi, xid, pv, samples, lumped)
-    pe_xi = ca.dot(bending_energy_weights(pv), xi * xi) \
-        - sum((m_k * ca.dot(pv.gravity, y) for m_k, y in lumped.gravity_points), ca.SX(0))
+    pe_xi = ca.dot(bending_energy_weights(pv), xi * xi) - lumped.chain.finalize(
+        sum((m_k * ca.dot(pv.gravity, y) for m_k, y in lumped.gravity_points), ca.SX(0)))
     q_of_xi, qd_of_xi = kin.q_from_xi(xi, xid)
 
     # q -> xi and the paper's functions by composition: M = A^T M_xi A, A = dxi/dq, ...

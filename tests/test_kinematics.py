@@ -271,3 +271,25 @@ def test_straight_section_conversion_convention(model2):
     assert np.isclose(q[1], 0.5) and np.isclose(qd[2], 0.4)
     q, qd = (np.array(v).ravel() for v in f["q_from_xi"](np.zeros(4), np.zeros(4), p))
     assert np.array_equal(q, np.zeros(4)) and np.array_equal(qd, np.zeros(4))
+
+
+def test_even_family_derivative_identities():
+    # dc_k/du2 = (k c_{k+2} - c_{k+1}) / 2, which the dynamics use for every derivative of
+    # the arc factors, against automatic differentiation of the series and closed forms
+    # (both branches: u on either side of the threshold) and against finite differences.
+    import casadi as ca
+
+    from contirobot_casadi.kinematics import FAMILY_THRESHOLD, even_family
+
+    t2 = ca.SX.sym("t2")
+    fam = ca.vertcat(*even_family(t2, 1.0, 7))
+    fn = ca.Function("f", [t2], [fam, ca.jacobian(fam, t2)])
+    for u in [0.0, 0.05, 0.9 * FAMILY_THRESHOLD, 1.1 * FAMILY_THRESHOLD, 1.0, 2.5]:
+        c, dc = (np.array(v).ravel() for v in fn(u * u))
+        for k in (1, 2, 3, 4):  # up to c_6: what the first and second derivatives use
+            ident = 0.5 * (k * c[k + 1] - c[k])  # c[k - 1] is c_k
+            assert abs(dc[k - 1] - ident) <= 1e-10 * abs(ident) + 1e-15, (u, k)
+        if u > 0.1:
+            h = 1e-4 * u * u
+            fd = (np.array(fn(u * u + h)[0]).ravel() - np.array(fn(u * u - h)[0]).ravel()) / (2 * h)
+            assert np.allclose(dc[:3], fd[:3], rtol=1e-6, atol=0), u
