@@ -123,10 +123,12 @@ def single_section_gravity(sec: SectionParams, gravity: np.ndarray, theta: float
 
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation by ``angle`` about the unit ``axis``: ``cos a I + sin a [n]x + (1 - cos a) n n^T``."""
+    """Rotation by ``angle`` about the unit ``axis``:
+    ``cos a I + sin a [n]x + (1 - cos a) n n^T``."""
     n = np.asarray(axis, dtype=float)
     nx = np.array([[0, -n[2], n[1]], [n[2], 0, -n[0]], [-n[1], n[0], 0]])
-    return math.cos(angle) * np.eye(3) + math.sin(angle) * nx + (1 - math.cos(angle)) * np.outer(n, n)
+    return math.cos(angle) * np.eye(3) + math.sin(angle) * nx \
+        + (1 - math.cos(angle)) * np.outer(n, n)
 
 
 def end_disk_chain_energy(q: np.ndarray, qd: np.ndarray, disk_inertia: float,

@@ -108,7 +108,7 @@ def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
 
 
 def even_factors(t2: ca.SX, sigma: float = 1.0) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """``sin(u)/u``, ``(1 - cos u)/u^2``, ``(u - sin u)/u^3`` and ``cos u`` at ``u = sigma theta``.
+    """``sin(u)/u``, ``(1 - cos u)/u^2``, ``(u - sin u)/u^3``, ``cos u`` at ``u = sigma theta``.
 
     The first three members of :func:`even_family`; ``cos u = 1 - u^2 (1 - cos u)/u^2``.
     """
@@ -332,7 +332,8 @@ def xi_tendon_lengths(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
 
 
 def xi_from_q(q: ca.SX) -> ca.SX:
-    """Regular coordinates ``xi_i = theta_i (cos Phi_i, sin Phi_i)``, ``Phi_i = sum_{k<=i} phi_k``."""
+    """Regular coordinates ``xi_i = theta_i (cos Phi_i, sin Phi_i)`` (2n,),
+    ``Phi_i = sum_{k<=i} phi_k``."""
     out, phi_sum = [], ca.SX(0)
     for i in range(q.numel() // 2):
         phi_sum = phi_sum + q[2 * i + 1]
