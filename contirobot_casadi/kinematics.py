@@ -6,6 +6,17 @@ wraps them into named ``casadi.Function`` objects.
 Conventions (docs/MODEL.md): ``q = [theta_1, phi_1, ..., theta_n, phi_n]``; the transform of
 section ``i`` is ``[Rz(phi_i) 0; 0 1] [Ry(theta_i) P_i; 0 1]`` with
 ``P_i = L_i [(1 - cos theta_i)/theta_i, 0, sin theta_i / theta_i]``.
+
+These are the paper's frames: a change of ``phi_i`` spins them about their own axis.
+The *physical* (non-twisting) frame at the end of section ``i`` differs from the paper's
+by ``Rz(Phi_i)``, ``Phi_i = sum_{k<=i} phi_k``: relative to the previous physical frame it
+is ``Rz(Phi_i) Ry(theta_i) Rz(-Phi_i)``, a rotation by ``theta_i`` about
+``(-sin Phi_i, cos Phi_i, 0)``.  Positions are the same in both descriptions.
+
+The *regular* coordinates ``xi = [xi_1; ...; xi_n]``, ``xi_i = theta_i (cos Phi_i,
+sin Phi_i)`` (Della Santina et al., RA-L 2020), describe the same shapes without the
+singularity of ``(theta, phi)`` at a straight section: every ``*_xi`` function below is
+an analytic function of ``xi`` (of ``theta^2``, never of ``sqrt``).
 """
 
 from __future__ import annotations
@@ -53,6 +64,64 @@ def arc_factors(u: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     versine = ca.if_else(small, u * _series(u, 2), 2.0 * sh * sh / u_safe)
     sinc_u = ca.if_else(small, _series(u, 1), sin_u / u_safe)
     return versine, sinc_u, cos_u, sin_u
+
+
+#: Below this ``u`` the even factors of the regular coordinates (:func:`even_family`) are
+#: Taylor series in ``u^2``.  Above it their higher members come from the recursion
+#: ``c_{k+2} = (1/k! - c_k)/u^2``, which loses about (k+2)!/(k! u^2) per step: at 0.3 the
+#: members up to c_6 (second derivatives of sinc and f) stay at the 1e-12 level.
+FAMILY_THRESHOLD = 0.3
+#: Terms of those series: the first neglected one at u = 0.3 is below 0.09^7/15! ~ 4e-20.
+_FAMILY_TERMS = 7
+
+
+def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
+    """``c_1 .. c_count`` at ``u = sigma theta``: ``c_k(u) = sum_j (-1)^j u^(2j) / (2j + k)!``.
+
+    ``c_1 = sin(u)/u``, ``c_2 = (1 - cos u)/u^2``, ``c_3 = (u - sin u)/u^3``, and
+    ``c_{k+2} = (1/k! - c_k)/u^2``; every ``c_k`` is even in ``u``, an analytic function of
+    ``t2 = theta^2 >= 0`` (no square root at ``theta = 0``), with
+    ``d c_k / d(u^2) = (k c_{k+2} - c_{k+1}) / 2``, so that derivatives of any order are
+    members of the family.  Below :data:`FAMILY_THRESHOLD` they are Taylor series in
+    ``u^2 = sigma^2 t2``.  The closed forms get a safe argument (CasADi's ``if_else``
+    evaluates both branches): ``theta`` is ``sqrt(t2)`` only where
+    ``t2 >= FAMILY_THRESHOLD^2``, which holds wherever ``u >= FAMILY_THRESHOLD`` since
+    ``sigma <= 1``, and it is the same expression for every ``sigma`` (one square root
+    per section).
+    """
+    u2 = sigma * sigma * t2
+    small = u2 < FAMILY_THRESHOLD ** 2
+    u = sigma * ca.sqrt(ca.if_else(t2 < FAMILY_THRESHOLD ** 2, 1.0, t2))
+    inv_u = 1.0 / u  # one division: the others are products
+    inv_uu = inv_u * inv_u
+    sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
+    closed = [2.0 * sh * ch * inv_u, 2.0 * sh * sh * inv_uu]
+    while len(closed) < count:
+        k = len(closed) - 1  # c_{k+2} from c_k, k = 1, 2, ...
+        closed.append((1.0 / math.factorial(k) - closed[k - 1]) * inv_uu)
+    # The series of the top two members; below them the downward recursion
+    # c_k = 1/k! - u^2 c_{k+2}, which is stable where u is small.
+    series = {k: _series_u2(u2, k, _FAMILY_TERMS) for k in (count - 1, count) if k >= 1}
+    for k in range(count - 2, 0, -1):
+        series[k] = 1.0 / math.factorial(k) - u2 * series[k + 2]
+    return [ca.if_else(small, series[k + 1], closed[k]) for k in range(count)]
+
+
+def even_factors(t2: ca.SX, sigma: float = 1.0) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``sin(u)/u``, ``(1 - cos u)/u^2``, ``(u - sin u)/u^3``, ``cos u`` at ``u = sigma theta``.
+
+    The first three members of :func:`even_family`; ``cos u = 1 - u^2 (1 - cos u)/u^2``.
+    """
+    c1, c2, c3 = even_family(t2, sigma, 3)
+    return c1, c2, c3, 1.0 - sigma * sigma * t2 * c2
+
+
+def _series_u2(u2: ca.SX, first_factorial: int, terms: int = _SERIES_TERMS) -> ca.SX:
+    """sum_k (-1)^k u2^k / (2k + first_factorial)!, in Horner form (:func:`_series` in u^2)."""
+    acc = ca.SX(0)
+    for k in reversed(range(terms)):
+        acc = (-1) ** k / math.factorial(2 * k + first_factorial) + u2 * acc
+    return acc
 
 
 def versine_over(u: ca.SX) -> ca.SX:
@@ -147,6 +216,160 @@ def tendon_lengths(q: ca.SX, pv: SymbolicParams) -> ca.SX:
             out.append(sec.length - sec.pitch_radius * q[2 * i]
                        * ca.cos(phi_sum + j * sec.tendon_spacing))
     return ca.vertcat(*out)
+
+
+# ----------------------------------------------------------------- regular coordinates
+class FactorTable:
+    """Symbols that stand for the even factors of every sampled arc, to differentiate cheaply.
+
+    The dynamics differentiate every point twice with respect to ``xi``; through the
+    factors' series and closed forms, automatic differentiation would repeat that work
+    for each of the ``2n`` directions.  Instead each distinct ``(section, sigma)`` gets
+    three symbols ``F = (sinc, f, g)`` (:func:`even_factors`; ``cos u = 1 - u^2 f``), the
+    expressions are built on them, and :class:`contirobot_casadi.dynamics.Chain`
+    differentiates through ``F(theta^2)`` by the chain rule, with ``dF/dtheta^2`` formed once.
+    """
+
+    def __init__(self) -> None:
+        self.entries: list[tuple[int, float, ca.SX, ca.SX]] = []  # (i, sigma, symbols, t2)
+        self._index: dict[tuple[int, float], int] = {}
+
+    def factors(self, i: int, sigma: float, t2: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """``(sinc, f, g, cos)`` of arc fraction ``sigma`` of section ``i`` as symbols."""
+        key = (i, float(sigma))
+        if key not in self._index:
+            self._index[key] = len(self.entries)
+            self.entries.append((i, float(sigma), ca.SX.sym(f"arc{i}_{len(self.entries)}", 3),
+                                 t2))
+        sym = self.entries[self._index[key]][2]
+        return sym[0], sym[1], sym[2], 1.0 - sigma * sigma * t2 * sym[1]
+
+
+def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0,
+                         factors: tuple | None = None) -> tuple[ca.SX, ca.SX]:
+    """Physical rotation and position of arc fraction ``sigma`` of a section, from ``xi_i``.
+
+    With ``k = (-xi_y, xi_x, 0)`` (``|k| = theta``), ``v = sigma k`` and ``u = sigma theta``:
+    ``R = I + sinc(u) [v]x + (1 - cos u)/u^2 [v]x^2`` (Rodrigues; ``Rz(Phi) Ry(u) Rz(-Phi)``)
+    and ``P = L sigma [sigma (1 - cos u)/u^2 xi, sinc(u)]``, in the section's base frame.
+
+    Parameters
+    ----------
+    xi_i : SX (2,)
+        The section's regular coordinates [rad].
+    length : SX
+        Section length [m].
+    sigma : SX or float
+        Arc fraction ``s / L`` in [0, 1].
+    factors : tuple, optional
+        ``(sinc, f, g, cos)`` to use (symbols of a :class:`FactorTable`); default
+        :func:`even_factors`.
+
+    Returns
+    -------
+    R : SX (3, 3)
+    P : SX (3,) [m]
+    """
+    x, y = xi_i[0], xi_i[1]
+    t2 = x * x + y * y
+    sinc_u, vers2, _, cos_u = even_factors(t2, sigma) if factors is None else factors
+    # [v]x^2 = v v^T - u^2 I, so R = cos u I + sinc(u) [v]x + f(u) v v^T, entry by entry
+    sx, sy = sigma * x, sigma * y
+    fxy = -vers2 * sx * sy
+    rot = ca.vertcat(ca.horzcat(cos_u + vers2 * sy * sy, fxy, sinc_u * sx),
+                     ca.horzcat(fxy, cos_u + vers2 * sx * sx, sinc_u * sy),
+                     ca.horzcat(-sinc_u * sx, -sinc_u * sy, cos_u))
+    pos = length * sigma * ca.vertcat(sigma * vers2 * x, sigma * vers2 * y, sinc_u)
+    return rot, pos
+
+
+def _table_factors(table: FactorTable | None, xi: ca.SX, i: int, sigma: float):
+    if table is None:
+        return None
+    x, y = xi[2 * i], xi[2 * i + 1]
+    return table.factors(i, sigma, x * x + y * y)
+
+
+def xi_frames(xi: ca.SX, pv: SymbolicParams, table: FactorTable | None = None
+              ) -> list[tuple[ca.SX, ca.SX]]:
+    """Physical frames ``(R, o)`` at the base and at the end of every section, from ``xi``."""
+    frames = [(ca.SX.eye(3), ca.SX.zeros(3))]
+    for i in range(pv.n_sections):
+        r_prev, x_prev = frames[-1]
+        r_loc, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, 1.0,
+                                            _table_factors(table, xi, i, 1.0))
+        frames.append((ca.mtimes(r_prev, r_loc), x_prev + ca.mtimes(r_prev, p_loc)))
+    return frames
+
+
+def xi_point_on_section(xi: ca.SX, pv: SymbolicParams, i: int, sigma: ca.SX | float,
+                        frames: list[tuple[ca.SX, ca.SX]] | None = None,
+                        table: FactorTable | None = None) -> ca.SX:
+    """Position (3,) [m] in the base frame of arc fraction ``sigma`` of section ``i``."""
+    frames = xi_frames(xi, pv, table) if frames is None else frames
+    r_prev, x_prev = frames[i]
+    _, p_loc = xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, sigma,
+                                    _table_factors(table, xi, i, sigma))
+    return x_prev + ca.mtimes(r_prev, p_loc)
+
+
+def xi_forward_kinematics(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
+    """Section end points ``X`` (3n,) [m] from the regular coordinates."""
+    return ca.vertcat(*[x for _, x in xi_frames(xi, pv)[1:]])
+
+
+def xi_tendon_lengths(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
+    """Secondary-backbone lengths (3n,) [m], linear in ``xi``:
+    ``L_ij = L_i - r_d (xi_x cos((j - 1) beta) - xi_y sin((j - 1) beta))``."""
+    out = []
+    for i in range(pv.n_sections):
+        sec = pv.section(i)
+        x, y = xi[2 * i], xi[2 * i + 1]
+        for j in range(N_TENDONS):
+            a = j * sec.tendon_spacing
+            out.append(sec.length - sec.pitch_radius * (x * ca.cos(a) - y * ca.sin(a)))
+    return ca.vertcat(*out)
+
+
+def xi_from_q(q: ca.SX) -> ca.SX:
+    """Regular coordinates ``xi_i = theta_i (cos Phi_i, sin Phi_i)`` (2n,),
+    ``Phi_i = sum_{k<=i} phi_k``."""
+    out, phi_sum = [], ca.SX(0)
+    for i in range(q.numel() // 2):
+        phi_sum = phi_sum + q[2 * i + 1]
+        out += [q[2 * i] * ca.cos(phi_sum), q[2 * i] * ca.sin(phi_sum)]
+    return ca.vertcat(*out)
+
+
+def q_from_xi(xi: ca.SX, xid: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """The paper's ``(q, qd)`` of a regular state ``(xi, xid)``.
+
+    ``theta_i = |xi_i| >= 0``; ``Phi_i = atan2(xi_y, xi_x)`` and
+    ``phi_i = Phi_i - Phi_{i-1}`` wrapped to ``(-pi, pi]``; ``thetad_i = e_r . xid_i``,
+    ``Phid_i = e_t . xid_i / theta_i``.  On a straight section (``xi_i = 0``) ``phi_i`` is
+    undefined: the convention is ``phi_i = 0`` and ``phid_i = 0`` (``Phi_i = Phi_{i-1}``),
+    and ``thetad_i`` is the rate along the previous section's bending plane.
+    """
+    n = xi.numel() // 2
+    q, qd = [], []
+    big_phi, big_phid = ca.SX(0), ca.SX(0)
+    for i in range(n):
+        x, y = xi[2 * i], xi[2 * i + 1]
+        xd, yd = xid[2 * i], xid[2 * i + 1]
+        t2 = x * x + y * y
+        straight = t2 == 0
+        theta = ca.sqrt(t2)
+        t_safe = ca.if_else(straight, 1.0, theta)
+        phi_abs = ca.if_else(straight, big_phi, ca.atan2(y, x))
+        c = ca.if_else(straight, ca.cos(big_phi), x / t_safe)
+        s = ca.if_else(straight, ca.sin(big_phi), y / t_safe)
+        thetad = c * xd + s * yd
+        phid_abs = ca.if_else(straight, big_phid, (c * yd - s * xd) / t_safe)
+        rel = phi_abs - big_phi
+        q += [theta, ca.atan2(ca.sin(rel), ca.cos(rel))]
+        qd += [thetad, phid_abs - big_phid]
+        big_phi, big_phid = phi_abs, phid_abs
+    return ca.vertcat(*q), ca.vertcat(*qd)
 
 
 def inverse_kinematics(x: ca.SX, pv: SymbolicParams) -> tuple[ca.SX, ca.SX]:
