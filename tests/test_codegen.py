@@ -25,7 +25,7 @@ def test_header_documents_every_function(compiled2):
     for name in EXPORTED:
         assert re.search(rf"/\* contirobot_{name}: .*\n \*   inputs: .*\n \*   outputs: ", header), name
         assert f"int contirobot_{name}(const casadi_real** arg" in header
-    assert "q [4x1]" in header and "p [25x1]" in header and "M [4x4]" in header
+    assert "q [4x1]" in header and f"p [{compiled2.np}x1]" in header and "M [4x4]" in header
     manifest = json.loads((compiled2.build.out_dir / "manifest.json").read_text())
     assert manifest["functions"]["forward_dynamics"]["inputs"][0] == ["q", [4, 1]]
 

@@ -88,7 +88,7 @@ def test_no_compiler_falls_back_with_warning(model2, monkeypatch):
 def test_bad_inputs_to_compiled_path(compiled2):
     fd = compiled2._direct["forward_dynamics"]
     z4, z6, p = np.zeros(4), np.zeros(6), compiled2.p
-    with pytest.raises(ValueError, match="input p must have 25 entries, got 24"):
+    with pytest.raises(ValueError, match=f"input p must have {p.size} entries, got {p.size - 1}"):
         fd(z4, z4, z4, z6, p[:-1])
     with pytest.raises(ValueError, match="input qd has non-finite entries"):
         fd(z4, [0, np.nan, 0, 0], z4, z6, p)

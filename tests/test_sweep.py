@@ -126,15 +126,15 @@ def test_summary_and_figures(swept):
 
 
 def test_a_diverging_point_is_a_row(client, tmp_path):
-    # RK4 at 2e-2 s blows up in the first step (at 1e-2 s it stays finite for the 1 s run).
-    fixed = {**FIXED, "method": "rk4", "log_dt": 2e-2}
-    table = run_sweep("B", "admittance", {"dt": [5e-4, 2e-2]}, fixed=fixed,
+    # RK4 at 5e-2 s blows up in the first step (at 1e-2 s it stays finite for the 1 s run).
+    fixed = {**FIXED, "method": "rk4", "log_dt": 5e-2}
+    table = run_sweep("B", "admittance", {"dt": [5e-4, 5e-2]}, fixed=fixed,
                       client=client, out=tmp_path, progress=False, timeout=300)
     status = {r["dt"]: r["status"] for r in table}
-    assert status == {5e-4: "ok", 2e-2: "diverged"}
+    assert status == {5e-4: "ok", 5e-2: "diverged"}
     with pytest.raises(SimulationDiverged):  # the plain run diverges too
-        run_experiment("B", "admittance", dt=2e-2, **fixed)
-    assert "diverged" in next(r for r in table if r["dt"] == 2e-2)["message"]
+        run_experiment("B", "admittance", dt=5e-2, **fixed)
+    assert "diverged" in next(r for r in table if r["dt"] == 5e-2)["message"]
     assert "1 diverged" in (tmp_path / "summary.md").read_text()
 
 
