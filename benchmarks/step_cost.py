@@ -1,0 +1,129 @@
+"""Where a compiled closed-loop step's time goes: callgrind instruction counts per step.
+
+    python benchmarks/step_cost.py [--out DIR] [--steps N] [--time]
+
+For experiment B (impedance_force, dt = 5e-4 s) and A (compliance, dt = 5e-3 s) at
+their default settings (SDIRK3, 2 Newton iterations per stage), builds the library
+``contirobot build`` builds (embedded.library_code), compiles ``step_profile.c`` and runs
+it under callgrind for N and 2N steps from the experiment's initial state.  The
+difference of the two runs, divided by N, is the cost per step without start-up; every
+function of the library is reported with its calls per step and its inclusive
+instructions per call and per step.  Instruction counts are repeatable on a loaded
+machine; --time also prints the wall-clock median per step (9 runs of 4000 steps).
+One log sample every 20 steps in B and every 10 in A (log_dt / dt of the experiments).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+CASES = {"B": ("impedance_force", 5e-4, 20), "A": ("compliance", 5e-3, 10)}
+
+
+def callgrind_profile(out_file: Path) -> tuple[dict[str, int], dict[str, int], dict[str, int]]:
+    """(self Ir, inclusive Ir, calls) per function name from a callgrind output file."""
+    names: dict[str, str] = {}
+    self_ir: dict[str, int] = collections.Counter()
+    incl: dict[str, int] = collections.Counter()
+    calls: dict[str, int] = collections.Counter()
+
+    def name(spec: str) -> str:
+        m = re.match(r"\((\d+)\)(?: (.*))?", spec)
+        if not m:
+            return spec
+        if m.group(2):
+            names[m.group(1)] = m.group(2)
+        return names[m.group(1)]
+
+    fn = cfn = None
+    pending_call = False
+    for line in out_file.read_text().splitlines():
+        if line.startswith("fn="):
+            fn = name(line[3:])
+        elif line.startswith("cfn="):
+            cfn = name(line[4:])
+        elif line.startswith("calls="):
+            calls[cfn] += int(line[6:].split()[0])
+            pending_call = True
+        elif line and (line[0].isdigit() or line[0] in "+-*"):
+            parts = line.split()
+            if len(parts) >= 2 and fn is not None:
+                ir = int(parts[1])
+                if pending_call:  # the inclusive cost of the call just named
+                    incl[cfn] += ir
+                    pending_call = False
+                else:
+                    self_ir[fn] += ir
+    for f, v in self_ir.items():  # a function's inclusive cost when nobody profiled calls it
+        incl.setdefault(f, v)
+    return self_ir, incl, calls
+
+
+def run(exe: Path, lib: Path, h: float, steps: int, per_log: int, tmp: Path, tag: str):
+    out = tmp / f"cg_{tag}.out"
+    subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", str(exe),
+                    str(lib), "contirobot", repr(h), str(steps), "1", str(per_log)],
+                   check=True, capture_output=True)
+    return callgrind_profile(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[1])
+    ap.add_argument("--out", help="build folder for the libraries (default: a temporary one)")
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--time", action="store_true")
+    ap.add_argument("--cases", default="BA")
+    args = ap.parse_args(argv)
+    from contirobot_casadi import codegen, embedded
+    from contirobot_casadi.experiments import default_model
+
+    model = default_model()
+    tmp = Path(args.out or tempfile.mkdtemp(prefix="step_cost_"))
+    exe = tmp / "step_profile"
+    subprocess.run(["cc", "-O2", "-std=c99", str(HERE / "step_profile.c"), "-o", str(exe),
+                    "-ldl"], check=True)
+    lib = codegen.build(embedded.library_code(model, controller="impedance_force",
+                                              experiment="B")).library
+    fd = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={tmp}/fd.out",
+                         str(HERE.parent / "codegen" / "examples" / "bench"), str(lib),
+                         "contirobot", "forward_dynamics", "9000"], capture_output=True)
+    if fd.returncode == 0:
+        _, incl, calls = callgrind_profile(tmp / "fd.out")
+        f = "contirobot_forward_dynamics"
+        print(f"forward_dynamics: {incl[f] / calls[f]:.0f} Ir per call")
+    for case in args.cases:
+        ctrl, h, per_log = CASES[case]
+        lib = codegen.build(embedded.library_code(model, controller=ctrl,
+                                                  experiment=case)).library
+        n = args.steps - args.steps % per_log
+        a = run(exe, lib, h, n, per_log, tmp, f"{case}1")
+        b = run(exe, lib, h, 2 * n, per_log, tmp, f"{case}2")
+        print(f"\n{case} {ctrl}, h = {h:g} s, {n} steps (difference of {2 * n} and {n})")
+        print(f"{'function':44s} {'calls/step':>10s} {'Ir/call':>9s} {'Ir/step':>9s}")
+        rows = []
+        for f in set(b[1]) | set(b[2]):
+            if "contirobot" not in f and "sincos" not in f and f not in ("sin", "cos"):
+                continue
+            d_incl = (b[1].get(f, 0) - a[1].get(f, 0)) / n
+            d_calls = (b[2].get(f, 0) - a[2].get(f, 0)) / n
+            if d_incl > 50:
+                rows.append((d_incl, f, d_calls))
+        for d_incl, f, d_calls in sorted(rows, reverse=True):
+            short = f.split(":")[-1].split(" ")[0]
+            per = d_incl / d_calls if d_calls else float("nan")
+            print(f"{short:44s} {d_calls:10.2f} {per:9.0f} {d_incl:9.0f}")
+        if args.time:
+            t = subprocess.run([str(exe), str(lib), "contirobot", repr(h), "4000", "9",
+                                str(per_log)], capture_output=True, text=True, check=True)
+            print(t.stdout.splitlines()[0])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
