@@ -23,6 +23,7 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))  # this checkout's package, not an installed one
 CASES = {"B": ("impedance_force", 5e-4, 20), "A": ("compliance", 5e-3, 10)}
 
 
@@ -80,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--time", action="store_true")
     ap.add_argument("--cases", default="BA")
     args = ap.parse_args(argv)
+    import contirobot_casadi
     from contirobot_casadi import codegen, embedded
+
+    print(f"package: {Path(contirobot_casadi.__file__).parent.parent.name}")
     from contirobot_casadi.experiments import default_model
 
     model = default_model()

@@ -17,9 +17,14 @@ Methods
     the paper's compliance loop needs ``h < ~8e-5 s``.
 ``sdirk3``
     Alexander's 3-stage, order-3, L-stable, stiffly accurate SDIRK.  Each
-    stage is solved by simplified Newton iterations on ``I - h gamma dF/ds``
-    evaluated once per step (the CasADi-derived Jacobian) and inverted once
-    per step by a QR factorisation; ``newton_iters`` iterations per stage.
+    stage is solved by simplified Newton iterations on ``W = I - h gamma dF/ds``
+    with the Jacobian taken once per step (CasADi-derived) at the first
+    stage's starting point ``(t + c_1 h, s)``; ``newton_iters`` iterations per
+    stage.  One generated SX function returns ``F`` there (the first stage's
+    first residual) together with ``W^-1``: the right-hand side's
+    subexpressions are shared with its Jacobian, and the inverse is
+    straight-line code from a sparse symbolic Householder QR of ``W`` (no
+    run-time sparse-QR routine, no per-column solves).
 ``euler``
     Implicit (backward) Euler, order 1, L-stable; the same Newton machinery.
 """
@@ -89,10 +94,18 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
         t_s, s_s, u_s, p_s = (ca.SX.sym("t"), ca.SX.sym("s", ns),
                               ca.SX.sym("u", rhs.sparsity_in(2)),
                               ca.SX.sym("P", rhs.sparsity_in(3)))
-        jac = ca.Function("rhs_jac", [t_s, s_s, u_s, p_s],
-                          [ca.cse(ca.jacobian(rhs(t_s, s_s, u_s, p_s), s_s))])
-        w = ca.MX.eye(ns) - h * gamma * jac(t, s, u, prm)
-        w_inv = ca.solve(w, ca.MX.eye(ns), "qr")  # one factorisation per step
+        hg_s = ca.SX.sym("hg")
+        f_s = rhs(t_s, s_s, u_s, p_s)
+        w_s = ca.SX.eye(ns) - hg_s * ca.jacobian(f_s, s_s)
+        # f and W^-1 in one function: the Jacobian's code already evaluates f's
+        # subexpressions (8 extra SX instructions instead of a right-hand side
+        # call), and the symbolic QR of the 8x8 W is ~1.4k SX instructions where
+        # CasADi's run-time sparse QR and ns column solves cost ~19k machine
+        # instructions (BENCHMARKS.md, "Where the step's time goes").
+        newton = ca.Function("rhs_newton", [t_s, s_s, u_s, p_s, hg_s],
+                             ca.cse([f_s, ca.solve(w_s, ca.SX.eye(ns))]),
+                             ["t", "s", "u", "P", "hg"], ["f", "w_inv"])
+        f_first, w_inv = newton(t + c_tab[0] * h, s, u, prm, h * gamma)
         ks: list[ca.MX] = []
         for i, row in enumerate(a_tab):
             base = s
@@ -102,8 +115,10 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
             # Predictor: the explicit part alone.  Extrapolating a stiff slope
             # (h * f with |f| ~ 1e4) throws Newton far off at large steps.
             y = base
-            for _ in range(newton_iters):
-                y = y - ca.mtimes(w_inv, y - base - h * gamma * f(ti, y))
+            for it in range(newton_iters):
+                # The first stage's first residual is at the Jacobian's point.
+                fy = f_first if (i == 0 and it == 0) else f(ti, y)
+                y = y - ca.mtimes(w_inv, y - base - h * gamma * fy)
             k_i = (y - base) / (h * gamma)  # the stage slope consistent with y
             ks.append(k_i)
         s_next = s
