@@ -64,3 +64,38 @@ def test_bad_arguments():
         step_function(rhs, "sdirk3", 0)
     with pytest.raises(ValueError, match="n_steps must be an integer >= 1"):
         multistep(step_function(rhs), 0)
+
+
+def _linear_rhs(h_stiff):
+    # s' = A s + g(t): a coupled, non-normal, stiff linear system with time forcing.
+    t, s, u, p = ca.SX.sym("t"), ca.SX.sym("s", 3), ca.SX.sym("u"), ca.SX.sym("P")
+    a = ca.DM([[-h_stiff, 40.0, 0.0], [0.0, -3.0, 7.0], [1.0, 0.0, -0.5]])
+    g = ca.vertcat(ca.sin(3 * t), ca.cos(t), t ** 2)
+    return ca.Function("rhs", [t, s, u, p], [ca.mtimes(a, s) + g])
+
+
+@pytest.mark.parametrize("method", ["sdirk3", "euler"])
+def test_one_newton_iteration_solves_linear_stages_exactly(method):
+    # With the exact Jacobian (constant here), simplified Newton solves each linear
+    # stage equation in one iteration, so further iterations must change nothing.
+    # Fails if the first residual, the Jacobian or the Newton matrix's inverse is taken
+    # at a different time or state than the stage equation they serve.
+    rhs = _linear_rhs(2e3)
+    ts0 = np.array([0.37, 0.5, -1.0, 2.0])
+    for h in (1e-3, 0.05):  # W = I - h gamma A near I, and far from it
+        one = np.array(step_function(rhs, method, 1)(ts0, 0.0, 0.0, h)).ravel()
+        three = np.array(step_function(rhs, method, 3)(ts0, 0.0, 0.0, h)).ravel()
+        assert np.allclose(one, three, rtol=1e-12, atol=1e-12), (h, one - three)
+
+
+def test_backward_euler_step_is_the_linear_solve():
+    # Backward Euler on s' = A s + g(t): s1 = (I - h A)^-1 (s0 + h g(t0 + h)), solved here
+    # by numpy independently of the generated Newton matrix.
+    rhs = _linear_rhs(2e3)
+    t0, s0, h = 0.37, np.array([0.5, -1.0, 2.0]), 0.05
+    a = np.array([[-2e3, 40.0, 0.0], [0.0, -3.0, 7.0], [1.0, 0.0, -0.5]])
+    t1 = t0 + h
+    g = np.array([np.sin(3 * t1), np.cos(t1), t1 ** 2])
+    expected = np.linalg.solve(np.eye(3) - h * a, s0 + h * g)
+    got = np.array(step_function(rhs, "euler", 1)(np.r_[t0, s0], 0.0, 0.0, h)).ravel()
+    assert np.allclose(got[1:], expected, rtol=1e-12, atol=1e-14)
