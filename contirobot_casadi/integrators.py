@@ -23,8 +23,9 @@ Methods
     stage.  One generated SX function returns ``F`` there (the first stage's
     first residual) together with ``W^-1``: the right-hand side's
     subexpressions are shared with its Jacobian, and the inverse is
-    straight-line code from a sparse symbolic Householder QR of ``W`` (no
-    run-time sparse-QR routine, no per-column solves).
+    straight-line code from a Householder QR of ``W`` written out in SX
+    (:func:`householder_inverse`; the same algorithm as CasADi's run-time
+    ``qr`` solver, without its sparse bookkeeping and per-column solves).
 ``euler``
     Implicit (backward) Euler, order 1, L-stable; the same Newton machinery.
 """
@@ -99,11 +100,12 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
         w_s = ca.SX.eye(ns) - hg_s * ca.jacobian(f_s, s_s)
         # f and W^-1 in one function: the Jacobian's code already evaluates f's
         # subexpressions (8 extra SX instructions instead of a right-hand side
-        # call), and the symbolic QR of the 8x8 W is ~1.4k SX instructions where
-        # CasADi's run-time sparse QR and ns column solves cost ~19k machine
-        # instructions (BENCHMARKS.md, "Where the step's time goes").
+        # call), and the written-out QR of the 8x8 W costs a few thousand
+        # instructions where CasADi's run-time sparse QR and ns column solves
+        # cost ~26k (BENCHMARKS.md, "Where the step's time goes").  Not
+        # ca.solve on SX: its QR is far less accurate at cond(W) > 1e3.
         newton = ca.Function("rhs_newton", [t_s, s_s, u_s, p_s, hg_s],
-                             ca.cse([f_s, ca.solve(w_s, ca.SX.eye(ns))]),
+                             ca.cse([f_s, householder_inverse(w_s)]),
                              ["t", "s", "u", "P", "hg"], ["f", "w_inv"])
         f_first, w_inv = newton(t + c_tab[0] * h, s, u, prm, h * gamma)
         ks: list[ca.MX] = []
@@ -129,6 +131,59 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
     t_next = (ca.floor(t / h + 0.5) + 1) * h
     return ca.Function(name, [ts, u, prm, h], [ca.vertcat(t_next, s_next)],
                        ["ts", "u", "P", "h"], ["ts_next"])
+
+
+def householder_inverse(a: ca.SX) -> ca.SX:
+    """The inverse of a square SX matrix by Householder QR, as straight-line SX.
+
+    ``A = Q R`` by ``n - 1`` reflections (each with the sign that avoids
+    cancellation), then ``R X = Q^T`` by back substitution.  Backward stable
+    like any Householder QR, without pivoting (none is possible in
+    straight-line code), i.e. CasADi's run-time ``qr`` solver written out.
+    Structural zeros of ``A`` are skipped (a column already zero below the
+    diagonal needs no reflection), so a sparse Newton matrix costs less.
+
+    Parameters
+    ----------
+    a : casadi.SX, shape (n, n)
+
+    Returns
+    -------
+    casadi.SX, shape (n, n)
+        ``A^-1``; inf or NaN entries if ``A`` is singular.
+    """
+    n = a.size1()
+    if a.size2() != n:
+        raise ValueError(f"householder_inverse needs a square matrix, got {a.size1()}x{a.size2()}")
+    r = [[a[i, j] for j in range(n)] for i in range(n)]
+    qt = [[ca.SX(1.0 if i == j else 0.0) for j in range(n)] for i in range(n)]
+    for k in range(n - 1):
+        x = [r[i][k] for i in range(k, n)]
+        if all(xi.is_zero() for xi in x[1:]):
+            continue
+        norm = ca.sqrt(sum(xi * xi for xi in x))
+        alpha = -ca.if_else(x[0] >= 0, 1.0, -1.0) * norm  # |x0 - alpha| >= |x0|
+        v = [x[0] - alpha] + x[1:]
+        beta = 2.0 / sum(vi * vi for vi in v)
+        for rows, j0 in ((r, k + 1), (qt, 0)):
+            for j in range(j0, n):
+                col = [rows[i][j] for i in range(k, n)]
+                if all(ci.is_zero() for ci in col):
+                    continue
+                d = beta * sum(vi * ci for vi, ci in zip(v, col))
+                for i in range(k, n):
+                    rows[i][j] = rows[i][j] - d * v[i - k]
+        r[k][k] = alpha
+        for i in range(k + 1, n):
+            r[i][k] = ca.SX(0.0)
+    x_cols = [[ca.SX(0.0)] * n for _ in range(n)]
+    for j in range(n):
+        for i in reversed(range(n)):
+            acc = qt[i][j]
+            for m in range(i + 1, n):
+                acc = acc - r[i][m] * x_cols[m][j]
+            x_cols[i][j] = acc / r[i][i]
+    return ca.vertcat(*[ca.horzcat(*row) for row in x_cols])
 
 
 def multistep(step: ca.Function, n_steps: int, name: str = "multistep") -> ca.Function:

@@ -2,7 +2,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from contirobot_casadi.integrators import METHODS, multistep, stability_limit_rk4, step_function
+from contirobot_casadi.integrators import (METHODS, householder_inverse, multistep,
+                                          stability_limit_rk4, step_function)
 
 
 def _scalar_rhs(lam):
@@ -99,3 +100,32 @@ def test_backward_euler_step_is_the_linear_solve():
     expected = np.linalg.solve(np.eye(3) - h * a, s0 + h * g)
     got = np.array(step_function(rhs, "euler", 1)(np.r_[t0, s0], 0.0, 0.0, h)).ravel()
     assert np.allclose(got[1:], expected, rtol=1e-12, atol=1e-14)
+
+
+def test_householder_inverse_matches_numpy():
+    # Against LAPACK (numpy's LU with partial pivoting): dense random matrices of
+    # growing condition, and a Newton-matrix pattern [[I, -c I], [A, B]] with
+    # structural zeros and a negative leading entry.
+    rng = np.random.default_rng(7)
+    a_sym = ca.SX.sym("a", 6, 6)
+    inv_dense = ca.Function("inv", [a_sym], [householder_inverse(a_sym)])
+    for cond in (1.0, 1e3, 1e6):
+        u, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+        v, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+        a = u @ np.diag(np.geomspace(1.0, 1.0 / cond, 6)) @ v.T
+        got = np.array(inv_dense(a))
+        assert np.abs(got @ a - np.eye(6)).max() < 1e-13 * cond, cond
+        assert np.allclose(got, np.linalg.inv(a), rtol=0, atol=1e-12 * cond * np.abs(got).max())
+    # Nearly upper triangular, positive diagonal: each column is close to +e_k, where a
+    # reflection with the other sign would cancel (x0 - |x| ~ 1e-12 of x0).
+    a = np.triu(rng.uniform(1.0, 2.0, size=(6, 6))) + 1e-6 * np.tril(rng.normal(size=(6, 6)), -1)
+    assert np.allclose(np.array(inv_dense(a)), np.linalg.inv(a), rtol=1e-12, atol=1e-13)
+    c, blk = ca.SX.sym("c"), ca.SX.sym("blk", 3, 6)
+    w = ca.vertcat(ca.horzcat(ca.SX.eye(3), -c * ca.SX.eye(3)), blk)
+    inv_w = ca.Function("inv_w", [c, blk], [householder_inverse(w)])
+    blk_v = rng.normal(size=(3, 6))
+    blk_v[0, 0] = -5.0
+    w_v = np.block([[np.eye(3), -0.3 * np.eye(3)], [blk_v]])
+    assert np.allclose(np.array(inv_w(0.3, blk_v)), np.linalg.inv(w_v), rtol=1e-12, atol=1e-13)
+    with pytest.raises(ValueError, match="square"):
+        householder_inverse(ca.SX.sym("r", 2, 3))
