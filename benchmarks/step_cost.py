@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
 
     model = default_model()
     tmp = Path(args.out or tempfile.mkdtemp(prefix="step_cost_"))
+    tmp.mkdir(parents=True, exist_ok=True)
     exe = tmp / "step_profile"
     subprocess.run(["cc", "-O2", "-std=c99", str(HERE / "step_profile.c"), "-o", str(exe),
                     "-ldl"], check=True)
