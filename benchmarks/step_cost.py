@@ -74,12 +74,28 @@ def run(exe: Path, lib: Path, h: float, steps: int, per_log: int, tmp: Path, tag
     return callgrind_profile(out)
 
 
+def library(model, case: str, ctrl: str, newton_iters: int | None):  # noqa: ANN001
+    """What ``contirobot build`` compiles for the case, with other Newton iterations."""
+    from contirobot_casadi import embedded
+    from contirobot_casadi.experiments import setup
+
+    if newton_iters is None:
+        return embedded.library_code(model, controller=ctrl, experiment=case)
+    exp, loop, options, _ = setup(case, ctrl, model=model, newton_iters=newton_iters)
+    return embedded.generate("contirobot", loop=loop, model=model, method=options.method,
+                             newton_iters=newton_iters,
+                             controllers=embedded.default_controllers(model),
+                             with_model=True, initial_state=loop.initial_state(exp.q0))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[1])
     ap.add_argument("--out", help="build folder for the libraries (default: a temporary one)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--time", action="store_true")
     ap.add_argument("--cases", default="BA")
+    ap.add_argument("--newton-iters", type=int, default=None,
+                    help="Newton iterations per stage (default: the experiment's)")
     args = ap.parse_args(argv)
     import contirobot_casadi
     from contirobot_casadi import codegen, embedded
@@ -104,12 +120,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"forward_dynamics: {incl[f] / calls[f]:.0f} Ir per call")
     for case in args.cases:
         ctrl, h, per_log = CASES[case]
-        lib = codegen.build(embedded.library_code(model, controller=ctrl,
-                                                  experiment=case)).library
+        lib = codegen.build(library(model, case, ctrl, args.newton_iters)).library
         n = args.steps - args.steps % per_log
         a = run(exe, lib, h, n, per_log, tmp, f"{case}1")
         b = run(exe, lib, h, 2 * n, per_log, tmp, f"{case}2")
-        print(f"\n{case} {ctrl}, h = {h:g} s, {n} steps (difference of {2 * n} and {n})")
+        print(f"\n{case} {ctrl}, h = {h:g} s, newton_iters = {args.newton_iters or 'default'}, {n} steps (difference of {2 * n} and {n})")
         print(f"{'function':44s} {'calls/step':>10s} {'Ir/call':>9s} {'Ir/step':>9s}")
         rows = []
         for f in set(b[1]) | set(b[2]):
