@@ -100,9 +100,9 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
         w_s = ca.SX.eye(ns) - hg_s * ca.jacobian(f_s, s_s)
         # f and W^-1 in one function: the Jacobian's code already evaluates f's
         # subexpressions (8 extra SX instructions instead of a right-hand side
-        # call), and the written-out QR of the 8x8 W costs a few thousand
+        # call), and the written-out QR of the 8x8 W costs ~1.7k machine
         # instructions where CasADi's run-time sparse QR and ns column solves
-        # cost ~26k (BENCHMARKS.md, "Where the step's time goes").  Not
+        # cost ~19k (BENCHMARKS.md, "Where the step's time goes").  Not
         # ca.solve on SX: its QR is far less accurate at cond(W) > 1e3.
         newton = ca.Function("rhs_newton", [t_s, s_s, u_s, p_s, hg_s],
                              ca.cse([f_s, householder_inverse(w_s)]),
