@@ -1,9 +1,9 @@
 """Accuracy checks behind BENCHMARKS.md "Where the step's time goes".
 
-    python benchmarks/step_accuracy.py runs [KEY=VALUE ...]   e.g. newton_iters=1
+    python benchmarks/step_accuracy.py runs [only=A|B] [KEY=VALUE ...]   e.g. newton_iters=1
     python benchmarks/step_accuracy.py inverse
 
-``runs``: every paper run (experiments.PAPER_RUNS) with the given overrides of
+``runs``: every paper run (experiments.PAPER_RUNS; ``only=A``: experiment A's) with the given overrides of
 run_experiment, against CVODES at 1e-10: max |dx| [m] and max |dF| [N] over the log
 grid, as tests/test_simulation.py::test_default_settings_match_tight_cvodes compares.
 
@@ -23,13 +23,19 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def runs(overrides: dict) -> None:
+def runs(overrides: dict, only: str | None = None) -> None:
     from contirobot_casadi.experiments import PAPER_RUNS, run_experiment, setup
-    from contirobot_casadi.simulation import reference_solution
+    from contirobot_casadi.simulation import SimulationDiverged, reference_solution
 
     for exp, ctrls in PAPER_RUNS.items():
+        if only is not None and exp != only:
+            continue
         for ctrl in ctrls:
-            res = run_experiment(exp, ctrl, **overrides)
+            try:
+                res = run_experiment(exp, ctrl, **overrides)
+            except SimulationDiverged as err:
+                print(f"{exp} {ctrl} {overrides}: {err}", flush=True)
+                continue
             e, loop, opt, _ = setup(exp, ctrl, **overrides)
             ref = reference_solution(loop, e.duration, loop.initial_state(e.q0), opt.log_dt,
                                      tol=1e-10)
@@ -82,8 +88,9 @@ if __name__ == "__main__":
     if sys.argv[1] == "inverse":
         inverse()
     else:
-        kw = {}
+        kw: dict = {}
         for arg in sys.argv[2:]:
             k, v = arg.split("=", 1)
-            kw[k] = int(v) if v.isdigit() else float(v)
-        runs(kw)
+            kw[k] = v if k == "only" else int(v) if v.isdigit() else float(v)
+        only = kw.pop("only", None)
+        runs(kw, only)
