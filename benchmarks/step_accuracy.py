@@ -3,9 +3,10 @@
     python benchmarks/step_accuracy.py runs [only=A|B] [KEY=VALUE ...]   e.g. newton_iters=1
     python benchmarks/step_accuracy.py inverse
 
-``runs``: every paper run (experiments.PAPER_RUNS; ``only=A``: experiment A's) with the given overrides of
-run_experiment, against CVODES at 1e-10: max |dx| [m] and max |dF| [N] over the log
-grid, as tests/test_simulation.py::test_default_settings_match_tight_cvodes compares.
+``runs``: every paper run (experiments.PAPER_RUNS; ``only=A``: experiment A's) with
+the given overrides of run_experiment, against CVODES at 1e-10: max |dx| [m] and
+max |dF| [N] over the log grid, as
+tests/test_simulation.py::test_default_settings_match_tight_cvodes compares.
 
 ``inverse``: how accurately W^-1 = (I - c J)^-1 is formed at 300 random states of the
 B admittance loop (c in {1e-4, 8.7e-3, 0.05} s): max |W^-1 W - I| per decade of

@@ -124,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         n = args.steps - args.steps % per_log
         a = run(exe, lib, h, n, per_log, tmp, f"{case}1")
         b = run(exe, lib, h, 2 * n, per_log, tmp, f"{case}2")
-        print(f"\n{case} {ctrl}, h = {h:g} s, newton_iters = {args.newton_iters or 'default'}, {n} steps (difference of {2 * n} and {n})")
+        iters = args.newton_iters or "default"
+        print(f"\n{case} {ctrl}, h = {h:g} s, newton_iters = {iters}, {n} steps "
+              f"(difference of {2 * n} and {n})")
         print(f"{'function':44s} {'calls/step':>10s} {'Ir/call':>9s} {'Ir/step':>9s}")
         rows = []
         for f in set(b[1]) | set(b[2]):

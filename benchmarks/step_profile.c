@@ -50,7 +50,10 @@ int main(int argc, char** argv) {
   long steps = atol(argv[4]);
   int repeats = argc > 5 ? atoi(argv[5]) : 1;
   long per_log = argc > 6 ? atol(argv[6]) : 1;
-  if (!(h > 0) || steps < 1 || repeats < 1 || repeats > 99 || per_log < 1 || steps % per_log) { fprintf(stderr, "bad arguments\n"); return 2; }
+  if (!(h > 0) || steps < 1 || repeats < 1 || repeats > 99 || per_log < 1 || steps % per_log) {
+    fprintf(stderr, "bad arguments\n");
+    return 2;
+  }
   fn_t defaults = (fn_t)sym(lib, prefix, "loop_defaults");
   sp_t def_sp = (sp_t)sym(lib, prefix, "loop_defaults_sparsity_out");
   work_t run_work = (work_t)sym(lib, prefix, "loop_run_work");
@@ -74,13 +77,17 @@ int main(int argc, char** argv) {
     long n_log = steps / per_log;
     int n = run(ts0, P, h, 1, per_log, n_log, 1e6, ts_log, y_log, arg, res, iw, w);
     clock_gettime(CLOCK_MONOTONIC, &t1);
-    if (n != n_log) { fprintf(stderr, "loop_run returned %d of %ld samples\n", n, n_log); return 1; }
+    if (n != n_log) {
+      fprintf(stderr, "loop_run returned %d of %ld samples\n", n, n_log);
+      return 1;
+    }
     per[r] = ((double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec)) / steps;
   }
   qsort(per, (size_t)repeats, sizeof *per, cmp);
   printf("ns_per_step %.1f\n", per[repeats / 2]);
   printf("final");
-  for (casadi_int i = 0; i <= ns; ++i) printf(" %.17g", ts_log[(steps / per_log - 1) * (ns + 1) + i]);
+  for (casadi_int i = 0; i <= ns; ++i)
+    printf(" %.17g", ts_log[(steps / per_log - 1) * (ns + 1) + i]);
   printf("\n");
   return 0;
 }
