@@ -20,6 +20,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results.json"
+#: Hand-measured sections (callgrind runs outside the pytest suite), copied into the report.
+HAND_SECTIONS = (HERE / "step_cost.md",)
 
 
 def run_suite() -> None:
@@ -136,6 +138,7 @@ def report(data: dict) -> str:
                   f"link (generation not included) | "
                   f"{fresh['stats']['median']:.2f} s |",
                   f"| cached | {_ms(cached['stats']['median'])} |"]
+    lines += [part for f in HAND_SECTIONS if f.exists() for part in ("", f.read_text().strip())]
     lines += ["", "## Notes", "", NOTES]
     return "\n".join(lines) + "\n"
 
