@@ -17,9 +17,15 @@ Methods
     the paper's compliance loop needs ``h < ~8e-5 s``.
 ``sdirk3``
     Alexander's 3-stage, order-3, L-stable, stiffly accurate SDIRK.  Each
-    stage is solved by simplified Newton iterations on ``I - h gamma dF/ds``
-    evaluated once per step (the CasADi-derived Jacobian) and inverted once
-    per step by a QR factorisation; ``newton_iters`` iterations per stage.
+    stage is solved by simplified Newton iterations on ``W = I - h gamma dF/ds``
+    with the Jacobian taken once per step (CasADi-derived) at the first
+    stage's starting point ``(t + c_1 h, s)``; ``newton_iters`` iterations per
+    stage.  One generated SX function returns ``F`` there (the first stage's
+    first residual) together with ``W^-1``: the right-hand side's
+    subexpressions are shared with its Jacobian, and the inverse is
+    straight-line code from a Householder QR of ``W`` written out in SX
+    (:func:`householder_inverse`; the same algorithm as CasADi's run-time
+    ``qr`` solver, without its sparse bookkeeping and per-column solves).
 ``euler``
     Implicit (backward) Euler, order 1, L-stable; the same Newton machinery.
 """
@@ -89,10 +95,19 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
         t_s, s_s, u_s, p_s = (ca.SX.sym("t"), ca.SX.sym("s", ns),
                               ca.SX.sym("u", rhs.sparsity_in(2)),
                               ca.SX.sym("P", rhs.sparsity_in(3)))
-        jac = ca.Function("rhs_jac", [t_s, s_s, u_s, p_s],
-                          [ca.cse(ca.jacobian(rhs(t_s, s_s, u_s, p_s), s_s))])
-        w = ca.MX.eye(ns) - h * gamma * jac(t, s, u, prm)
-        w_inv = ca.solve(w, ca.MX.eye(ns), "qr")  # one factorisation per step
+        hg_s = ca.SX.sym("hg")
+        f_s = rhs(t_s, s_s, u_s, p_s)
+        w_s = ca.SX.eye(ns) - hg_s * ca.jacobian(f_s, s_s)
+        # f and W^-1 in one function: the Jacobian's code already evaluates f's
+        # subexpressions (8 extra SX instructions instead of a right-hand side
+        # call), and the written-out QR of the 8x8 W costs ~1.7k machine
+        # instructions where CasADi's run-time sparse QR and ns column solves
+        # cost ~19k (BENCHMARKS.md, "Where the step's time goes").  Not
+        # ca.solve on SX: its QR is far less accurate at cond(W) > 1e3.
+        newton = ca.Function("rhs_newton", [t_s, s_s, u_s, p_s, hg_s],
+                             ca.cse([f_s, householder_inverse(w_s)]),
+                             ["t", "s", "u", "P", "hg"], ["f", "w_inv"])
+        f_first, w_inv = newton(t + c_tab[0] * h, s, u, prm, h * gamma)
         ks: list[ca.MX] = []
         for i, row in enumerate(a_tab):
             base = s
@@ -102,8 +117,10 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
             # Predictor: the explicit part alone.  Extrapolating a stiff slope
             # (h * f with |f| ~ 1e4) throws Newton far off at large steps.
             y = base
-            for _ in range(newton_iters):
-                y = y - ca.mtimes(w_inv, y - base - h * gamma * f(ti, y))
+            for it in range(newton_iters):
+                # The first stage's first residual is at the Jacobian's point.
+                fy = f_first if (i == 0 and it == 0) else f(ti, y)
+                y = y - ca.mtimes(w_inv, y - base - h * gamma * fy)
             k_i = (y - base) / (h * gamma)  # the stage slope consistent with y
             ks.append(k_i)
         s_next = s
@@ -114,6 +131,59 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
     t_next = (ca.floor(t / h + 0.5) + 1) * h
     return ca.Function(name, [ts, u, prm, h], [ca.vertcat(t_next, s_next)],
                        ["ts", "u", "P", "h"], ["ts_next"])
+
+
+def householder_inverse(a: ca.SX) -> ca.SX:
+    """The inverse of a square SX matrix by Householder QR, as straight-line SX.
+
+    ``A = Q R`` by ``n - 1`` reflections (each with the sign that avoids
+    cancellation), then ``R X = Q^T`` by back substitution.  Backward stable
+    like any Householder QR, without pivoting (none is possible in
+    straight-line code), i.e. CasADi's run-time ``qr`` solver written out.
+    Structural zeros of ``A`` are skipped (a column already zero below the
+    diagonal needs no reflection), so a sparse Newton matrix costs less.
+
+    Parameters
+    ----------
+    a : casadi.SX, shape (n, n)
+
+    Returns
+    -------
+    casadi.SX, shape (n, n)
+        ``A^-1``; inf or NaN entries if ``A`` is singular.
+    """
+    n = a.size1()
+    if a.size2() != n:
+        raise ValueError(f"householder_inverse needs a square matrix, got {a.size1()}x{a.size2()}")
+    r = [[a[i, j] for j in range(n)] for i in range(n)]
+    qt = [[ca.SX(1.0 if i == j else 0.0) for j in range(n)] for i in range(n)]
+    for k in range(n - 1):
+        x = [r[i][k] for i in range(k, n)]
+        if all(xi.is_zero() for xi in x[1:]):
+            continue
+        norm = ca.sqrt(sum(xi * xi for xi in x))
+        alpha = -ca.if_else(x[0] >= 0, 1.0, -1.0) * norm  # |x0 - alpha| >= |x0|
+        v = [x[0] - alpha] + x[1:]
+        beta = 2.0 / sum(vi * vi for vi in v)
+        for rows, j0 in ((r, k + 1), (qt, 0)):
+            for j in range(j0, n):
+                col = [rows[i][j] for i in range(k, n)]
+                if all(ci.is_zero() for ci in col):
+                    continue
+                d = beta * sum(vi * ci for vi, ci in zip(v, col))
+                for i in range(k, n):
+                    rows[i][j] = rows[i][j] - d * v[i - k]
+        r[k][k] = alpha
+        for i in range(k + 1, n):
+            r[i][k] = ca.SX(0.0)
+    x_cols = [[ca.SX(0.0)] * n for _ in range(n)]
+    for j in range(n):
+        for i in reversed(range(n)):
+            acc = qt[i][j]
+            for m in range(i + 1, n):
+                acc = acc - r[i][m] * x_cols[m][j]
+            x_cols[i][j] = acc / r[i][i]
+    return ca.vertcat(*[ca.horzcat(*row) for row in x_cols])
 
 
 def multistep(step: ca.Function, n_steps: int, name: str = "multistep") -> ca.Function:
