@@ -6,6 +6,10 @@ For a robot, a controller and an environment this module generates
     The discrete controller a robot runs, one per controller kind: the torque
     for the measured state and force and the desired position, and the
     controller's own state one sample period ``T`` later (forward Euler).
+    ``q``, ``qd`` and ``tau`` are in the paper's ``(theta, phi)`` coordinates
+    (what a constant-curvature state estimator gives); the law is evaluated in
+    the regular coordinates ``xi``, as the closed loop runs it, and its torque
+    mapped back, ``tau = (dxi/dq)^T tau_xi``.
 ``<name>_loop_step(t, s, P, h) -> (t_next, s_next)``
     One fixed step of the closed loop (plant, controller, walls) with the
     integrator of :class:`~contirobot_casadi.simulation.SimOptions`.
@@ -45,9 +49,11 @@ from .loop import ClosedLoop
 DESCRIPTIONS = {
     "loop_step": "one fixed step of the closed loop: (t, s) -> (t_next, s_next) for step h [s]",
     "loop_outputs": "x: section end points [m] (tip = last 3), x_d: reference [m], "
-                    "f_ext: force on the environment [N], tau: generalised force [N m]",
-    "loop_control": "the controller of the loop, held between ticks: tau [N m] and zdot",
-    "plant_step": "one fixed plant step with tau held: (t, [q; qd]) -> (t_next, [q; qd]_next)",
+                    "f_ext: force on the environment [N], tau: generalised force of xi [N m]",
+    "loop_control": "the controller of the loop, held between ticks: tau (of xi) [N m] and "
+                    "zdot",
+    "plant_step": "one fixed plant step with tau (of xi) held: (t, [xi; xid]) -> "
+                  "(t_next, [xi; xid]_next)",
 }
 
 #: The controllers generated as ``controller_<kind>`` (the four force controllers
@@ -117,6 +123,15 @@ def controller_function(model, controller: Controller) -> ControllerFunction:  #
     period [s], ``p`` the robot's parameter vector.  Outputs: ``tau`` (2n,)
     [N m] and ``z_next = z + T zdot``.  The reference velocity and
     acceleration are zero, as in every controller here.
+
+    ``q = (theta_1, phi_1, ...)``, ``qd`` and ``tau`` are the paper's
+    coordinates, what a constant-curvature state estimator measures and a
+    tendon map takes.  The law itself is the closed loop's: evaluated in the
+    regular coordinates ``xi, xid = xi_from_q(q, qd)`` (docs/MODEL.md), so a
+    robot running it runs what the loop simulates, with
+    ``tau = A^T tau_xi``, ``A = dxi/dq`` (``Model.functions["xi_jacobian"]``).
+    It is finite at a straight section (``theta_i = 0``), where ``A^T`` gives
+    ``tau`` no component along ``phi_i``.
     """
     if not isinstance(controller, Controller):
         raise ValueError(f"controller must be a Controller, got {controller!r}")
@@ -132,13 +147,17 @@ def controller_function(model, controller: Controller) -> ControllerFunction:  #
                          f"space has {nx} components (0..{nx - 1})")
     walls = [] if comp is None else [(comp, k_e, x_e, True)]
 
+    # The closed loop's law runs in xi (its J^+ and M are those of xi, not of q).
+    xi, xid = model.functions["xi_from_q"](q, qd, p)
+
     def law(g_sym: Mapping[str, ca.SX]) -> tuple[ca.SX, ca.SX]:
-        ctx = ControlContext(model=model, t=t, q=q, qd=qd, z=z, p=p, f_ext=f_meas,
-                             walls=walls, x_d=x_d)
+        ctx = ControlContext(model=model, t=t, q=xi, qd=xid, z=z, p=p, f_ext=f_meas,
+                             walls=walls, x_d=x_d, coordinates="regular")
         return controller.law(ctx, g_sym, x_d)
 
     g_syms = {k: ca.SX.sym(k, v.size) for k, v in defaults.items()}
-    tau, zdot = law(g_syms)
+    tau_xi, zdot = law(g_syms)
+    tau = ca.mtimes(model.functions["xi_jacobian"](q, p).T, tau_xi)
     names = list(defaults)
     both = ca.vertcat(tau, zdot)
     if comp is not None and (ca.depends_on(both, k_e) or ca.depends_on(both, x_e)):
@@ -238,6 +257,10 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             " *           x_d: desired task-space position [m], gains (below), T: the",
             f" *           sample period [s], p: the robot's parameters ({name}_default_params)",
             " *   outputs tau [N m], z_next = z + T zdot (forward Euler)",
+            " *   q = (theta_1, phi_1, theta_2, phi_2, ...), qd and tau are in the paper's",
+            " *   (theta, phi) coordinates; the law runs in the regular coordinates",
+            " *   xi_i = theta_i (cos Phi_i, sin Phi_i), Phi_i = phi_1 + ... + phi_i, as the",
+            " *   closed loop's does, and tau = (dxi/dq)^T tau_xi (finite when straight).",
             " *   Gains are diagonal task-space gains (one entry per component of X)",
             " *   or scalars; wall_stiffness [N/m] and wall_position [m] are the",
             " *   controller's model of the contact.",
@@ -258,7 +281,11 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             f" * The closed loop: {loop.controller.kind} controller, "
             f"{len(loop.environment.walls)} wall(s), {method} with {newton_iters} Newton",
             f" * iteration(s) per stage; {mode}.",
-            f" *   s [{ns}] = [q-like ({nq}); rates ({nq}); controller state z ({nz})]",
+            f" *   s [{ns}] = [xi ({nq}); xid ({nq}); controller state z ({nz})], the",
+            " *   regular coordinates xi_i = theta_i (cos Phi_i, sin Phi_i) [rad] of the",
+            " *   paper's (theta_i, phi_i), Phi_i = phi_1 + ... + phi_i (xi_from_q converts);",
+            " *   tau (of loop_outputs and loop_control) is the generalised force of xi,",
+            " *   tau_q = (dxi/dq)^T tau (xi_jacobian).",
             " *   t [s] is the loop's time (the wall switches and the reference use it);",
             " *   the step re-quantises t_next to the grid of h.",
             f" *   outputs: x [{nx}] (tip = x[{nx - 3}..{nx - 1}]) [m], x_d [{nx}] [m],",

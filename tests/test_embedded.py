@@ -218,14 +218,45 @@ def test_controller_equals_the_one_the_loop_simulates(exp_name, kind):
         o, k = layout[key]
         gains.append(prm[o:o + size])
     t = 3.0
-    s = np.concatenate([Q, QD, loop.controller.initial_state() + 0.01])
-    x, x_d, f_ext, tau_loop = (np.array(v).ravel() for v in loop.functions["outputs"](t, s, prm))
-    q, qd, z = s[:4], s[4:8], s[8:]
+    # The loop integrates in xi; the embeddable controller takes and returns (theta, phi).
+    s = loop.initial_state(Q, QD)
+    s[8:] += 0.01
+    outputs = np.concatenate([np.array(v).ravel() for v in loop.functions["outputs"](t, s, prm)])
+    x_d, f_ext = outputs[6:12], outputs[12:18]
+    # Back to the paper's coordinates by the loop's own (numpy) conversion, not by the
+    # xi_jacobian the controller uses: q, qd and tau_q = A^T tau_xi.
+    paper, y_paper = loop.to_paper(s[None, :], outputs[None, :])
+    q, qd, z = paper[0, :4], paper[0, 4:8], paper[0, 8:]
+    assert_close(q, Q, EXACT, "q round trip")
+    assert_close(qd, QD, EXACT, "qd round trip")
     tau, z_next = cf.function(t, q, qd, z, f_ext, x_d, np.concatenate(gains), 1e-3, model.p)
     _, zdot = loop.functions["control"](t, s, prm)
-    assert_close(np.array(tau).ravel(), tau_loop, EXACT, f"{kind} tau")
+    assert_close(np.array(tau).ravel(), y_paper[0, 18:22], EXACT, f"{kind} tau")
     if z.size:
         assert_close(np.array(z_next).ravel(), z + 1e-3 * np.array(zdot).ravel(), EXACT, "z")
+
+
+@pytest.mark.parametrize("kind", ["compliance", "impedance", "admittance"])
+def test_controller_is_finite_at_a_straight_section(kind):
+    # theta_2 = 0: (theta, phi) is singular there, xi is not. The embeddable controller
+    # gives the loop's torque, mapped back by the loop's own conversion (to_paper takes
+    # phi_2 = 0 for a section straight from the start, so the measured phi_2 is 0 too),
+    # and no torque along phi_2: a straight section has no bending plane to turn.
+    _, loop, _, _ = setup("A" if kind != "admittance" else "B", kind)
+    model, prm = loop.model, loop.param_vector()
+    cf, _ = _ctrl(loop.controller)
+    layout = {n: (o, k) for n, o, k, _ in embedded.param_layout(loop)}
+    gains = np.concatenate([prm[layout[n][0]:layout[n][0] + size] for n, _, size, _ in cf.gains])
+    q, qd = np.array([0.35, 0.2, 0.0, 0.0]), np.array([0.1, -0.2, 0.05, 0.0])
+    s = loop.initial_state(q, qd)
+    assert s[2] == 0.0 and s[3] == 0.0  # straight in xi
+    outputs = np.concatenate([np.array(v).ravel() for v in loop.functions["outputs"](1.0, s, prm)])
+    _, y_paper = loop.to_paper(s[None, :], outputs[None, :])
+    tau, _ = cf.function(1.0, q, qd, s[8:], outputs[12:18], outputs[6:12], gains, 1e-3,
+                         model.p)
+    tau = np.array(tau).ravel()
+    assert np.all(np.isfinite(tau)) and tau[3] == 0.0
+    assert_close(tau, y_paper[0, 18:22], EXACT, f"{kind} tau at a straight section")
 
 
 def test_controller_errors():
