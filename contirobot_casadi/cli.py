@@ -31,7 +31,7 @@ from . import __version__, codegen, fmu, study, sweep
 from .controllers import CONTROLLERS, Controller
 from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
-from .simulation import SimulationDiverged
+from .simulation import MAX_STEPS, SimulationDiverged  # MAX_STEPS: simulate()'s bound
 
 #: Most sections ``contirobot build`` accepts.  The generated C grows as n^1.7
 #: (1.2 MB at 2 sections, 12 MB at 8, 26 MB at 12) and the compile faster: 8
@@ -42,9 +42,6 @@ MAX_SECTIONS = 10
 #: Most Gauss-Legendre points per section ``contirobot build`` accepts (the
 #: default converges to 1e-9; more only makes the code larger).
 MAX_N_QUAD = 32
-#: Most integrator steps one ``contirobot simulate`` runs (``duration / dt``);
-#: 1e8 steps take about an hour on the default robot.
-MAX_STEPS = 10 ** 8
 
 #: Exit status of a diverged simulation and of an interrupted command.
 EXIT_DIVERGED = 3

@@ -321,6 +321,11 @@ def _progress(label: str, frac: float, t0: float, stream=sys.stderr) -> None:  #
     stream.flush()
 
 
+#: The most integrator steps one :func:`simulate` call takes (about an hour of
+#: compute at ~15 us a step): a longer run is almost surely a unit mistake.
+MAX_STEPS = 10 ** 8
+
+
 def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarray | None = None,
              *, progress: bool | str = False, state_bound: float = 1e6) -> SimResult:
     """Run a compiled loop from ``s0`` to ``t_final``.
@@ -346,6 +351,10 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     """
     if not (isinstance(t_final, (int, float)) and np.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be > 0, got {t_final!r}")
+    if t_final / cl.options.dt > MAX_STEPS:
+        raise ValueError(f"t_final = {t_final!r} s is more than the {MAX_STEPS:.0e} steps a run "
+                         f"may take: at most {MAX_STEPS * cl.options.dt:g} s at dt = "
+                         f"{cl.options.dt:g} s")
     loop, opt = cl.loop, cl.options
     own = loop.param_vector()
     prm = own if params is None else np.asarray(params, dtype=float)

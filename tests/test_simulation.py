@@ -4,7 +4,7 @@ import pytest
 from tolerances import SIM_FORCE, SIM_POSITION
 
 from contirobot_casadi.experiments import PAPER_RUNS, run_experiment, setup
-from contirobot_casadi.simulation import (SimResult, SimulationDiverged,
+from contirobot_casadi.simulation import (MAX_STEPS, SimResult, SimulationDiverged,
                                           compile_loop, reference_solution, simulate)
 
 ALL_RUNS = [(e, c) for e, cs in PAPER_RUNS.items() for c in cs]
@@ -85,6 +85,10 @@ def test_simulate_checks_its_inputs():
         simulate(cl, 0.1, np.zeros(5))
     with pytest.raises(ValueError, match="params must have"):
         simulate(cl, 0.1, loop.initial_state(e.q0), np.zeros(3))
+    # A huge but finite duration is refused up front (it overflowed the step count before).
+    for t_final in (1e308, 1e300, 1.01 * MAX_STEPS * opt.dt):
+        with pytest.raises(ValueError, match="steps a run may take"):
+            simulate(cl, t_final, loop.initial_state(e.q0))
 
 
 def test_loop_construction_errors():
