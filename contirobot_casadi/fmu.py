@@ -21,6 +21,12 @@ sensor between tip and wall would not) and outputs ``tip_x/y/z`` [m],
 ``force_x/y/z`` [N] (the force on the environment at the tip), ``q_i``
 [rad] and ``tau_i`` [N m], with units in ``modelDescription.xml``.
 
+The loop integrates in the regular coordinates ``xi`` (docs/MODEL.md); the
+FMUs speak the paper's ``(theta, phi)``: ``q_i`` is ``q_from_xi`` of the state
+(``theta_i >= 0``, ``phi_i`` in (-pi, pi], ``phi_i = 0`` at a straight section),
+``tau_i`` the generalised force of ``q``, ``tau_q = (dxi/dq)^T tau_xi``, and the
+co-simulation FMU's ``q0_i`` parameters are converted by ``xi_from_q``.
+
 >>> from contirobot_casadi.fmu import export_fmu
 >>> export_fmu("out/B_impedance_force.fmu", "B", "impedance_force")   # doctest: +SKIP
 """
@@ -133,10 +139,11 @@ class FmuVariable:
 def disturbed_rhs(loop: ClosedLoop) -> ca.Function:
     """The closed loop's right-hand side with a force ``f_dist`` (3,) [N] on the tip.
 
-    ``rhs_dist(t, s, f_dist, P) -> sdot``: the loop's own controller, walls
-    and reference (``loop.functions``), and the robot's forward dynamics with
-    the tip loaded by the walls' reaction and ``f_dist``.  The controller's
-    force feedback stays the walls' force: the disturbance is unmeasured.
+    ``rhs_dist(t, s, f_dist, P) -> sdot``, ``s = [xi; xid; z]``: the loop's own
+    controller, walls and reference (``loop.functions``), and the robot's
+    forward dynamics in ``xi`` with the tip loaded by the walls' reaction and
+    ``f_dist`` (through ``J_xi^T``).  The controller's force feedback stays
+    the walls' force: the disturbance is unmeasured.
     """
     model, fns = loop.model, loop.functions
     nq, nx = model.nq, model.nx
@@ -148,10 +155,10 @@ def disturbed_rhs(loop: ClosedLoop) -> ca.Function:
     # forward_dynamics takes the force the robot applies to its surroundings:
     # a force f_dist applied to the tip counts as -f_dist there.
     f_net = f_env - ca.vertcat(ca.SX.zeros(nx - 3), f_dist)
-    qdd = model.functions["forward_dynamics"](s[:nq], s[nq:2 * nq], tau, f_net,
-                                              prm[:model.np])
+    xidd = model.functions["forward_dynamics_xi"](s[:nq], s[nq:2 * nq], tau, f_net,
+                                                  prm[:model.np])
     return ca.Function("rhs_dist", [t, s, f_dist, prm],
-                       [ca.cse(ca.vertcat(s[nq:2 * nq], qdd, zdot))],
+                       [ca.cse(ca.vertcat(s[nq:2 * nq], xidd, zdot))],
                        ["t", "s", "u", "P"], ["sdot"])
 
 
@@ -170,6 +177,36 @@ def disturbed_step(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
     nxt = step(ca.vertcat(t, s), f_dist, prm, h)
     return ca.Function("loop_step", [t, s, f_dist, prm, h], [nxt[1:]],
                        ["t", "s", "f_dist", "P", "h"], ["s_next"])
+
+
+def paper_outputs(loop: ClosedLoop) -> ca.Function:
+    """``loop_outputs(t, s, P) -> (x, x_d, f_ext, tau, q)`` in the paper's coordinates.
+
+    The loop's own outputs with ``tau`` (2n,) [N m] the generalised force of
+    ``q`` (``tau_q = A^T tau_xi``, ``A = dxi/dq`` at ``q``) and ``q`` (2n,)
+    [rad] the state's configuration by ``q_from_xi`` (``theta_i >= 0``,
+    ``phi_i`` in (-pi, pi], 0 at a straight section): an FMU has one sample,
+    not the history :meth:`ClosedLoop.to_paper` unwraps over.
+    """
+    model, fns = loop.model, loop.functions
+    nq = model.nq
+    t, s = ca.SX.sym("t"), ca.SX.sym("s", loop.ns)
+    prm = ca.SX.sym("P", fns["rhs"].sparsity_in(3))
+    x, x_d, f_ext, tau_xi = fns["outputs"](t, s, prm)
+    p = prm[:model.np]
+    q, _ = model.functions["q_from_xi"](s[:nq], s[nq:2 * nq], p)
+    tau = ca.mtimes(model.functions["xi_jacobian"](q, p).T, tau_xi)
+    return ca.Function("loop_outputs", [t, s, prm], [x, x_d, f_ext, ca.cse(tau), q],
+                       ["t", "s", "P"], ["x", "x_d", "f_ext", "tau", "q"])
+
+
+def initial_xi(loop: ClosedLoop) -> ca.Function:
+    """``loop_xi0(q0, P) -> xi0``: the regular coordinates of the configuration ``q0`` [rad]."""
+    model = loop.model
+    q0 = ca.SX.sym("q0", model.nq)
+    prm = ca.SX.sym("P", loop.functions["rhs"].sparsity_in(3))
+    xi0, _ = model.functions["xi_from_q"](q0, ca.SX.zeros(model.nq), prm[:model.np])
+    return ca.Function("loop_xi0", [q0, prm], [xi0], ["q0", "P"], ["xi0"])
 
 
 # --------------------------------------------------------------------------- variables
@@ -226,7 +263,8 @@ def fmu_variables(loop: ClosedLoop, q0: Sequence[float], step_size: float | None
     ----------
     loop : ClosedLoop
     q0 : array (2n,)
-        Initial configuration [rad] (start values of ``q0_i``).
+        Initial configuration [rad], the paper's ``(theta, phi)`` (start
+        values of ``q0_i``).
     step_size : float or None
         The integrator's step [s] (co-simulation), or None (model exchange:
         no ``step_size`` parameter).
@@ -256,7 +294,8 @@ def fmu_variables(loop: ClosedLoop, q0: Sequence[float], step_size: float | None
     q0 = np.asarray(q0, dtype=float).ravel()
     for i in range(nq):
         out.append(FmuVariable(f"q0_{i + 1}", "parameter", "fixed", "q0", i, float(q0[i]),
-                               "rad", f"initial configuration q[{i + 1}] (at rest)"))
+                               "rad", f"initial configuration q[{i + 1}] (theta, phi per "
+                               "section; at rest)"))
     if step_size is not None:
         out.append(FmuVariable("step_size", "parameter", "fixed", "h", 0, float(step_size),
                                "s", "largest integrator step; fmi2DoStep sub-steps by it"))
@@ -273,11 +312,12 @@ def fmu_variables(loop: ClosedLoop, q0: Sequence[float], step_size: float | None
                                2 * nx + tip + k, None, "N",
                                f"force on the environment at the tip along {_XYZ[k]}"))
     for i in range(nq):
-        out.append(FmuVariable(f"q_{i + 1}", "output", "continuous", "s", i, None, "rad",
-                               f"configuration q[{i + 1}] (theta, phi per section)"))
+        out.append(FmuVariable(f"q_{i + 1}", "output", "continuous", "y", 3 * nx + nq + i,
+                               None, "rad", f"configuration q[{i + 1}] (theta, phi per "
+                               "section; theta >= 0, phi in (-pi, pi])"))
     for i in range(nq):
         out.append(FmuVariable(f"tau_{i + 1}", "output", "continuous", "y", 3 * nx + i, None,
-                               "N.m", f"controller's generalised force tau[{i + 1}]"))
+                               "N.m", f"controller's generalised force tau[{i + 1}] of q"))
     names = [v.name for v in out]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
@@ -418,7 +458,8 @@ def _c_array(name: str, ctype: str, values: Sequence[float | int]) -> str:
 
 
 def _config(identifier: str, guid: str, loop: ClosedLoop, variables: Sequence[FmuVariable],
-            s0: np.ndarray, step_size: float, z0_src: Sequence[int]) -> str:
+            q0: Sequence[float], s0: np.ndarray, step_size: float, z0_src: Sequence[int]
+            ) -> str:
     n = identifier
     proto = ("int {f}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
              "casadi_real* w, int mem);\n"
@@ -429,14 +470,17 @@ def _config(identifier: str, guid: str, loop: ClosedLoop, variables: Sequence[Fm
             "#ifndef casadi_real\n#define casadi_real double\n#endif\n"
             "#ifndef casadi_int\n#define casadi_int long long int\n#endif\n"
             + proto.format(f=f"{n}_loop_step") + proto.format(f=f"{n}_loop_outputs")
+            + proto.format(f=f"{n}_loop_xi0")
             + f"#define FMU_STEP {n}_loop_step\n#define FMU_STEP_WORK {n}_loop_step_work\n"
             f"#define FMU_OUTPUTS {n}_loop_outputs\n"
             f"#define FMU_OUTPUTS_WORK {n}_loop_outputs_work\n"
+            f"#define FMU_XI0 {n}_loop_xi0\n#define FMU_XI0_WORK {n}_loop_xi0_work\n"
             f'#define FMU_GUID "{guid}"\n'
             f"#define FMU_NS {loop.ns}\n#define FMU_NP {loop.param_vector().size}\n"
             f"#define FMU_NQ {loop.model.nq}\n#define FMU_NX {loop.model.nx}\n"
             f"#define FMU_NU 3\n#define FMU_NVR {len(variables)}\n"
             + _c_array("fmu_P0", "double", loop.param_vector())
+            + _c_array("fmu_q0", "double", np.asarray(q0, dtype=float).ravel())
             + _c_array("fmu_s0", "double", s0)
             + f"static const double fmu_h0 = {float(step_size)!r};\n"
             + _c_array("fmu_z0_src", "int", z0_src)
@@ -554,7 +598,7 @@ def export_fmu(out: str | os.PathLike, experiment: str = "B", controller: str = 
     variables = fmu_variables(loop, exp.q0, h)
     z0_src = _initial_state_sources(loop)
     fns = {"loop_step": disturbed_step(loop, options.method, options.newton_iters),
-           "loop_outputs": loop.functions["outputs"]}
+           "loop_outputs": paper_outputs(loop), "loop_xi0": initial_xi(loop)}
     title = (f"FMU {ident}: {loop.controller.kind} on experiment {exp.name}, "
              f"{options.method}")
     code = codegen.generate(fns, ident, title)
@@ -564,7 +608,7 @@ def export_fmu(out: str | os.PathLike, experiment: str = "B", controller: str = 
     guid = "{" + str(uuid.UUID(digest[:32])) + "}"
     wrapper = _runtime("fmi2_cs.c").replace(
         '#include "fmu_config.h"\n',
-        _config(ident, guid, loop, variables, s0, h, z0_src), 1)
+        _config(ident, guid, loop, variables, exp.q0, s0, h, z0_src), 1)
     if wrapper.count("FMU_GUID \"") != 1:
         raise RuntimeError("runtime/fmi2_cs.c no longer includes fmu_config.h")
     sources = dict(code.sources) | {"fmi2_cs.c": wrapper}
@@ -597,9 +641,9 @@ def export_fmu(out: str | os.PathLike, experiment: str = "B", controller: str = 
 def _me_variables(loop: ClosedLoop, q0: Sequence[float]) -> list[FmuVariable]:
     """The model-exchange FMU's parameters, inputs and outputs.
 
-    The states ``s`` replace the co-simulation FMU's ``q_i`` outputs and its
-    ``q0_i`` parameters: CasADi's export ignores initial equations (CasADi
-    3.8), so the initial state is the states' start values.
+    The states ``s = [xi; xid; z]`` replace the co-simulation FMU's ``q0_i``
+    parameters: CasADi's export ignores initial equations (CasADi 3.8), so the
+    initial state is the states' start values (in ``xi``).
     """
     return [v for v in fmu_variables(loop, q0, None) if v.target not in ("s", "q0")]
 
@@ -607,11 +651,13 @@ def _me_variables(loop: ClosedLoop, q0: Sequence[float]) -> list[FmuVariable]:
 def _me_builder(ident: str, exp, loop: ClosedLoop) -> ca.DaeBuilder:  # noqa: ANN001
     """The closed loop with the tip disturbance as a CasADi DaeBuilder (FMI 3.0 variables).
 
-    The states are the loop's ``s``: ``q_i`` (causality output, as the
-    co-simulation FMU's ``q_i``), ``qd_i`` and ``z_i``, ``initial="exact"``
-    at the experiment's initial state: set their start values to start
-    elsewhere (a controller state that starts from a gain, admittance's
-    ``z_2 = force``, does not follow a changed gain).
+    The states are the loop's ``s``: ``xi_i``, ``xid_i`` (the regular
+    coordinates and their rates) and ``z_i``, ``initial="exact"`` at the
+    experiment's initial state: set their start values to start elsewhere
+    (``xi_from_q`` converts a configuration; a controller state that starts
+    from a gain, admittance's ``z_2 = force``, does not follow a changed
+    gain).  The outputs ``q_i`` and ``tau_i`` are the paper's, as the
+    co-simulation FMU's.
     """
     model = loop.model
     nq, nx = model.nq, model.nx
@@ -630,23 +676,22 @@ def _me_builder(ident: str, exp, loop: ClosedLoop) -> ca.DaeBuilder:  # noqa: AN
                                                         "description": v.description})
     s0 = loop.initial_state(exp.q0)
     nz = loop.controller.n_states
-    names = [f"q_{i + 1}" for i in range(nq)] + [f"qd_{i + 1}" for i in range(nq)] + \
+    names = [f"xi_{i + 1}" for i in range(nq)] + [f"xid_{i + 1}" for i in range(nq)] + \
         [f"z_{i + 1}" for i in range(nz)]
     units = ["rad"] * nq + ["rad/s"] * nq + [""] * nz
     s_syms = []
     for i, (name, unit) in enumerate(zip(names, units)):
-        desc = (f"configuration q[{i + 1}] (theta, phi per section)" if i < nq else
-                f"rate qd[{i + 1 - nq}]" if i < 2 * nq else
+        desc = (f"regular coordinate xi[{i + 1}] = theta (cos Phi, sin Phi) per section"
+                if i < nq else f"rate xid[{i + 1 - nq}]" if i < 2 * nq else
                 f"controller state z[{i + 1 - 2 * nq}]")
-        s_syms.append(dae.add(name, "output" if i < nq else "local",
-                              {"start": float(s0[i]), "initial": "exact", "unit": unit,
-                               "description": desc}))
+        s_syms.append(dae.add(name, "local", {"start": float(s0[i]), "initial": "exact",
+                                              "unit": unit, "description": desc}))
     s, prm, u = ca.vertcat(*s_syms), ca.vertcat(*p_syms), ca.vertcat(*u_syms)
     sdot = disturbed_rhs(loop)(t, s, u, prm)
     for i in range(len(names)):
         dae.eq(dae.der(s_syms[i]), sdot[i])
-    x, _, f_ext, tau = loop.functions["outputs"](t, s, prm)
-    y_all = ca.vertcat(x, ca.MX(nx, 1), f_ext, tau)
+    x, _, f_ext, tau, q = paper_outputs(loop)(t, s, prm)
+    y_all = ca.vertcat(x, ca.MX(nx, 1), f_ext, tau, q)
     for v in variables:
         if v.causality == "output":
             dae.eq(dae.add(v.name, "output", {"description": v.description, "unit": v.unit}),
@@ -663,7 +708,7 @@ def _patch_me_description(xml: str, variables: Sequence[FmuVariable], units: Seq
     - it writes ``unit`` attributes without ``<UnitDefinitions>``: add them;
     - it rounds start values to 6 digits (the C code has them exact): write
       ours at full precision;
-    - it lists outputs with ``initial="exact"`` (the states ``q_i``) among
+    - it lists outputs with ``initial="exact"`` (states made outputs) among
       the InitialUnknowns: drop those.
     """
     if 'fmiVersion="3.0"' not in xml or "<ModelExchange" not in xml:
@@ -782,5 +827,5 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 __all__ = ["FmuVariable", "KINDS", "add_parser", "disturbed_rhs", "disturbed_step",
-           "export_fmu", "fmi_headers_dir", "fmu_variables", "model_description_cs",
-           "platform_folder"]
+           "export_fmu", "fmi_headers_dir", "fmu_variables", "initial_xi",
+           "model_description_cs", "paper_outputs", "platform_folder"]

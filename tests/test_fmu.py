@@ -156,6 +156,32 @@ def test_cs_fmu_disturbance_enters_as_a_force_on_the_tip(cs_fmu):
     assert np.abs(wrong).max() > 100 * STATIC_BALANCE * np.abs(tau).max()
 
 
+def test_cs_fmu_speaks_the_papers_coordinates_q0_q_and_tau(cs_fmu, reference):
+    """The loop runs in xi; q0_i, q_i and tau_i are (theta, phi) as modelDescription says."""
+    model = compile_model(default_model())
+    q_names, tau_names = [f"q_{i}" for i in range(1, 5)], [f"tau_{i}" for i in range(1, 5)]
+    # A configuration out of the bending plane of experiment B: the tip at t = 0 is the
+    # paper's forward kinematics of the q0 set, and q reads back what was set.
+    q0 = np.array([0.3, 0.4, 0.2, -0.5])
+    r = fmpy.simulate_fmu(str(cs_fmu), stop_time=0.02, output_interval=COMM,
+                          output=TIP + q_names, start_values={f"q0_{i + 1}": q0[i]
+                                                              for i in range(4)})
+    assert_close(np.array([r[k][0] for k in TIP]), np.asarray(model.fk(q0)).ravel()[3:],
+                 EXACT, "tip at t = 0 from q0")
+    assert_close(np.array([r[k][0] for k in q_names]), q0, EXACT, "q at t = 0")
+    # Along experiment B: q is the run's (theta, phi) (to_paper's) and the tip is its fk.
+    r = _simulate(cs_fmu, outputs=TIP + q_names + tau_names)
+    i = np.searchsorted(reference.t, r["time"]).clip(0, reference.t.size - 1)
+    same = np.abs(reference.t[i] - r["time"]) < 1e-9
+    q = np.column_stack([r[k] for k in q_names])[same]
+    tau = np.column_stack([r[k] for k in tau_names])[same]
+    assert same.sum() >= 3
+    tips = np.array([np.asarray(model.fk(qk)).ravel()[3:] for qk in q])
+    assert_close(tips, np.column_stack([r[k] for k in TIP])[same], EXACT, "tip = fk(q)")
+    assert np.abs(q - reference.q[i[same]]).max() <= SIM_POSITION
+    assert_close(tau, reference.tau[i[same]], SIM_FORCE, "tau of q")
+
+
 # --------------------------------------------------------------------------- CS as an FMI host uses it
 def _slave(cs_fmu, unzip, name):
     md = fmpy.read_model_description(str(cs_fmu))

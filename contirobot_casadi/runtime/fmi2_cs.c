@@ -12,11 +12,16 @@
  * state, so several instances may run at once (from different threads too,
  * one thread per instance at a time, as FMI 2.0 requires).
  *
+ * The loop's state is s = [xi; xid; z], in the regular coordinates xi of the
+ * robot; the host sees the paper's (theta, phi): the q0 parameters are
+ * converted by XI0 at initialisation and OUTPUTS gives q and tau in them.
+ *
  * fmu_config.h defines:
- *   FMU_STEP, FMU_OUTPUTS        the generated functions (CasADi's convention):
- *       STEP(t, s, f_dist, P, h) -> s_next;  OUTPUTS(t, s, P) -> x, x_d, f_ext, tau
+ *   FMU_STEP, FMU_OUTPUTS, FMU_XI0   the generated functions (CasADi's convention):
+ *       STEP(t, s, f_dist, P, h) -> s_next;
+ *       OUTPUTS(t, s, P) -> x, x_d, f_ext, tau (of q), q;  XI0(q0, P) -> xi0
  *   FMU_GUID, FMU_NS, FMU_NP, FMU_NQ, FMU_NX, FMU_NU (= 3), FMU_NVR
- *   fmu_P0[FMU_NP], fmu_s0[FMU_NS], fmu_h0   the values at export
+ *   fmu_P0[FMU_NP], fmu_q0[FMU_NQ], fmu_s0[FMU_NS], fmu_h0   the values at export
  *   fmu_z0_src[FMU_NS - 2 FMU_NQ]   per controller state: index into P it
  *       starts from, or -1 (then fmu_s0's entry)
  *   fmu_vr_target[FMU_NVR], fmu_vr_index[FMU_NVR]: where each value reference
@@ -30,7 +35,7 @@
 #include "fmi2Functions.h"
 #include "fmu_config.h"
 
-#define FMU_NY (3 * FMU_NX + FMU_NQ)
+#define FMU_NY (3 * FMU_NX + 2 * FMU_NQ)
 #define FMU_NZ (FMU_NS - 2 * FMU_NQ)
 
 /* Where a value reference lives. */
@@ -38,9 +43,9 @@ enum {
   FMU_T_P = 0,      /* a tunable parameter: an entry of P */
   FMU_T_PFIXED = 1, /* a fixed parameter in P (robot): settable before initialisation */
   FMU_T_U = 2,      /* an input: f_dist */
-  FMU_T_Y = 3,      /* an output from OUTPUTS: [x; x_d; f_ext; tau] */
-  FMU_T_S = 4,      /* an output read from the state s (q) */
-  FMU_T_Q0 = 5,     /* a fixed parameter: the initial configuration */
+  FMU_T_Y = 3,      /* an output from OUTPUTS: [x; x_d; f_ext; tau; q] */
+  FMU_T_S = 4,      /* an output read from the state s = [xi; xid; z] */
+  FMU_T_Q0 = 5,     /* a fixed parameter: the initial configuration (theta, phi) */
   FMU_T_H = 6       /* a fixed parameter: the integrator's step size */
 };
 
@@ -96,29 +101,32 @@ static void set_defaults(Instance* c) {
   c->v.h = fmu_h0;
   memcpy(c->v.P, fmu_P0, sizeof c->v.P);
   for (i = 0; i < FMU_NU; ++i) c->v.u[i] = 0.0;
-  for (i = 0; i < FMU_NQ; ++i) c->v.q0[i] = fmu_s0[i];
+  for (i = 0; i < FMU_NQ; ++i) c->v.q0[i] = fmu_q0[i];
   memcpy(c->v.s, fmu_s0, sizeof c->v.s);
   c->y_valid = 0;
 }
 
-/* s = [q0; 0; z0(P)]: the controller's state starts from its parameters where
- * it depends on them (admittance's filter starts at the force set-point). */
-static void initial_state(Instance* c) {
+/* s = [xi(q0); 0; z0(P)]: the controller's state starts from its parameters where
+ * it depends on them (admittance's filter starts at the force set-point).
+ * Returns nonzero if the conversion of q0 failed. */
+static int initial_state(Instance* c) {
   int i;
-  for (i = 0; i < FMU_NQ; ++i) {
-    c->v.s[i] = c->v.q0[i];
-    c->v.s[FMU_NQ + i] = fmu_s0[FMU_NQ + i];
-  }
+  c->arg[0] = c->v.q0;
+  c->arg[1] = c->v.P;
+  c->res[0] = c->v.s;
+  if (FMU_XI0(c->arg, c->res, c->iw, c->w, 0)) return 1;
+  for (i = 0; i < FMU_NQ; ++i) c->v.s[FMU_NQ + i] = fmu_s0[FMU_NQ + i];
   for (i = 0; i < FMU_NZ; ++i) {
     int src = fmu_z0_src[i];
     c->v.s[2 * FMU_NQ + i] = src >= 0 ? c->v.P[src] : fmu_s0[2 * FMU_NQ + i];
   }
   c->y_valid = 0;
+  return 0;
 }
 
 static int outputs(Instance* c) {
   if (c->y_valid) return 0;
-  if (c->phase == ST_INSTANTIATED || c->phase == ST_INIT) initial_state(c);
+  if ((c->phase == ST_INSTANTIATED || c->phase == ST_INIT) && initial_state(c)) return 1;
   c->arg[0] = &c->v.t;
   c->arg[1] = c->v.s;
   c->arg[2] = c->v.P;
@@ -126,6 +134,7 @@ static int outputs(Instance* c) {
   c->res[1] = c->y + FMU_NX;
   c->res[2] = c->y + 2 * FMU_NX;
   c->res[3] = c->y + 3 * FMU_NX;
+  c->res[4] = c->y + 3 * FMU_NX + FMU_NQ;
   if (FMU_OUTPUTS(c->arg, c->res, c->iw, c->w, 0)) return 1;
   c->y_valid = 1;
   return 0;
@@ -175,6 +184,9 @@ fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid,
   c->logging = logging ? 1 : 0;
   FMU_STEP_WORK(&sz[0], &sz[1], &sz[2], &sz[3]);
   FMU_OUTPUTS_WORK(&sz2[0], &sz2[1], &sz2[2], &sz2[3]);
+  for (k = 0; k < 4; ++k)
+    if (sz2[k] > sz[k]) sz[k] = sz2[k];
+  FMU_XI0_WORK(&sz2[0], &sz2[1], &sz2[2], &sz2[3]);
   for (k = 0; k < 4; ++k) {
     if (sz2[k] > sz[k]) sz[k] = sz2[k];
     if (sz[k] < 1) sz[k] = 1;
@@ -236,7 +248,8 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component comp) {
   Instance* c = (Instance*)comp;
   if (c == NULL) return fmi2Error;
   if (c->phase != ST_INIT) return fail(c, "%s", "fmi2ExitInitializationMode outside initialisation");
-  initial_state(c);
+  if (initial_state(c))
+    return fail(c, "%s", "converting the initial configuration q0 failed");
   c->phase = ST_STEP;
   return fmi2OK;
 }
@@ -275,7 +288,8 @@ fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
       case FMU_T_Q0: value[i] = c->v.q0[k]; break;
       case FMU_T_H: value[i] = c->v.h; break;
       case FMU_T_S:
-        if (c->phase == ST_INSTANTIATED || c->phase == ST_INIT) initial_state(c);
+        if ((c->phase == ST_INSTANTIATED || c->phase == ST_INIT) && initial_state(c))
+          return fail(c, "%s", "converting the initial configuration q0 failed");
         value[i] = c->v.s[k];
         break;
       case FMU_T_Y:
