@@ -71,8 +71,8 @@ def test_four_threads_give_the_single_thread_results_bitwise(examples):
                          text=True)
     assert run.returncode == 0, run.stdout + run.stderr
     assert "mismatches 0" in run.stdout
-    thetas = re.findall(r"theta_1 (\S+)", run.stdout)
-    assert len(set(thetas)) == 4  # four different set-points: a mix-up could not hide
+    xi1 = re.findall(r"xi_1 (\S+)", run.stdout)
+    assert len(set(xi1)) == 4  # four different set-points: a mix-up could not hide
 
 
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="needs valgrind")

@@ -97,7 +97,7 @@ int main(int argc, char** argv) {
   if (contirobot_loop_outputs(outw.arg, outw.res, outw.iw, outw.w, 0)) return 1;
   printf("steps %ld\n", n_steps);
   print_vec("t", &t, 1);
-  print_vec("s", s, ns);
+  print_vec("s", s, ns);  /* [xi; xid; z]: the regular coordinates (see the header) */
   print_vec("tip", x + nx - 3, 3);
   print_vec("f_ext", f, nx);
   printf("final_force_N %.17g\n", f[nx - 3]);

@@ -110,7 +110,8 @@ int main(int argc, char** argv) {
   for (i = 0; i < n_threads; ++i) {
     if (seq[i].status || par[i].status) { fprintf(stderr, "loop_step failed\n"); return 1; }
     if (memcmp(seq[i].s_out, par[i].s_out, sizeof(casadi_real) * (size_t)ns)) ++mismatches;
-    printf("thread %d theta_1 %.17g\n", i, par[i].s_out[0]);
+    /* s = [xi; xid; z]: s[0] = theta_1 cos(phi_1), the first regular coordinate */
+    printf("thread %d xi_1 %.17g\n", i, par[i].s_out[0]);
   }
   /* Different set-points must give different states (else the test is vacuous). */
   if (n_threads > 1 && !memcmp(par[0].s_out, par[1].s_out, sizeof(casadi_real) * (size_t)ns))
