@@ -8,7 +8,7 @@
  * chunk length needs no rebuild.
  *
  *   CR_PREFIX   symbol prefix, e.g. contirobot
- *   CR_NS       state size (s = [q-like; rates; z])
+ *   CR_NS       state size (s = [xi; xid; z], the regular coordinates)
  *   CR_NQ       configuration size (the plant state is the first 2 CR_NQ entries)
  *   CR_NZ       controller-state size
  *   CR_NX       task-space size
