@@ -44,6 +44,13 @@ class Scenario:
         self.reference = reference_solution(self.loop, self.exp.duration, self.s0, self.log_dt,
                                             tol=1e-10)
 
+    def tips(self, states):
+        """Tip positions (N, 3) [m] of loop states (N, ns), whose first entries are xi."""
+        model = self.loop.model
+        fk = model.functions["fk_xi"]
+        nq = model.nq
+        return np.array([np.asarray(fk(s[:nq], model.p)).ravel()[3:] for s in states])
+
     def tip_error(self, x_tip):
         """Max |tip position - reference| over the log grid [m]; x_tip is (N, 3)."""
         return float(np.abs(np.asarray(x_tip) - self.reference.x[:, 3:]).max())

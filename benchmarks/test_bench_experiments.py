@@ -32,7 +32,7 @@ def test_cvodes(benchmark, scenario, jit):
     _, integrators = cvodes_integrators(scenario.loop, scenario.exp.duration, scenario.log_dt,
                                         tol, jit=jit)
     states = benchmark(run_integrators, integrators, scenario.s0, scenario.params)
-    tips = np.array([scenario.loop.model.fk(st[:4])[3:] for st in states])
+    tips = scenario.tips(states)
     _record(benchmark, scenario, "cvodes_jit" if jit else "cvodes", scenario.tip_error(tips),
             tol=tol)
 
@@ -63,8 +63,7 @@ def test_scipy_solve_ivp(benchmark, scenario, method):
         return np.array(states)
 
     states = benchmark.pedantic(run, rounds=2, iterations=1)
-    fk = scenario.loop.model
-    tips = np.array([fk.fk(s[:4])[3:] for s in states])
+    tips = scenario.tips(states)
     _record(benchmark, scenario, f"solve_ivp_{method}", scenario.tip_error(tips), tol=tol)
 
 
@@ -88,5 +87,5 @@ def test_python_loop_over_compiled_steps(benchmark, scenario):
         return np.array(out)
 
     states = benchmark.pedantic(run, rounds=2, iterations=1)
-    tips = np.array([scenario.loop.model.fk(s[1:5])[3:] for s in states])
+    tips = scenario.tips(np.asarray(states)[:, 1:])  # drop the time column
     _record(benchmark, scenario, "python_loop_sdirk3", scenario.tip_error(tips), dt=dt)
