@@ -222,14 +222,19 @@ extern "C" {{
 
 #endif /* {guard} */
 """
+    return GeneratedCode(name=name, sources=sources, header=header, signatures=sigs,
+                         digest=code_digest(header, sources, ca.__version__))
+
+
+def code_digest(header: str, sources: Mapping[str, str], prefix: str = "") -> str:
+    """SHA-256 of ``prefix``, the header and every source (by file name): a library's identity."""
     h = hashlib.sha256()
-    h.update(ca.__version__.encode())
+    h.update(prefix.encode())
     h.update(header.encode())
     for fname in sorted(sources):
         h.update(fname.encode())
         h.update(sources[fname].encode())
-    return GeneratedCode(name=name, sources=sources, header=header, signatures=sigs,
-                         digest=h.hexdigest())
+    return h.hexdigest()
 
 
 def generate_model(model, name: str = "contirobot") -> GeneratedCode:  # noqa: ANN001 - Model

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
-import hashlib
 import re
 from importlib import resources
 from typing import Mapping, Sequence
@@ -436,13 +435,8 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
                    f"#define CR_NZ {loop.controller.n_states}\n#define CR_NX {nx}\n"
                    f"#define CR_SAMPLED {int(bool(sampled))}\n")
         sources[f"{name}_loop_run.c"] = defines + _runtime_source()
-    h = hashlib.sha256()
-    h.update(code.digest.encode())
-    h.update(header.encode())
-    for fname in sorted(sources):
-        h.update(fname.encode())
-        h.update(sources[fname].encode())
-    return dataclasses.replace(code, header=header, sources=sources, digest=h.hexdigest())
+    return dataclasses.replace(code, header=header, sources=sources,
+                               digest=codegen.code_digest(header, sources, code.digest))
 
 
 def library_code(model, name: str = "contirobot",  # noqa: ANN001 - Model
