@@ -3,11 +3,9 @@
 Run quickly (each benchmark once, as CI does): ``python -m pytest benchmarks``.
 Full run and BENCHMARKS.md: ``python benchmarks/run.py``.
 """
-import shutil
-import subprocess
-
 import pytest
-from benchsupport import ROOT, Scenario
+from benchsupport import Scenario
+from c_examples import build_examples
 
 from contirobot_casadi import RobotParams, build_model
 from contirobot_casadi.compiled import compile_model
@@ -26,12 +24,7 @@ def compiled2(model2):
 @pytest.fixture(scope="session")
 def c_bench(tmp_path_factory, compiled2):
     """The C timing harness, built with the examples' Makefile."""
-    if shutil.which("make") is None:
-        pytest.skip("needs make")
-    work = tmp_path_factory.mktemp("examples")
-    shutil.copytree(ROOT / "codegen" / "examples", work, dirs_exist_ok=True)
-    subprocess.run(["make", "-s", "-C", str(work), f"BUILD={compiled2.build.out_dir}", "bench"],
-                   check=True, capture_output=True)
+    work = build_examples(tmp_path_factory.mktemp("examples"), compiled2.build.out_dir, "bench")
     return work / "bench"
 
 

@@ -1,23 +1,16 @@
 """The C client in codegen/examples: labelled output, and bad arguments refused."""
 import os
-import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
+from c_examples import build_examples
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def demo(compiled2, tmp_path_factory):
-    if shutil.which("make") is None:
-        pytest.skip("needs make")
-    work = tmp_path_factory.mktemp("examples")
-    shutil.copytree(ROOT / "codegen" / "examples", work, dirs_exist_ok=True)
-    r = subprocess.run(["make", "-s", "-C", str(work), f"BUILD={compiled2.build.out_dir}",
-                        "forward_dynamics_demo"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    work = build_examples(tmp_path_factory.mktemp("examples"), compiled2.build.out_dir,
+                          "forward_dynamics_demo")
     return work / "forward_dynamics_demo"
 
 

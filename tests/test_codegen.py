@@ -13,6 +13,7 @@ import pytest
 from tolerances import EXACT, assert_close
 
 from contirobot_casadi import RobotParams, build_model, codegen
+from c_examples import build_examples
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPORTED = ["fk", "jacobian", "jacobian_dot", "ik", "tendon_lengths", "mass_matrix",
@@ -105,14 +106,8 @@ def test_compile_errors_are_reported(model2, tmp_path):
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def test_c_client_builds_runs_and_matches_python(compiled2, model2, tmp_path):
     out = compiled2.build.out_dir
-    # Built from a copy of the examples folder with the user's own command (make BUILD=...).
-    work = tmp_path / "examples"
-    shutil.copytree(ROOT / "codegen" / "examples", work)
     # The model-only library serves the model clients; the closed-loop demos need a loop.
-    r = subprocess.run(["make", "-s", "-C", str(work), f"BUILD={out}", "forward_dynamics_demo",
-                        "bench"], capture_output=True,
-                       text=True)
-    assert r.returncode == 0, r.stderr
+    work = build_examples(tmp_path / "examples", out, "forward_dynamics_demo", "bench")
     exe = work / "forward_dynamics_demo"
     q = [0.4, -0.2, 0.7, 1.1]
     run = subprocess.run([str(exe), *map(repr, q)], capture_output=True, text=True, check=True,

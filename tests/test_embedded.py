@@ -14,6 +14,7 @@ from tolerances import EXACT, FD, FD_STEP, assert_close
 from contirobot_casadi import codegen, embedded, simulation
 from contirobot_casadi.controllers import Admittance, Compliance, Impedance, ImpedanceForce
 from contirobot_casadi.experiments import default_model, experiment, run_experiment, setup
+from c_examples import build_examples
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_make = pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
@@ -29,14 +30,8 @@ def library():
 @pytest.fixture(scope="session")
 def examples(library, tmp_path_factory):
     """The C examples built with their Makefile against the library (the user's command)."""
-    if shutil.which("make") is None:
-        pytest.skip("needs make")
-    work = tmp_path_factory.mktemp("examples")
-    shutil.copytree(ROOT / "codegen" / "examples", work, dirs_exist_ok=True)
-    r = subprocess.run(["make", "-s", "-C", str(work), f"BUILD={library[1].out_dir}",
-                        "closed_loop_demo", "loop_threads"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    return work
+    return build_examples(tmp_path_factory.mktemp("examples"), library[1].out_dir,
+                          "closed_loop_demo", "loop_threads")
 
 
 def _lines(stdout):
