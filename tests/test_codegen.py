@@ -15,7 +15,6 @@ from tolerances import EXACT, assert_close
 from contirobot_casadi import RobotParams, build_model, codegen
 from c_examples import build_examples
 
-ROOT = Path(__file__).resolve().parents[1]
 EXPORTED = ["fk", "jacobian", "jacobian_dot", "ik", "tendon_lengths", "mass_matrix",
             "coriolis_matrix", "gravity", "forward_dynamics", "inverse_dynamics",
             "default_params"]

@@ -4,7 +4,6 @@ import os
 import re
 import shutil
 import subprocess
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -16,7 +15,6 @@ from contirobot_casadi.controllers import Admittance, Compliance, Impedance, Imp
 from contirobot_casadi.experiments import default_model, experiment, run_experiment, setup
 from c_examples import build_examples
 
-ROOT = Path(__file__).resolve().parents[1]
 needs_make = pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 
 
