@@ -58,6 +58,9 @@ DESCRIPTIONS = {
     "potential_energy": "potential energy, elastic plus gravitational [J]",
     "forward_dynamics": "qdd = M^-1 (tau - C qd - G - D qd - J^T f_ext) [rad/s^2]",
     "inverse_dynamics": "tau = M qdd + C qd + G + D qd + J^T f_ext [N m]",
+    "statics": "static equilibrium q [rad] for tensions f_tendon [N], tip force F_tip [N] and "
+               "moment M_tip [N m] (applied to the tip, base frame) from the guess q0; check "
+               "the balance residual [N m] (Newton reports no failure)",
     "default_params": "the default runtime parameter vector p of the robot the library was built for",
 }
 
@@ -242,7 +245,12 @@ def generate_model(model, name: str = "contirobot") -> GeneratedCode:  # noqa: A
     title = (f"PCC continuum robot model, {model.n_sections} section(s), disks "
              f"{list(model.robot.disks)}, {model.n_quad} quadrature points per section; "
              f"q is {model.nq}x1, X is {model.nx}x1, p is {model.np}x1")
-    return generate(model.functions, name, title)
+    functions = dict(model.functions)
+    if "statics" not in functions:  # until the model's own function groups hold it
+        from .statics import statics_functions
+
+        functions.update(statics_functions(model))
+    return generate(functions, name, title)
 
 
 # --------------------------------------------------------------------------- build

@@ -208,6 +208,23 @@ class Model:
         f = as_vector("f_tendon", f_tendon, N_TENDONS * self.n_sections)
         return self._call("tendon_to_tau", self._q(q), f)[0].ravel()
 
+    def statics(self, tensions: Sequence[float], tip_force: Sequence[float] = (0.0, 0.0, 0.0),
+                tip_moment: Sequence[float] = (0.0, 0.0, 0.0),
+                q0: Sequence[float] | None = None) -> np.ndarray:
+        """Static equilibrium ``q`` (2n,) [rad] under tendon tensions and a tip wrench.
+
+        ``tensions`` (n_t,) [N] in the robot's tendon order; ``tip_force`` [N] and
+        ``tip_moment`` [N m] (3,) applied to the tip by the environment, base
+        frame; ``q0`` the initial guess (default straight).  Solved in ``xi``
+        (:func:`contirobot_casadi.statics.solve_statics`, which also gives the tip
+        position and tendon lengths); raises ``ValueError`` for a malformed input
+        and ``StaticsNotConverged`` (a ``ValueError``, with the residual norm) when
+        no equilibrium is found.
+        """
+        from .statics import solve_statics
+
+        return solve_statics(self, tensions, tip_force, tip_moment, q0).q
+
     def backbone_points(self, q: Sequence[float], n_points: int = 20) -> np.ndarray:
         """Points along the backbone, base to tip, for drawing: (n * (n_points - 1) + 1, 3) [m].
 
