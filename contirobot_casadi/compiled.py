@@ -347,13 +347,18 @@ class CompiledModel(Model):
         Raises
         ------
         ValueError
-            If ``robot`` has another structure (sections or disks), which needs a rebuild.
+            If ``robot`` has another structure (sections, disks, backbone counts, tendons),
+            which needs a rebuild.
         """
         if not isinstance(robot, RobotParams):
             raise ValueError(f"robot must be a RobotParams, got {robot!r}")
         if robot.disks != self.robot.disks:
             raise ValueError(f"robot structure {list(robot.disks)} (disks per section) differs "
                              f"from the library's {list(self.robot.disks)}: build a new model")
+        if robot.backbone_counts != self.robot.backbone_counts \
+                or robot.tendons != self.robot.tendons:
+            raise ValueError("robot structure (backbone counts or tendons) differs from the "
+                             "library's: build a new model")
         return replace(self, robot=robot)
 
     def default_params(self) -> np.ndarray:

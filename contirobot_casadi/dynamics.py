@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from . import kinematics as kin
-from .parameters import N_BACKBONES, SymbolicParams
+from .parameters import SymbolicParams
 
 
 @dataclass(frozen=True)
@@ -165,17 +165,34 @@ class LumpedInertia:
     chain: Chain | None = None
 
 
-def lumped_inertia(xi: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> LumpedInertia:
-    """Quadrature nodes, disks and tendons of every section as a :class:`LumpedInertia`."""
+def paper_slides(xi: ca.SX, pv: SymbolicParams) -> list[tuple[int, ca.SX, ca.SX]]:
+    """The paper's sliding rods ``(section, mass, length)``: three per section, eq. 6."""
+    lengths = kin.xi_tendon_lengths(xi, pv)
+    out = []
+    for i in range(pv.n_sections):
+        sec = pv.section(i)
+        out += [(i, sec.density * sec.backbone_area * sec.length, lengths[3 * i + j])
+                for j in range(3)]
+    return out
+
+
+def lumped_inertia(xi: ca.SX, pv: SymbolicParams, samples: ArcSamples,
+                   slides: list[tuple[int, ca.SX, ca.SX]] | None = None) -> LumpedInertia:
+    """Quadrature nodes, disks and sliding rods of every section as a :class:`LumpedInertia`.
+
+    ``slides`` are the rods ``(index of the section they end in, mass [kg], length(xi)
+    [m])`` (:func:`contirobot_casadi.tendons.rod_slides`); default the paper's
+    (:func:`paper_slides`).  The backbones' mass is ``pv.section(i).backbone_count`` of them.
+    """
     table = kin.FactorTable()
     frames = kin.xi_frames(xi, pv, table)
-    lengths = kin.xi_tendon_lengths(xi, pv)
+    slides = paper_slides(xi, pv) if slides is None else slides
     pts, grav, per_section, tendons = [], [], [], []
     for i in range(pv.n_sections):
         sec = pv.section(i)
         length = sec.length
         rho_a = sec.density * sec.backbone_area
-        masses = [(N_BACKBONES * rho_a * w * length,
+        masses = [(sec.backbone_count * rho_a * w * length,
                    kin.xi_point_on_section(xi, pv, i, float(frac), frames, table))
                   for frac, w in zip(samples.quad_s[i], samples.quad_w[i])]
         masses += [(sec.disk_mass,
@@ -184,10 +201,11 @@ def lumped_inertia(xi: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> Lumped
         per_section.append(tuple(masses))
         pts += masses
         grav += masses
-        # Sliding of the three secondary backbones: 1/2 rho A L sum_j Ldot_ij^2.
-        slides = [(rho_a * length, lengths[3 * i + j]) for j in range(3)]
-        tendons += slides
-        pts += slides
+        # Sliding of the rods that end here: 1/2 m Ldot^2 each (paper eq. 9: 1/2 rho A L_i
+        # sum_j Ldot_ij^2), in the order the paper's model summed them.
+        own = [(m, length_k) for end, m, length_k in slides if end == i]
+        tendons += own
+        pts += own
     # Every factor the rotational energy needs is one of these (same arc fractions).
     for i in range(pv.n_sections):
         x, y = xi[2 * i], xi[2 * i + 1]
@@ -209,7 +227,7 @@ def rotary_samples(pv: SymbolicParams, samples: ArcSamples, i: int) -> list[tupl
     groups the same bodies.)
     """
     sec = pv.section(i)
-    a_line = N_BACKBONES * sec.density * sec.backbone_second_moment * sec.length
+    a_line = sec.backbone_count * sec.density * sec.backbone_second_moment * sec.length
     out = [(float(frac), a_line * w, a_line * w)
            for frac, w in zip(samples.quad_s[i], samples.quad_w[i])]
     out += [(float(frac), sec.disk_inertia, sec.disk_polar_inertia - sec.disk_inertia)
@@ -226,7 +244,7 @@ def _rotary_sums(pv: SymbolicParams, samples: ArcSamples, i: int, t2: ca.SX,
     with numeric weights and scaled once.
     """
     sec = pv.section(i)
-    a_line = N_BACKBONES * sec.density * sec.backbone_second_moment * sec.length
+    a_line = sec.backbone_count * sec.density * sec.backbone_second_moment * sec.length
     groups = [(a_line, a_line, list(zip(samples.quad_s[i], samples.quad_w[i]))),
               (sec.disk_inertia, sec.disk_polar_inertia - sec.disk_inertia,
                [(frac, 1.0) for frac in samples.disk_s[i]])]
@@ -509,7 +527,7 @@ def bending_forces(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
     out = []
     for i in range(pv.n_sections):
         sec = pv.section(i)
-        k = N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment / sec.length
+        k = sec.backbone_count * sec.youngs_modulus * sec.backbone_second_moment / sec.length
         out += [k * xi[2 * i], k * xi[2 * i + 1]]
     return ca.vertcat(*out)
 
@@ -560,7 +578,8 @@ def gravity_vector(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX
     return gravity_vector_pointwise(q, pv, lumped)
 
 
-def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> ca.SX:
+def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples,
+                   slides: list[tuple[int, ca.SX, ca.SX]] | None = None) -> ca.SX:
     """Kinetic energy (scalar) [J] in the paper's ``(q, qd)``, built independently of ``M``.
 
     Translation from point velocities of the paper's kinematics; rotation from the
@@ -568,11 +587,17 @@ def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples)
     ``1/2 omega^T R I_b R^T omega``, where the physical frame of arc length ``s`` of
     section ``i`` is the paper's frame there times ``Rz(-Phi_i)`` (docs/MODEL.md) and
     ``I_b = diag(I, I, I_polar)``; sliding of the secondary backbones (paper eq. 9,
-    corrected).  The tests compare ``d^2 KE / d qd^2`` with ``M``.
+    corrected), ``slides`` as in :func:`lumped_inertia` but with lengths of ``q``
+    (default the paper's rods, :func:`kinematics.tendon_lengths`).  The tests compare
+    ``d^2 KE / d qd^2`` with ``M``.
     """
     n = pv.n_sections
     frames = kin.section_frames(q, pv)
-    ldot = ca.jtimes(kin.tendon_lengths(q, pv), q, qd)
+    if slides is None:
+        paper = kin.tendon_lengths(q, pv)
+        slides = [(i, pv.section(i).density * pv.section(i).backbone_area
+                   * pv.section(i).length, paper[3 * i + j])
+                  for i in range(n) for j in range(3)]
     ke = ca.SX(0)
     big_phi = ca.SX(0)
     for i in range(n):
@@ -590,17 +615,18 @@ def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples)
             body = ca.mtimes(rot.T, omega)
             return 0.5 * (bend * (body[0] ** 2 + body[1] ** 2) + polar * body[2] ** 2)
 
+        n_b = sec.backbone_count
         for frac, w in zip(samples.quad_s[i], samples.quad_w[i]):
             v = ca.jtimes(_point(q, pv, frames, i, frac), q, qd)
-            ke += 0.5 * N_BACKBONES * w * length * rho_a * ca.dot(v, v)
-            ke += spin(frac, N_BACKBONES * w * length * rho_i,
-                       N_BACKBONES * w * length * 2.0 * rho_i)
+            ke += 0.5 * n_b * w * length * rho_a * ca.dot(v, v)
+            ke += spin(frac, n_b * w * length * rho_i, n_b * w * length * 2.0 * rho_i)
         for frac in samples.disk_s[i]:
             v = ca.jtimes(_point(q, pv, frames, i, frac), q, qd)
             ke += 0.5 * sec.disk_mass * ca.dot(v, v)
             ke += spin(frac, sec.disk_inertia, sec.disk_polar_inertia)
-        ld = ldot[3 * i:3 * i + 3]
-        ke += 0.5 * rho_a * length * ca.dot(ld, ld)
+        for end, mass, rod in slides:
+            if end == i:
+                ke += 0.5 * mass * ca.jtimes(rod, q, qd) ** 2
     return ke
 
 
@@ -624,10 +650,10 @@ def potential_energy(q: ca.SX, pv: SymbolicParams, samples: ArcSamples) -> ca.SX
     for i in range(pv.n_sections):
         sec = pv.section(i)
         length = sec.length
-        pe += N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment \
+        pe += sec.backbone_count * sec.youngs_modulus * sec.backbone_second_moment \
             * q[2 * i] ** 2 / (2.0 * length)
         for frac, w in zip(samples.quad_s[i], samples.quad_w[i]):
-            pe -= N_BACKBONES * sec.density * sec.backbone_area * w * length \
+            pe -= sec.backbone_count * sec.density * sec.backbone_area * w * length \
                 * ca.dot(g, _point(q, pv, frames, i, frac))
         for frac in samples.disk_s[i]:
             pe -= sec.disk_mass * ca.dot(g, _point(q, pv, frames, i, frac))

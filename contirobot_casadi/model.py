@@ -25,7 +25,8 @@ import numpy as np
 
 from . import dynamics as dyn
 from . import kinematics as kin
-from .parameters import N_BACKBONES, N_TENDONS, RobotParams, SymbolicParams, n_params
+from . import tendons as tdn
+from .parameters import RobotParams, SymbolicParams, n_params
 
 #: Gauss-Legendre points per section: the smallest order whose successor changes
 #: M and G of the default robot by < 1e-9 relative (tests/test_dynamics.py shows it).
@@ -61,17 +62,24 @@ class Model:
     Attributes
     ----------
     robot : RobotParams
-        The robot whose parameters the numpy methods use (and ``default_params`` returns).
+        The robot as modelled, whose parameters the numpy methods use (and
+        ``default_params`` returns).  Built with ``subdivisions = k``, it is the
+        physical robot's :meth:`RobotParams.subdivided` ``(k)``: ``k n`` sections, so
+        ``q`` has ``2 k n`` entries, ``p`` those of ``k n`` sections and ``X`` the end
+        points of all ``k n`` sub-sections; the tendons are the physical ones.
     n_quad : int
-        Gauss-Legendre points per section (structural).
+        Gauss-Legendre points per (sub-)section (structural).
     functions : Mapping[str, casadi.Function]
         Named functions; inputs are named ``q``, ``qd``, ``qdd``, ``tau``,
         ``f_ext``, ``x``, ``f_tendon``, ``sigma``, ``p``.
+    subdivisions : int
+        Constant-curvature sections per physical section (default 1).
     """
 
     robot: RobotParams
     n_quad: int
     functions: Mapping[str, ca.Function] = field(repr=False)
+    subdivisions: int = 1
 
     @property
     def n_sections(self) -> int:
@@ -101,10 +109,17 @@ class Model:
         return p
 
     @property
+    def n_tendons(self) -> int:
+        """Number of tendons and rods ``nt`` (the length of ``f_tendon``)."""
+        return self.robot.n_tendons
+
+    @property
     def structure(self) -> dict:
-        """What fixes the generated code: sections, disks per section, quadrature order."""
+        """What fixes the generated code: sections, disks per section, quadrature order
+        (and, not in :attr:`structure_id`, the backbone counts and the tendons)."""
         return {"n_sections": self.n_sections, "disks": list(self.robot.disks),
-                "n_quad": self.n_quad}
+                "n_quad": self.n_quad, "backbones": list(self.robot.backbone_counts),
+                "n_tendons": self.n_tendons}
 
     @property
     def structure_id(self) -> str:
@@ -200,12 +215,18 @@ class Model:
         return q
 
     def tendon_lengths(self, q: Sequence[float]) -> np.ndarray:
-        """Secondary-backbone lengths ``L_ij`` (3n,) [m], section-major."""
+        """Lengths ``L`` (nt,) [m] of the robot's tendons and rods along their paths, in
+        the robot's tendon order (the paper's robot: ``L_ij``, section-major)."""
         return self._call("tendon_lengths", self._q(q))[0].ravel()
 
+    def tendon_jacobian(self, q: Sequence[float]) -> np.ndarray:
+        """``dL/dq`` (nt, 2n) [m/rad]."""
+        return self._call("tendon_jacobian", self._q(q))[0].reshape(self.n_tendons, self.nq)
+
     def tendon_to_tau(self, q: Sequence[float], f_tendon: Sequence[float]) -> np.ndarray:
-        """Generalised forces ``tau = -(dL/dq)^T f`` (2n,) [N m] from tendon forces (3n,) [N]."""
-        f = as_vector("f_tendon", f_tendon, N_TENDONS * self.n_sections)
+        """Generalised forces ``tau = -(dL/dq)^T f`` (2n,) [N m] from tendon tensions
+        ``f`` (nt,) [N] (positive pulls)."""
+        f = as_vector("f_tendon", f_tendon, self.n_tendons)
         return self._call("tendon_to_tau", self._q(q), f)[0].ravel()
 
     def backbone_points(self, q: Sequence[float], n_points: int = 20) -> np.ndarray:
@@ -293,7 +314,8 @@ def bending_energy_weights(pv: SymbolicParams) -> ca.SX:
     out = []
     for i in range(pv.n_sections):
         sec = pv.section(i)
-        k = N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment / (2.0 * sec.length)
+        k = sec.backbone_count * sec.youngs_modulus * sec.backbone_second_moment \
+            / (2.0 * sec.length)
         out += [k, k]
     return ca.vertcat(*out)
 
@@ -343,27 +365,40 @@ def _forward_dynamics_q(q: ca.SX, qd: ca.SX, tau: ca.SX, f_ext: ca.SX, p: ca.SX,
     return ca.vertcat(*out)
 
 
-def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) -> Model:
+def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD,
+                subdivisions: int = 1) -> Model:
     """Build every symbolic function of the robot's structure once.
 
     Parameters
     ----------
     robot : RobotParams, optional
-        The robot (default :meth:`RobotParams.paper`).  Its number of sections
-        and disks fix the structure; its physical values become the default
-        ``p`` of the numpy methods.
+        The robot (default :meth:`RobotParams.paper`).  Its sections, disks,
+        backbone counts and tendons fix the structure; its physical values become
+        the default ``p`` of the numpy methods.
     n_quad : int
-        Gauss-Legendre points per section (>= 2).
+        Gauss-Legendre points per (sub-)section (>= 2).
+    subdivisions : int
+        ``k >= 1`` constant-curvature sections per physical section
+        (:meth:`RobotParams.subdivided`; disks and tendons stay where they are).
+        The model's ``robot``, ``q`` and ``p`` are then those of the ``k n``
+        sub-sections (:class:`Model`).
 
     Returns
     -------
     Model
+
+    Raises
+    ------
+    ValueError
+        For an invalid argument, or ``subdivisions`` that do not divide a
+        section's ``n_disks``.
     """
     robot = RobotParams.paper() if robot is None else robot
     if not isinstance(robot, RobotParams):
         raise ValueError(f"robot must be a RobotParams, got {robot!r}")
     if isinstance(n_quad, bool) or not isinstance(n_quad, (int, np.integer)) or n_quad < 2:
         raise ValueError(f"n_quad must be an integer >= 2, got {n_quad!r}")
+    robot = robot.subdivided(subdivisions)
     n = robot.n_sections
     nq, nx = 2 * n, 3 * n
     q = ca.SX.sym("q", nq)
@@ -372,17 +407,15 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
     tau = ca.SX.sym("tau", nq)
     f_ext = ca.SX.sym("f_ext", nx)
     x = ca.SX.sym("x", nx)
-    f_tendon = ca.SX.sym("f_tendon", N_TENDONS * n)
     sigma = ca.SX.sym("sigma", n)
     p = ca.SX.sym("p", n_params(n))
-    pv = SymbolicParams(p, n)
+    pv = SymbolicParams(p, n, robot.backbone_counts)
     samples = dyn.ArcSamples.build(robot.disks, int(n_quad))
 
     xk = kin.forward_kinematics(q, pv)
     jac = ca.jacobian(xk, q)
     jac_dot = ca.jtimes(jac, q, qd)
     q_ik, res_ik = kin.inverse_kinematics(x, pv)
-    lengths = kin.tendon_lengths(q, pv)
     frames = kin.section_frames(q, pv)
     backbone = ca.vertcat(*[kin.point_on_section(q, pv, i, sigma[i] * pv.section(i).length,
                                                  frames) for i in range(n)])
@@ -391,7 +424,10 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
     xi = ca.SX.sym("xi", nq)
     xid = ca.SX.sym("xid", nq)
     xidd = ca.SX.sym("xidd", nq)
-    lumped = dyn.lumped_inertia(xi, pv, samples)
+    # The rods' sliding inertia (tendons are massless); the paper's rods as before.
+    slides_xi = None if robot.has_paper_rods else tdn.rod_slides(
+        robot, pv, tdn.xi_tendon_lengths(xi, pv, robot))
+    lumped = dyn.lumped_inertia(xi, pv, samples, slides_xi)
     m_rot, c_rot = dyn.rotational_terms(xi, xid, pv, samples, lumped)
     m_xi = dyn.mass_matrix(xi, lumped) + m_rot
     c_qd_xi = dyn.coriolis_vector(xi, xid, lumped) + c_rot
@@ -419,7 +455,8 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
                   + ca.mtimes(m_at, ca.jtimes(a_q, q, qd)))
     g = ca.mtimes(a_q.T, ca.Function("g_xi", [xi, p], [g_xi])(xi_q, p))
     pe = dyn.potential_energy(q, pv, samples)
-    ke = dyn.kinetic_energy(q, qd, pv, samples)
+    ke = dyn.kinetic_energy(q, qd, pv, samples, None if robot.has_paper_rods else tdn.rod_slides(
+        robot, pv, tdn.xi_tendon_lengths(kin.xi_from_q(q), pv, robot)))
     d_qd = ca.mtimes(dyn.damping_matrix(q, pv), qd)
     bias = c_qd + g + d_qd + ca.mtimes(jac.T, f_ext)
     fd_xi_fun = ca.Function("fd_xi", [xi, xid, tau, f_ext, p],
@@ -432,9 +469,6 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
         _function("jacobian", {"q": q, "p": p}, {"J": jac}),
         _function("jacobian_dot", {"q": q, "qd": qd, "p": p}, {"Jdot": jac_dot}),
         _function("ik", {"x": x, "p": p}, {"q": q_ik, "residual": res_ik}),
-        _function("tendon_lengths", {"q": q, "p": p}, {"l": lengths}),
-        _function("tendon_to_tau", {"q": q, "f_tendon": f_tendon, "p": p},
-                  {"tau": -ca.mtimes(ca.jacobian(lengths, q).T, f_tendon)}),
         _function("backbone", {"q": q, "sigma": sigma, "p": p}, {"points": backbone}),
         _function("mass_matrix", {"q": q, "p": p}, {"M": m}),
         _function("coriolis_matrix", {"q": q, "qd": qd, "p": p}, {"C": c}),
@@ -454,7 +488,6 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
         _function("jacobian_xi", {"xi": xi, "p": p}, {"J": jac_xi}),
         _function("jacobian_dot_xi", {"xi": xi, "xid": xid, "p": p},
                   {"Jdot": ca.jtimes(jac_xi, xi, xid)}),
-        _function("tendon_lengths_xi", {"xi": xi, "p": p}, {"l": kin.xi_tendon_lengths(xi, pv)}),
         _function("mass_matrix_xi", {"xi": xi, "p": p}, {"M": m_xi}),
         _function("coriolis_matrix_xi", {"xi": xi, "xid": xid, "p": p}, {"C": c_xi}),
         _function("coriolis_xi", {"xi": xi, "xid": xid, "p": p}, {"C_qd": c_qd_xi}),
@@ -469,5 +502,7 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
                   {"tau": ca.mtimes(m_xi, xidd) + bias_xi}),
         ca.Function("default_params", [], [ca.DM(robot.to_vector())], [], ["p"]),
     ]
+    fns += tdn.tendon_functions(robot, pv, q, xi, p)
     return Model(robot=robot, n_quad=int(n_quad),
-                 functions=MappingProxyType({f.name(): f for f in fns}))
+                 functions=MappingProxyType({f.name(): f for f in fns}),
+                 subdivisions=int(subdivisions))

@@ -485,13 +485,68 @@ class RobotParams:
         """Disks per section (structural)."""
         return tuple(s.n_disks for s in self.sections)
 
-    def paper_layout_mismatch(self) -> str | None:
-        """Why the built-in paper model cannot represent this robot, or None if it can.
+    @property
+    def backbone_counts(self) -> tuple[int, ...]:
+        """Backbones per section (structural)."""
+        return tuple(s.backbone_count for s in self.sections)
 
-        The model of kinematics.tendon_lengths and dynamics.py (until tendons are
-        routed through sections) assumes the paper's layout: four backbones per
-        section and exactly :func:`paper_rods`.  A model builder can refuse other
-        robots with this sentence instead of modelling them silently wrong.
+    @property
+    def has_paper_rods(self) -> bool:
+        """Whether the tendons are exactly :func:`paper_rods` of these sections.
+
+        Then the model takes the rods' angles from the runtime ``tendon_spacing``
+        (``-j beta``), as the paper's eq. 6 does, instead of from their fixed
+        ``angle_deg`` (the same numbers for the robot's own ``p``).
+        """
+        return self.tendons == paper_rods(self.sections)
+
+    def subdivided(self, k: int) -> "RobotParams":
+        """The same physical robot with each section split into ``k`` equal sections.
+
+        Each sub-section has length ``L / k`` and ``n_disks / k`` disks (so the disks
+        stay where they are; the last disk of a section is the last one of its last
+        sub-section), the same backbones, disks and pitch radius, and damping
+        ``k d`` (so that ``k`` sub-sections each bent ``theta / k`` at the rate
+        ``thetad / k`` dissipate what the section did).  Tendons keep their angles and
+        radii and span the sub-sections of the sections they spanned (section ``s``
+        becomes ``(s - 1) k + 1 .. s k``).  ``k = 1`` returns the robot itself.
+
+        Raises
+        ------
+        ValueError
+            If ``k`` is not an integer >= 1, does not divide the ``n_disks`` of a
+            section that has disks, or makes a sub-section no longer than its
+            pitch radius.
+        """
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"subdivisions must be an integer >= 1, got {k!r}")
+        k = int(k)
+        if k == 1:
+            return self
+        for i, s in enumerate(self.sections):
+            if s.n_disks % k:
+                raise ValueError(f"subdivisions = {k} does not divide n_disks = {s.n_disks} of "
+                                 f"section {i + 1}: the disks would not stay where they are")
+            if s.pitch_radius >= s.length / k:
+                raise ValueError(f"subdivisions = {k} makes section {i + 1}'s sub-sections "
+                                 f"{s.length / k!r} m long, not longer than its pitch radius "
+                                 f"{s.pitch_radius!r} m")
+        secs = tuple(replace(s, length=s.length / k, n_disks=s.n_disks // k,
+                             damping_bend=k * s.damping_bend,
+                             damping_plane=k * s.damping_plane)
+                     for s in self.sections for _ in range(k))
+        tendons = tuple(replace(t, start_section=(t.start_section - 1) * k + 1,
+                                end_section=t.end_section * k)
+                        for t in self.tendons)  # type: ignore[union-attr]
+        return replace(self, sections=secs, tendons=tendons)
+
+    def paper_layout_mismatch(self) -> str | None:
+        """How this robot differs from the paper's layout, or None if it has it.
+
+        The paper's layout is four backbones per section and exactly
+        :func:`paper_rods`.  The model represents every robot (backbone counts
+        and tendon routing are general); this says whether a robot is the
+        paper's kind, e.g. to compare with the paper's figures.
         """
         for i, s in enumerate(self.sections):
             if s.backbone_count != N_BACKBONES:
@@ -551,18 +606,29 @@ class SymbolicParams:
 
     ``SymbolicParams(p, n).section(i).length`` is the entry of ``p`` that holds
     section ``i``'s length; ``.gravity`` is the 3-vector of gravity.  It is how
-    the model builders read ``p`` without index arithmetic.
+    the model builders read ``p`` without index arithmetic.  The structural
+    ``backbone_counts`` (default: the paper's 4 per section) are carried along as
+    ``.section(i).backbone_count`` (an int, not an entry of ``p``).
     """
 
-    def __init__(self, p, n_sections: int) -> None:  # noqa: ANN001 - casadi SX/MX/DM
+    def __init__(self, p, n_sections: int,  # noqa: ANN001 - casadi SX/MX/DM
+                 backbone_counts: Sequence[int] | None = None) -> None:
         if p.numel() != n_params(n_sections):
             raise ValueError(f"p must have {n_params(n_sections)} entries for {n_sections} "
                              f"section(s), got {p.numel()}")
+        counts = (N_BACKBONES,) * n_sections if backbone_counts is None \
+            else tuple(backbone_counts)
+        if len(counts) != n_sections:
+            raise ValueError(f"backbone_counts must have {n_sections} entries, got {counts!r}")
+        for i, c in enumerate(counts):
+            _check_int("SymbolicParams", f"backbone_counts[{i}]", c, 1)
         self.p = p
         self.n_sections = n_sections
         k = len(SectionParams.RUNTIME_FIELDS)
+        # The backbone count is structural (a Python int in the expressions), not in p.
         self._sections = [
-            _Namespace({f: p[i * k + j] for j, f in enumerate(SectionParams.RUNTIME_FIELDS)})
+            _Namespace({**{f: p[i * k + j] for j, f in enumerate(SectionParams.RUNTIME_FIELDS)},
+                        "backbone_count": int(counts[i])})
             for i in range(n_sections)]
         self.gravity = p[n_sections * k:n_sections * k + 3]
 
