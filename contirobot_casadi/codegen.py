@@ -59,8 +59,10 @@ DESCRIPTIONS = {
     "forward_dynamics": "qdd = M^-1 (tau - C qd - G - D qd - J^T f_ext) [rad/s^2]",
     "inverse_dynamics": "tau = M qdd + C qd + G + D qd + J^T f_ext [N m]",
     "statics": "static equilibrium q [rad] for tensions f_tendon [N], tip force F_tip [N] and "
-               "moment M_tip [N m] (applied to the tip, base frame) from the guess q0; check "
-               "the balance residual [N m] (Newton reports no failure)",
+               "moment M_tip [N m] (applied to the tip, base frame) from the guess q0; "
+               "accept q where max|residual| <= 1e-9 scale [N m] (Newton reports no failure)",
+    "statics_residual": "static balance dV/dxi + (dL/dxi)^T f - J^T F_tip - J_w^T M_tip [N m] "
+                        "at q, and its scale (largest term) [N m]",
     "default_params": "the default runtime parameter vector p of the robot the library was built for",
 }
 

@@ -407,12 +407,13 @@ def compile_model(model: Model, build_dir: str | Path | None = None, *,
     if isinstance(model, CompiledModel):
         return model
     try:
-        result = codegen.build(codegen.generate_model(model, name), build_dir, **build_options)
+        code = codegen.generate_model(model, name)
+        result = codegen.build(code, build_dir, **build_options)
     except codegen.CompilerNotFound as exc:
         warnings.warn(f"{exc}; the model runs on CasADi's virtual machine instead "
                       "(slower, same results)", RuntimeWarning, stacklevel=2)
         return CompiledModel(robot=model.robot, n_quad=model.n_quad, functions=model.functions)
-    names = sorted(model.functions)
+    names = sorted(code.signatures)  # the model's functions and its statics
     ext, direct = load_library(result, names, name)
     return CompiledModel(robot=model.robot, n_quad=model.n_quad,
                          functions=MappingProxyType(ext), build=result,

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import casadi as ca
 import numpy as np
@@ -49,6 +49,8 @@ CONTINUATION_STEPS = (4, 16, 64)
 
 #: Input names of the symbolic ``statics`` Function, in order.
 STATICS_INPUTS = ("f_tendon", "F_tip", "M_tip", "q0", "p")
+#: Output names of the symbolic ``statics`` Function, in order.
+STATICS_OUTPUTS = ("q", "residual", "scale")
 
 
 class StaticsNotConverged(ValueError):
@@ -77,7 +79,7 @@ class StaticSolution:
     tendon_lengths : ndarray (n_t,)
         Tendon lengths in the robot's tendon order [m].
     residual : ndarray (2n,)
-        The balance ``r(xi)`` at the solution [N m per rad of xi].
+        The balance ``r(xi)`` at the solution [N m] (generalised force of ``xi``).
     residual_norm : float
         ``max |residual|`` [N m].
     load_steps : int
@@ -174,57 +176,53 @@ def _rootfinder(terms: ca.Function, nq: int) -> ca.Function:
 
 
 class _Statics:
-    """The statics of one model: its residual, its rootfinder, the exported Functions."""
+    """The statics of one symbolic model: its residual terms and the exported Function."""
 
     def __init__(self, model) -> None:  # noqa: ANN001 - Model
-        self.model = model
         self.nq, self.nt, self.np = _sizes(model)
-        self.terms = _residual_terms(model)
-        self.newton = _rootfinder(self.terms, self.nq)
-
-    def functions(self) -> dict[str, ca.Function]:
+        terms = _residual_terms(model)
+        newton = _rootfinder(terms, self.nq)
         f = ca.MX.sym("f_tendon", self.nt)
         force = ca.MX.sym("F_tip", 3)
         moment = ca.MX.sym("M_tip", 3)
         q0 = ca.MX.sym("q0", self.nq)
         p = ca.MX.sym("p", self.np)
         zero = ca.MX.zeros(self.nq)
-        xi0 = self.model.functions["xi_from_q"](q0, zero, p)[0]
-        xi = self.newton(xi0, ca.vertcat(f, force, moment, p))
-        q = self.model.functions["q_from_xi"](xi, zero, p)[0]
-        residual = self.terms(xi, f, force, moment, p)[0]
-        statics = ca.Function("statics", [f, force, moment, q0, p], [q, residual],
-                              list(STATICS_INPUTS), ["q", "residual"])
-        return {"statics": statics}
-
-    def solve_xi(self, xi0: np.ndarray, loads: list[np.ndarray], p: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, float, float]:
-        """One Newton solve: ``(xi, residual, |residual|, scale)``."""
-        xi = np.array(self.newton(xi0, np.concatenate(loads + [p]))).ravel()
-        if not np.all(np.isfinite(xi)):
-            return xi, np.full(self.nq, np.nan), math.nan, math.nan
-        res, scale, _, _ = self.terms(xi, *loads, p)
-        res = np.array(res).ravel()
-        return xi, res, float(np.max(np.abs(res), initial=0.0)), float(scale)
-
-
-def _converged(norm: float, scale: float) -> bool:
-    return math.isfinite(norm) and norm <= RESIDUAL_TOLERANCE * scale or norm == 0.0
+        xi0 = model.functions["xi_from_q"](q0, zero, p)[0]
+        xi = newton(xi0, ca.vertcat(f, force, moment, p))
+        q = model.functions["q_from_xi"](xi, zero, p)[0]
+        residual, scale = terms(xi, f, force, moment, p)[:2]
+        self.statics = ca.Function("statics", [f, force, moment, q0, p],
+                                   [q, residual, scale], list(STATICS_INPUTS),
+                                   list(STATICS_OUTPUTS))
+        qs = ca.SX.sym("q", self.nq)
+        fs, forces, moments = ca.SX.sym("f_tendon", self.nt), ca.SX.sym("F_tip", 3), \
+            ca.SX.sym("M_tip", 3)
+        ps = ca.SX.sym("p", self.np)
+        xis = model.functions["xi_from_q"](qs, ca.SX.zeros(self.nq), ps)[0]
+        res_q, scale_q = terms(xis, fs, forces, moments, ps)[:2]
+        self.residual = ca.Function("statics_residual", [qs, fs, forces, moments, ps],
+                                    [ca.cse(res_q), ca.cse(scale_q)],
+                                    ["q", "f_tendon", "F_tip", "M_tip", "p"],
+                                    ["residual", "scale"])
 
 
 def statics_functions(model) -> dict[str, ca.Function]:  # noqa: ANN001 - Model
-    """The symbolic statics of ``model``: ``{"statics": Function}``.
+    """The symbolic statics of ``model``: ``{"statics": ..., "statics_residual": ...}``.
 
-    ``statics(f_tendon, F_tip, M_tip, q0, p) -> (q, residual)``: tensions (n_t,) [N]
-    in the robot's tendon order, the tip force (3,) [N] and moment (3,) [N m]
-    applied to the tip, base frame, the initial guess ``q0`` (2n,) in the
-    paper's coordinates (zeros: straight) and ``p``; ``q`` (2n,) [rad] and the
-    balance ``residual`` (2n,) at ``q`` in ``xi`` [N m] (check it: the generated
-    Newton iteration does not report failure otherwise).  Built from the model's
-    ``potential_energy_xi``, ``tendon_lengths_xi``, ``fk_xi``, ``xi_from_q`` and
-    ``q_from_xi`` only.
+    ``statics(f_tendon, F_tip, M_tip, q0, p) -> (q, residual, scale)``: tensions
+    (n_t,) [N] in the robot's tendon order, the tip force (3,) [N] and moment (3,)
+    [N m] applied to the tip, base frame, the initial guess ``q0`` (2n,) in the
+    paper's coordinates (zeros: straight) and ``p``; ``q`` (2n,) [rad], the balance
+    ``residual`` (2n,) at ``q`` in ``xi`` [N m] and ``scale`` [N m], the largest
+    generalised force entering it.  The generated Newton iteration reports no
+    failure: accept ``q`` where ``max |residual| <= RESIDUAL_TOLERANCE * scale``.
+    ``statics_residual(q, f_tendon, F_tip, M_tip, p) -> (residual, scale)`` is the
+    balance at any ``q``.  Built from the model's ``potential_energy_xi``, ``tendon_lengths_xi``,
+    ``fk_xi``, ``xi_from_q`` and ``q_from_xi`` only (not the dynamics).
     """
-    return _for(model).functions()
+    st = _for(model)
+    return {"statics": st.statics, "statics_residual": st.residual}
 
 
 def _for(model) -> _Statics:  # noqa: ANN001 - Model
@@ -234,6 +232,20 @@ def _for(model) -> _Statics:  # noqa: ANN001 - Model
         cache = _Statics(model)
         object.__setattr__(model, "_statics", cache)
     return cache
+
+
+def _statics_functions(model) -> tuple[ca.Function, ca.Function]:  # noqa: ANN001 - Model
+    """The model's own ``statics`` and ``statics_residual`` (a compiled model's library has
+    them), else built here."""
+    fns = model.functions
+    if "statics" in fns and "statics_residual" in fns:
+        return fns["statics"], fns["statics_residual"]
+    st = _for(model)
+    return st.statics, st.residual
+
+
+def _converged(norm: float, scale: float) -> bool:
+    return norm == 0.0 or (math.isfinite(norm) and norm <= RESIDUAL_TOLERANCE * scale)
 
 
 def _check_tensions(model, f: np.ndarray) -> None:  # noqa: ANN001 - Model
@@ -254,6 +266,7 @@ def solve_statics(model, tensions: Sequence[float],  # noqa: ANN001 - Model
     Parameters
     ----------
     model : Model
+        A symbolic model, or a compiled one whose library has ``statics``.
     tensions : array (n_t,)
         Tendon tensions [N] in the robot's tendon order (``>= 0`` for tendons;
         rods may push).
@@ -279,43 +292,53 @@ def solve_statics(model, tensions: Sequence[float],  # noqa: ANN001 - Model
     """
     from .model import as_vector
 
-    st = _for(model)
-    f = as_vector("tensions", tensions, st.nt)
+    fun, residual_at = _statics_functions(model)
+    nq, nt, n_p = fun.size1_in(3), fun.size1_in(0), fun.size1_in(4)
+    f = as_vector("tensions", tensions, nt)
     _check_tensions(model, f)
     force = as_vector("tip_force", tip_force, 3)
     moment = as_vector("tip_moment", tip_moment, 3)
-    q_init = np.zeros(st.nq) if q0 is None else as_vector("q0", q0, st.nq)
-    pv = model.p if p is None else as_vector("p", p, st.np)
-    zero = np.zeros(st.nq)
-    xi0 = np.array(model.functions["xi_from_q"](q_init, zero, pv)[0]).ravel()
-    loads = [f, force, moment]
-    xi, res, norm, scale = st.solve_xi(xi0, loads, pv)
+    q_init = np.zeros(nq) if q0 is None else as_vector("q0", q0, nq)
+    pv = model.p if p is None else as_vector("p", p, n_p)
+
+    def solve(q_start: np.ndarray, scale_load: float) -> tuple:
+        q, res, scale = fun(scale_load * f, scale_load * force, scale_load * moment,
+                            q_start, pv)
+        q, res = np.array(q).ravel(), np.array(res).ravel()
+        if not np.all(np.isfinite(q)):  # diverged: the balance where it started
+            start = residual_at(q_start, scale_load * f, scale_load * force,
+                                scale_load * moment, pv)
+            return q, np.array(start[0]).ravel(), math.inf, math.nan
+        return q, res, float(np.max(np.abs(res), initial=0.0)), float(scale)
+
+    q, res, norm, scale = solve(q_init, 1.0)
     steps = 1
+    # The smallest residual norm of a final iterate, at the full load ("where it ended").
+    best = norm if math.isfinite(norm) else float(np.max(np.abs(res), initial=0.0))
     if not _converged(norm, scale):
-        best = norm
         for steps in CONTINUATION_STEPS:
-            xi_k = xi0
+            q_k, ok = q_init, True
             for j in range(1, steps + 1):
-                xi_k, res, norm, scale = st.solve_xi(xi_k, [x * (j / steps) for x in loads],
-                                                      pv)
+                q_k, res, norm, scale = solve(q_k, j / steps)
                 if not _converged(norm, scale):
+                    ok = False
                     break
-            if math.isfinite(norm):
-                best = norm if not math.isfinite(best) else min(best, norm)
-            if _converged(norm, scale) and j == steps:
-                xi = xi_k
+            if ok:
+                q = q_k
                 break
+            if j == steps and math.isfinite(norm):
+                best = min(best, norm)
         else:
-            text = "not finite (Newton diverged)" if not math.isfinite(best) \
-                else f"{best:.3e} N m"
             raise StaticsNotConverged(
-                f"statics did not converge: residual norm {text} (directly and with "
-                f"{CONTINUATION_STEPS[-1]} load steps from q0); the robot may have no "
-                "equilibrium under these loads, or try another q0", best)
-    q = np.array(model.functions["q_from_xi"](xi, zero, pv)[0]).ravel()
-    _, _, tip, lengths = st.terms(xi, *loads, pv)
-    return StaticSolution(q=q, xi=xi, tip=np.array(tip).ravel(),
-                          tendon_lengths=np.array(lengths).ravel(), residual=res,
+                f"statics did not converge: residual norm {best:.3e} N m, directly and in "
+                f"up to {CONTINUATION_STEPS[-1]} load steps from q0 (Newton "
+                f"{'diverged' if not math.isfinite(norm) else 'stalled'}); the robot may "
+                "have no equilibrium under these loads (no stiffness, buckling), or try "
+                "another q0", best)
+    tip = np.array(model.functions["fk"](q, pv)).ravel()[-3:]
+    lengths = np.array(model.functions["tendon_lengths"](q, pv)).ravel()
+    xi = np.array(model.functions["xi_from_q"](q, np.zeros(nq), pv)[0]).ravel()
+    return StaticSolution(q=q, xi=xi, tip=tip, tendon_lengths=lengths, residual=res,
                           residual_norm=norm, load_steps=steps)
 
 
