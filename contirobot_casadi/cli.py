@@ -3,6 +3,7 @@
 ``contirobot paper``        run the paper's two experiments with all four controllers
 ``contirobot simulate``     run one experiment and controller with overrides
 ``contirobot build``        generate and compile the model's C library
+``contirobot statics``      the static equilibrium under tendon tensions and a tip wrench
 ``contirobot controllers``  every controller with its gains, defaults, units and meaning
 ``contirobot cache``        where the compile cache is, its size; ``--clear`` empties it
 
@@ -54,7 +55,11 @@ _OPTION_FLAGS = {"dt": "--dt", "log_dt": "--log-dt", "newton_iters": "--newton-i
 #: Options that take a number, so that ``--dt -1e-3`` reaches our check (argparse
 #: would read ``-1e-3`` as an option).
 _NUMERIC_FLAGS = {"--dt", "--duration", "--log-dt", "--control-rate", "--newton-iters",
-                  "--sections", "--n-quad"}
+                  "--sections", "--n-quad", "--subdivisions"}
+
+
+#: Options that take comma-separated numbers (``--tip-force -1,0,0``).
+_VECTOR_FLAGS = {"--tensions", "--tip-force", "--tip-moment", "--q0"}
 
 
 def _numbers_as_values(argv: Sequence[str]) -> list[str]:
@@ -62,9 +67,10 @@ def _numbers_as_values(argv: Sequence[str]) -> list[str]:
     out: list[str] = []
     it = iter(argv)
     for a in it:
-        if a in _NUMERIC_FLAGS:
+        if a in _NUMERIC_FLAGS or a in _VECTOR_FLAGS:
             nxt = next(it, None)
-            if nxt is not None and nxt.startswith("-") and _is_number(nxt):
+            if nxt is not None and nxt.startswith("-") and all(
+                    _is_number(v) for v in nxt.split(",")):
                 out.append(f"{a}={nxt}")
                 continue
             out.append(a)
@@ -132,9 +138,63 @@ def _add_cache_option(p: argparse.ArgumentParser) -> None:
                    "the user's cache folder; 'contirobot cache' shows which)")
 
 
+# ----------------------------------------------------------------------- robots
+def _add_robot_option(p: argparse.ArgumentParser, default: str = "the paper's two-section "
+                      "robot") -> None:
+    p.add_argument("--robot", metavar="FILE",
+                   help=f"a robot description file (.toml, docs/ROBOT_FILES.md) or a shipped "
+                   f"robot's name: paper, rao2021, single_backbone (default: {default})")
+
+
+def _load_robot(args: argparse.Namespace) -> RobotParams | None:
+    """The ``--robot`` of the command, or None when it has none."""
+    if getattr(args, "robot", None) is None:
+        return None
+    from .robot_files import load_robot
+
+    return load_robot(args.robot)
+
+
+def _model_override(args: argparse.Namespace) -> dict:
+    """``{"model": build_model(robot)}`` for ``--robot``, else ``{}`` (the default model)."""
+    robot = _load_robot(args)
+    if robot is None:
+        return {}
+    from .model import build_model
+
+    return {"model": build_model(robot)}
+
+
+def _vector(flag: str, text: str | None, size: int | None = None) -> list[float] | None:
+    """Comma-separated numbers of ``flag``, ``size`` of them (if given), or None."""
+    if text is None:
+        return None
+    parts = [t.strip() for t in text.split(",")]
+    vals = []
+    for t in parts:
+        try:
+            v = float(t)
+        except ValueError:
+            raise ValueError(f"{flag} {text!r}: {t!r} is not a number (give comma-separated "
+                             "numbers, e.g. 1,0,0)") from None
+        if not math.isfinite(v):
+            raise ValueError(f"{flag} {text!r}: {t!r} is not a finite number")
+        vals.append(v)
+    if size is not None and len(vals) != size:
+        raise ValueError(f"{flag} {text!r}: expected {size} comma-separated numbers, got "
+                         f"{len(vals)}")
+    return vals
+
+
 # ----------------------------------------------------------------------- build
 def _robot(args: argparse.Namespace) -> RobotParams:
-    return RobotParams.paper() if args.sections == 2 else RobotParams.uniform(args.sections)
+    robot = _load_robot(args)
+    if robot is not None:
+        if args.sections is not None:
+            raise ValueError("give --robot or --sections, not both")
+        return robot
+    n = 2 if args.sections is None else args.sections
+    return RobotParams.paper() if n == 2 else RobotParams.uniform(n)
 
 
 def cmd_build(args: argparse.Namespace) -> int:
@@ -142,15 +202,20 @@ def cmd_build(args: argparse.Namespace) -> int:
     from .model import build_model
     from .simulation import build_announced
 
-    if not 1 <= args.sections <= MAX_SECTIONS:
+    if args.sections is not None and not 1 <= args.sections <= MAX_SECTIONS:
         raise ValueError(f"--sections {args.sections}: choose 1 to {MAX_SECTIONS} (the "
                          "symbolic model and its C grow fast with the number of sections)")
     if not 2 <= args.n_quad <= MAX_N_QUAD:
         raise ValueError(f"--n-quad {args.n_quad}: choose 2 to {MAX_N_QUAD} Gauss-Legendre "
                          f"points per section (default {DEFAULT_N_QUAD})")
+    robot = _robot(args)
+    if robot.n_sections > MAX_SECTIONS:
+        raise ValueError(f"--robot {args.robot}: {robot.n_sections} sections; the library "
+                         f"is built for 1 to {MAX_SECTIONS} (the symbolic model and its C "
+                         "grow fast with the number of sections)")
     out = _writable_dir(args.out)
     t0 = time.perf_counter()
-    model = build_model(_robot(args), n_quad=args.n_quad)
+    model = build_model(robot, n_quad=args.n_quad)
     t1 = time.perf_counter()
     kind = args.controller or ("impedance_force" if model.n_sections == 2 else "none")
     code = library_code(model, args.name, None if kind == "none" else kind, args.experiment,
@@ -179,9 +244,10 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
                        "quadrature, controller kind, walls, integrator) is part of the build.")
     p.add_argument("--out", type=Path, default=Path("build/contirobot"),
                    help="output folder (default: %(default)s)")
-    p.add_argument("--sections", type=int, default=2,
+    p.add_argument("--sections", type=int,
                    help=f"number of default sections, 1 to {MAX_SECTIONS} (default: 2, the "
                    "paper's robot)")
+    _add_robot_option(p, "the paper's robot; or --sections")
     p.add_argument("--n-quad", type=int, default=DEFAULT_N_QUAD,
                    help=f"Gauss-Legendre points per section, 2 to {MAX_N_QUAD} "
                    "(default: %(default)s)")
@@ -202,9 +268,10 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
 def cmd_paper(args: argparse.Namespace) -> int:
     from .report import run_paper
 
+    overrides = _model_override(args)
     out = _writable_dir(args.out)
     _use_cache(args)
-    metrics = run_paper(out, progress=not args.quiet)
+    metrics = run_paper(out, progress=not args.quiet, **overrides)
     for name, runs in metrics.items():
         for ctrl, m in runs.items():
             st = m["settling_time_s"]
@@ -311,9 +378,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .experiments import default_model, experiment, run_experiment
     from .metrics import compute_metrics
 
-    exp = experiment(args.experiment)
+    model_override = _model_override(args)
+    exp = experiment(args.experiment, model_override.get("model"))
     ctrl = _controller(exp, args.controller)
-    overrides: dict = _gains(args.gain, ctrl, args.controller, default_model().nx)
+    overrides: dict = _gains(args.gain, ctrl, args.controller,
+                             model_override.get("model", default_model()).nx)
     opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "control_rate", "log_dt")
             if getattr(args, k) is not None}
     if args.integrator:
@@ -335,7 +404,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                          f"{MAX_STEPS * options.dt:g} s at this --dt")
     out = _writable_dir(args.out) if args.out else None
     _use_cache(args)
-    overrides.update(opts, duration=duration)
+    overrides.update(opts, duration=duration, **model_override)
     stem = f"{args.experiment}_{args.controller}"
     title = f"Experiment {args.experiment}, {args.controller}"
     try:
@@ -357,6 +426,71 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if out is not None:
         _save(res, out, stem, title, "complete")
     return 0
+
+
+# ----------------------------------------------------------------------- statics
+def cmd_statics(args: argparse.Namespace) -> int:
+    from .model import build_model
+    from .statics import solve_statics
+
+    robot = _load_robot(args) or RobotParams.paper()
+    k = args.subdivisions
+    if k < 1:
+        raise ValueError(f"--subdivisions {k}: give an integer >= 1 (constant-curvature "
+                         "pieces per physical section)")
+    tensions = _vector("--tensions", args.tensions, robot.n_tendons)
+    if tensions is None:
+        tensions = [0.0] * robot.n_tendons
+    force = _vector("--tip-force", args.tip_force, 3)
+    moment = _vector("--tip-moment", args.tip_moment, 3)
+    model = build_model(robot, subdivisions=k) if k != 1 else build_model(robot)
+    q0 = _vector("--q0", args.q0, model.nq)
+    try:
+        sol = solve_statics(model, tensions, force or (0.0, 0.0, 0.0),
+                            moment or (0.0, 0.0, 0.0), q0)
+    except ValueError as exc:
+        text = str(exc)
+        for api, flag in (("tensions", "--tensions"), ("tip_force", "--tip-force"),
+                          ("tip_moment", "--tip-moment"), ("q0", "--q0")):
+            text = re.sub(rf"^{api}\b", flag, text)
+        raise ValueError(text) from None
+    if args.json:
+        print(json.dumps(sol.as_dict()))
+        return 0
+    name = robot.name or (args.robot or "paper")
+    print(f"robot {name}: {robot.n_sections} section(s) x {k} subdivision(s), "
+          f"{robot.n_tendons} tendon(s); residual {sol.residual_norm:.1e} N m"
+          + (f" ({sol.load_steps} load steps)" if sol.load_steps > 1 else ""))
+    print("tip [m]             " + "  ".join(f"{v:+.6f}" for v in sol.tip))
+    print("q [rad]             " + "  ".join(f"{v:+.6f}" for v in sol.q))
+    print("tendon lengths [m]  " + "  ".join(f"{v:.6f}" for v in sol.tendon_lengths))
+    return 0
+
+
+def _add_statics(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "statics", help="the static equilibrium under tendon tensions and a tip wrench",
+        description="Solve the robot's static equilibrium dV/dxi + (dL/dxi)^T f - J^T F_tip "
+        "- J_w^T M_tip = 0 (elasticity and gravity in V; docs/MODEL.md, 'Statics') from the "
+        "straight pose, and print the tip position [m], q = (theta_i, phi_i) [rad] of every "
+        "modelled section and the tendon lengths [m].")
+    _add_robot_option(p)
+    p.add_argument("--tensions", metavar="F1,F2,...",
+                   help="tendon tensions [N], one per tendon in the robot file's order "
+                   "(default: all zero); tendons only pull (>= 0), rods may push")
+    p.add_argument("--tip-force", dest="tip_force", metavar="FX,FY,FZ",
+                   help="force applied to the tip by the environment, base frame [N]")
+    p.add_argument("--tip-moment", dest="tip_moment", metavar="MX,MY,MZ",
+                   help="moment applied to the tip by the environment, base frame [N m]")
+    p.add_argument("--subdivisions", type=int, default=1, metavar="K",
+                   help="constant-curvature pieces per physical section (must divide each "
+                   "section's disks; default: %(default)s)")
+    p.add_argument("--q0", metavar="Q1,Q2,...",
+                   help="initial guess, (theta_i, phi_i) of every modelled section [rad] "
+                   "(default: straight)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object with keys tip, q, tendon_lengths")
+    p.set_defaults(func=cmd_statics)
 
 
 # ----------------------------------------------------------------------- controllers
@@ -503,6 +637,8 @@ def make_parser() -> argparse.ArgumentParser:
   contirobot simulate -e B -c admittance -g k_ai=2 --duration 30
   contirobot simulate -e B -c impedance_force --control-rate 5000 --dt 1e-4
   contirobot build --out build/contirobot   the C library: include/, lib/, src/
+  contirobot statics --robot rao2021 --tensions 4,0,0,0,2,0
+                                            tip position, q and tendon lengths at rest
   contirobot controllers                    every controller's gains and units
 
 Experiments: A (compliance vs impedance, walls that move at 50 s, 100 s) and
@@ -521,6 +657,7 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
     p.add_argument("--out", type=Path, default=Path("out/paper"),
                    help="output folder (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_robot_option(p)
     _add_cache_option(p)
     p.set_defaults(func=cmd_paper)
 
@@ -551,9 +688,11 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
                    help="run on CasADi's virtual machine instead of compiled C")
     p.add_argument("--out", type=Path, help="write .npz, .csv, metrics, a figure and a "
                    "manifest (last) here; a diverged run writes its partial result")
+    _add_robot_option(p, "the paper's two-section robot; the experiments need two sections")
     _add_cache_option(p)
     p.set_defaults(func=cmd_simulate)
     _add_build(sub)
+    _add_statics(sub)
 
     p = sub.add_parser("controllers", help="list every controller's gains, defaults, units "
                        "and meaning", description="Every controller and its gains (from the "

@@ -324,3 +324,89 @@ def test_help_states_the_experiments_defaults():
     assert (a.duration, b.duration) == (100.0, 20.0) and "(default: A 100, B 20)" in text
     assert (a.options.log_dt, b.options.log_dt) == (0.05, 0.01) and "A 0.05, B 0.01" in text
     assert a.options.newton_iters == b.options.newton_iters == 2 and "(default: 2)" in text
+
+
+# ----------------------------------------------------------------------- statics
+_ONE_TENDON = """name = "one_tendon"
+gravity = [0.0, 0.0, 0.0]
+[[sections]]
+length = 0.2
+n_disks = 4
+disk_mass = 0.0
+disk_inertia = 0.0
+pitch_radius = 0.01
+backbone = {{ count = 1, diameter = 1.4e-3, youngs_modulus = {E}, density = 6450.0 }}
+[[tendons]]
+angle_deg = 0.0
+end_section = 1
+path = "arc"
+"""
+
+
+@pytest.fixture(scope="module")
+def one_tendon_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("robots") / "one_tendon.toml"
+    path.write_text(_ONE_TENDON.format(E=54e9))
+    return path
+
+
+def test_statics_prints_tip_q_and_tendon_lengths(one_tendon_file, capsys):
+    """One arc tendon at 0 deg: the exact arc theta = f r L / EI in the x-z plane."""
+    ei = 54e9 * np.pi * 1.4e-3 ** 4 / 64
+    theta = 2.0 * 0.01 * 0.2 / ei
+    assert main(["statics", "--robot", str(one_tendon_file), "--tensions", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"tip", "q", "tendon_lengths"}
+    np.testing.assert_allclose(out["q"], [theta, 0.0], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(out["tip"], [0.2 * (1 - np.cos(theta)) / theta, 0.0,
+                                            0.2 * np.sin(theta) / theta], rtol=1e-12,
+                               atol=1e-15)
+    np.testing.assert_allclose(out["tendon_lengths"], [0.2 - 0.01 * theta], rtol=1e-13)
+    assert main(["statics", "--robot", str(one_tendon_file), "--tensions", "2",
+                 "--tip-force", "-0.01,0,0"]) == 0
+    text = capsys.readouterr().out
+    assert "tip [m]" in text and "q [rad]" in text and "tendon lengths [m]" in text
+
+
+@pytest.mark.parametrize("extra,msg", [
+    (["--tensions", "1,2"], "--tensions '1,2': expected 1 comma-separated numbers, got 2"),
+    (["--tensions", "one"], "--tensions 'one': 'one' is not a number"),
+    (["--tensions", "-1"], "--tensions[0] is -1 N: tendon 1 can only pull"),
+    (["--tip-force", "1,0"], "--tip-force '1,0': expected 3 comma-separated numbers"),
+    (["--tip-moment", "0,nan,0"], "--tip-moment '0,nan,0': 'nan' is not a finite number"),
+    (["--q0", "0,0,0"], "--q0 '0,0,0': expected 2 comma-separated numbers, got 3"),
+    (["--subdivisions", "0"], "--subdivisions 0: give an integer >= 1"),
+    (["--subdivisions", "3"], "subdivisions = 3 does not divide n_disks = 4"),
+])
+def test_statics_bad_input_is_one_line(one_tendon_file, extra, msg, capsys):
+    assert main(["statics", "--robot", str(one_tendon_file), *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("contirobot: error: ") and err.count("\n") == 1, err
+    assert msg in err
+
+
+def test_statics_without_equilibrium_is_one_line_with_the_residual(tmp_path, capsys):
+    limp = tmp_path / "limp.toml"
+    limp.write_text(_ONE_TENDON.format(E=0.0))
+    assert main(["statics", "--robot", str(limp), "--tensions", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("contirobot: error: statics did not converge: residual norm "
+                          "1.000e-02 N m") and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize("argv", [["statics"], ["simulate"], ["paper"], ["build"],
+                                  ["export-fmu", "--out", "x.fmu"]])
+def test_robot_option_on_every_command_that_builds_a_model(argv, tmp_path, capsys):
+    missing = tmp_path / "missing.toml"
+    assert main(argv + ["--robot", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"contirobot: error: {missing}: no such robot file\n" or \
+        (err.startswith("contirobot: error: ") and str(missing) in err
+         and err.count("\n") == 1), err
+
+
+def test_build_takes_a_robot_or_sections_not_both(capsys, tmp_path):
+    assert main(["build", "--robot", "paper", "--sections", "2",
+                 "--out", str(tmp_path / "b")]) == 2
+    assert "give --robot or --sections, not both" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
