@@ -15,7 +15,8 @@ from tolerances import EXACT, assert_close
 from contirobot_casadi import RobotParams, build_model, codegen
 from c_examples import build_examples
 
-EXPORTED = ["fk", "jacobian", "jacobian_dot", "ik", "tendon_lengths", "mass_matrix",
+EXPORTED = ["fk", "jacobian", "jacobian_dot", "ik", "tendon_lengths", "tendon_jacobian",
+            "tendon_to_tau", "mass_matrix",
             "coriolis_matrix", "gravity", "forward_dynamics", "inverse_dynamics",
             "default_params"]
 

@@ -7,6 +7,8 @@ from contirobot_casadi.parameters import n_params
 
 INPUTS = {"fk": ["q", "p"], "jacobian": ["q", "p"], "jacobian_dot": ["q", "qd", "p"],
           "ik": ["x", "p"], "tendon_lengths": ["q", "p"], "tendon_to_tau": ["q", "f_tendon", "p"],
+          "tendon_jacobian": ["q", "p"], "tendon_jacobian_xi": ["xi", "p"],
+          "tendon_to_tau_xi": ["xi", "f_tendon", "p"],
           "mass_matrix": ["q", "p"], "coriolis_matrix": ["q", "qd", "p"], "gravity": ["q", "p"],
           "kinetic_energy": ["q", "qd", "p"], "potential_energy": ["q", "p"],
           "forward_dynamics": ["q", "qd", "tau", "f_ext", "p"],
