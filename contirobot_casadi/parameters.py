@@ -527,10 +527,12 @@ class RobotParams:
             if s.n_disks % k:
                 raise ValueError(f"subdivisions = {k} does not divide n_disks = {s.n_disks} of "
                                  f"section {i + 1}: the disks would not stay where they are")
-            if s.pitch_radius >= s.length / k:
+            radii = [s.pitch_radius] + [t.radius for t in self.tendons  # type: ignore
+                                        if t.radius is not None and i in t.section_indices]
+            if max(radii) >= s.length / k:
                 raise ValueError(f"subdivisions = {k} makes section {i + 1}'s sub-sections "
-                                 f"{s.length / k!r} m long, not longer than its pitch radius "
-                                 f"{s.pitch_radius!r} m")
+                                 f"{s.length / k!r} m long, not longer than its hole radius "
+                                 f"{max(radii)!r} m")
         secs = tuple(replace(s, length=s.length / k, n_disks=s.n_disks // k,
                              damping_bend=k * s.damping_bend,
                              damping_plane=k * s.damping_plane)

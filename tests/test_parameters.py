@@ -199,3 +199,54 @@ def test_robot_tendons():
             dataclasses.replace(r, **kw)
     # An arc rod needs no disk to end on (the paper robot without disks stays valid).
     RobotParams(sections=(SectionParams(n_disks=0),))
+
+
+def test_subdivided_robot_keeps_disks_and_tendons_in_place():
+    secs = (SectionParams(length=0.1, n_disks=4, damping_bend=0.2, damping_plane=0.1),
+            SectionParams(length=0.06, n_disks=0, backbone_count=2))
+    tendons = (TendonParams(angle_deg=10.0, end_section=1),
+               TendonParams(angle_deg=20.0, start_section=2, end_section=2, kind="rod"),
+               TendonParams(angle_deg=30.0, end_section=2, path="arc", radius=4e-3))
+    r = RobotParams(sections=secs, tendons=tendons, name="split")
+    assert r.subdivided(1) is r
+    s = r.subdivided(2)
+    assert s.n_sections == 4 and s.name == "split" and s.disks == (2, 2, 0, 0)
+    assert [x.length for x in s.sections] == [0.05, 0.05, 0.03, 0.03]
+    assert s.backbone_counts == (4, 4, 2, 2)
+    assert [x.disk_mass for x in s.sections] == [secs[0].disk_mass] * 2 + [secs[1].disk_mass] * 2
+    assert [(x.damping_bend, x.damping_plane) for x in s.sections[:2]] == [(0.4, 0.2)] * 2
+    assert [(t.start_section, t.end_section) for t in s.tendons] == [(1, 2), (3, 4), (1, 4)]
+    assert [(t.angle_deg, t.radius, t.kind, t.path) for t in s.tendons] == \
+        [(t.angle_deg, t.radius, t.kind, t.path) for t in tendons]
+    # Total mass is unchanged (disks stay, backbones are split).
+    assert math.isclose(sum(x.mass for x in s.sections), sum(x.mass for x in secs),
+                        rel_tol=EXACT)
+    # The paper's rods become rods over both halves of their section.
+    paper = RobotParams.paper().subdivided(5)
+    assert paper.n_sections == 10 and paper.disks == (1,) * 10 and not paper.has_paper_rods
+    assert [(t.start_section, t.end_section) for t in paper.tendons] == \
+        [(1, 5)] * 3 + [(6, 10)] * 3
+    for k, msg in [(3, "subdivisions = 3 does not divide n_disks = 4 of section 1"),
+                   (0, "subdivisions must be an integer >= 1"),
+                   (2.0, "subdivisions must be an integer >= 1"),
+                   (True, "subdivisions must be an integer >= 1")]:
+        with pytest.raises(ValueError, match=msg):
+            r.subdivided(k)
+    with pytest.raises(ValueError, match="not longer than its hole radius 0.004 m"):
+        RobotParams(sections=(SectionParams(length=0.02, n_disks=5),), tendons=tendons[:1]
+                    + (TendonParams(angle_deg=0.0, end_section=1, radius=4e-3),)).subdivided(5)
+
+
+def test_symbolic_params_carry_the_backbone_counts():
+    import casadi as ca
+
+    from contirobot_casadi.parameters import SymbolicParams
+
+    p = ca.DM(RobotParams.paper().to_vector())
+    assert SymbolicParams(p, 2).section(1).backbone_count == 4
+    assert SymbolicParams(p, 2, (1, 3)).section(1).backbone_count == 3
+    with pytest.raises(ValueError, match="backbone_counts must have 2 entries"):
+        SymbolicParams(p, 2, (1,))
+    with pytest.raises(ValueError, match=r"backbone_counts\[0\] must be an integer >= 1"):
+        SymbolicParams(p, 2, (0, 1))
+    assert RobotParams.paper().has_paper_rods and not RobotParams(tendons=()).has_paper_rods
