@@ -1,4 +1,4 @@
-"""Symbolic PCC kinematics: section transforms, forward and inverse kinematics, tendons.
+"""Symbolic PCC kinematics: section transforms, forward and inverse kinematics, the paper's rods.
 
 All functions take and return CasADi ``SX`` expressions; :mod:`contirobot_casadi.model`
 wraps them into named ``casadi.Function`` objects.
@@ -203,9 +203,11 @@ def forward_kinematics(q: ca.SX, pv: SymbolicParams) -> ca.SX:
 
 
 def tendon_lengths(q: ca.SX, pv: SymbolicParams) -> ca.SX:
-    """Secondary-backbone lengths (3n,) [m], paper eq. 6.
+    """The paper's secondary-backbone lengths (3n,) [m], eq. 6.
 
-    ``L_ij = L_i - r_d theta_i cos(sum_{k<=i} phi_k + (j - 1) beta)``.
+    ``L_ij = L_i - r_d theta_i cos(sum_{k<=i} phi_k + (j - 1) beta)``: the reference
+    the tests hold :mod:`contirobot_casadi.tendons` to (the model's tendon lengths,
+    of any robot, are built there).
     """
     out = []
     phi_sum = ca.SX(0)
@@ -319,8 +321,9 @@ def xi_forward_kinematics(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
 
 
 def xi_tendon_lengths(xi: ca.SX, pv: SymbolicParams) -> ca.SX:
-    """Secondary-backbone lengths (3n,) [m], linear in ``xi``:
-    ``L_ij = L_i - r_d (xi_x cos((j - 1) beta) - xi_y sin((j - 1) beta))``."""
+    """The paper's secondary-backbone lengths (3n,) [m], linear in ``xi``:
+    ``L_ij = L_i - r_d (xi_x cos((j - 1) beta) - xi_y sin((j - 1) beta))`` (its rods'
+    sliding inertia; :mod:`contirobot_casadi.tendons` routes the tendons of any robot)."""
     out = []
     for i in range(pv.n_sections):
         sec = pv.section(i)

@@ -273,3 +273,26 @@ def test_cache_usage_and_clear(tmp_path, monkeypatch):
     assert (cache / "data-0123456789abcdef" / "x.npz").is_file()
     last = _du(builds[2:])
     assert codegen.clear_cache() == last and codegen.cache_usage() == (0, 0)
+
+
+def test_generated_tendon_functions_equal_their_symbolic_originals(tmp_path):
+    """Straight and arc tendons through several sections, compiled, against CasADi."""
+    from test_tendons import TWO
+
+    model = build_model(TWO)
+    names = ["tendon_lengths", "tendon_jacobian", "tendon_to_tau", "tendon_lengths_xi",
+             "tendon_jacobian_xi", "tendon_to_tau_xi"]
+    code = codegen.generate({n: model.functions[n] for n in names}, "tdcr")
+    lib = codegen.build(code, tmp_path / "tdcr").library
+    header = code.header
+    rng = np.random.default_rng(7)
+    for n in names:
+        assert f"/* tdcr_{n}: {codegen.DESCRIPTIONS[n]}" in header
+        f_sym, f_c = model.functions[n], ca.external(f"tdcr_{n}", str(lib))
+        for k in range(6):
+            args = [model.p if f_sym.name_in(i) == "p" else
+                    (np.zeros(f_sym.numel_in(i)) if k == 0 else
+                     rng.uniform(-1.5, 1.5, f_sym.numel_in(i)))
+                    for i in range(f_sym.n_in())]
+            for w, g in zip(f_sym.call(args), f_c.call(args)):
+                assert_close(np.array(g), np.array(w), EXACT, f"{n} compiled vs symbolic")
