@@ -17,8 +17,8 @@ import hashlib
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
-from types import MappingProxyType
-from typing import Mapping, Sequence
+import threading
+from typing import Callable, Iterator, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -65,7 +65,7 @@ class Model:
     n_quad : int
         Gauss-Legendre points per section (structural).
     functions : Mapping[str, casadi.Function]
-        Named functions; inputs are named ``q``, ``qd``, ``qdd``, ``tau``,
+        Named functions, each group built on first use (:class:`LazyFunctions`); inputs are named ``q``, ``qd``, ``qdd``, ``tau``,
         ``f_ext``, ``x``, ``f_tendon``, ``sigma``, ``p``.
     """
 
@@ -343,8 +343,275 @@ def _forward_dynamics_q(q: ca.SX, qd: ca.SX, tau: ca.SX, f_ext: ca.SX, p: ca.SX,
     return ca.vertcat(*out)
 
 
+class LazyFunctions(Mapping):
+    """The model's named functions, each group built on first use.
+
+    Building the dynamics of a many-section robot takes a minute (the Coriolis
+    terms dominate), while its kinematics, tendon lengths and potential energy
+    take well under a second; a statics or kinematics user should not wait for
+    the dynamics.  The names of every group are known up front, so iterating,
+    ``len`` and ``in`` never build anything; looking a function up builds its
+    group (once, under a lock: thread-safe).
+
+    Parameters
+    ----------
+    groups : mapping of str to (tuple of str, callable)
+        Per group, the names of its functions and a builder returning the list
+        of those ``casadi.Function`` objects.
+    """
+
+    def __init__(self, groups: Mapping[str, tuple[tuple[str, ...], Callable[[], list]]]) -> None:
+        self._groups = dict(groups)
+        self._group_of = {name: g for g, (names, _) in self._groups.items() for name in names}
+        self._built: dict[str, ca.Function] = {}
+        self._lock = threading.Lock()
+
+    def __getitem__(self, name: str) -> ca.Function:
+        try:
+            return self._built[name]
+        except KeyError:
+            pass
+        group = self._group_of[name]  # KeyError for an unknown name, as a dict
+        with self._lock:
+            if name not in self._built:
+                self._build(group)
+        return self._built[name]
+
+    def _build(self, group: str) -> None:
+        names, builder = self._groups[group]
+        made = {f.name(): f for f in builder()}
+        if set(made) != set(names):
+            raise RuntimeError(f"function group {group!r} built {sorted(made)}, "
+                               f"declared {sorted(names)}")
+        self._built.update(made)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._group_of)
+
+    def __len__(self) -> int:
+        return len(self._group_of)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._group_of
+
+    def built_groups(self) -> list[str]:
+        """The groups built so far (for tests and progress messages)."""
+        return [g for g, (names, _) in self._groups.items() if names[0] in self._built]
+
+    def __repr__(self) -> str:
+        return f"LazyFunctions({len(self)} functions, built: {self.built_groups()})"
+
+
+class _Expressions:
+    """The symbols and intermediate expressions of one robot structure, each built on demand.
+
+    The pattern of :class:`controllers.ControlContext`: a group of functions reads
+    what it needs, and nothing else is computed.
+    """
+
+    def __init__(self, robot: RobotParams, n_quad: int) -> None:
+        n = robot.n_sections
+        self.robot, self.n = robot, n
+        nq, nx = 2 * n, 3 * n
+        self.q = ca.SX.sym("q", nq)
+        self.qd = ca.SX.sym("qd", nq)
+        self.qdd = ca.SX.sym("qdd", nq)
+        self.tau = ca.SX.sym("tau", nq)
+        self.f_ext = ca.SX.sym("f_ext", nx)
+        self.x = ca.SX.sym("x", nx)
+        self.f_tendon = ca.SX.sym("f_tendon", N_TENDONS * n)
+        self.sigma = ca.SX.sym("sigma", n)
+        self.p = ca.SX.sym("p", n_params(n))
+        self.pv = SymbolicParams(self.p, n)
+        self.samples = dyn.ArcSamples.build(robot.disks, int(n_quad))
+        # The dynamics are built in the regular coordinates xi, where they are analytic at
+        # the straight pose, and mapped to the paper's q through xi(q) (docs/MODEL.md).
+        self.xi = ca.SX.sym("xi", nq)
+        self.xid = ca.SX.sym("xid", nq)
+        self.xidd = ca.SX.sym("xidd", nq)
+
+    # ------------------------------------------------------------ kinematics
+    @cached_property
+    def xk(self) -> ca.SX:
+        return kin.forward_kinematics(self.q, self.pv)
+
+    @cached_property
+    def jac(self) -> ca.SX:
+        return ca.jacobian(self.xk, self.q)
+
+    @cached_property
+    def lengths(self) -> ca.SX:
+        return kin.tendon_lengths(self.q, self.pv)
+
+    @cached_property
+    def x_xi(self) -> ca.SX:
+        return kin.xi_forward_kinematics(self.xi, self.pv)
+
+    @cached_property
+    def jac_xi(self) -> ca.SX:
+        return ca.jacobian(self.x_xi, self.xi)
+
+    @cached_property
+    def xi_q(self) -> ca.SX:
+        return kin.xi_from_q(self.q)
+
+    @cached_property
+    def a_q(self) -> ca.SX:
+        """``A = dxi/dq`` (2n, 2n)."""
+        return ca.jacobian(self.xi_q, self.q)
+
+    @cached_property
+    def xid_q(self) -> ca.SX:
+        return ca.mtimes(self.a_q, self.qd)
+
+    # ------------------------------------------------------------ energy, inertia
+    @cached_property
+    def lumped(self) -> dyn.LumpedInertia:
+        return dyn.lumped_inertia(self.xi, self.pv, self.samples)
+
+    @cached_property
+    def pe_xi(self) -> ca.SX:
+        lumped, pv = self.lumped, self.pv
+        return ca.dot(bending_energy_weights(pv), self.xi * self.xi) - lumped.chain.finalize(
+            sum((m_k * ca.dot(pv.gravity, y) for m_k, y in lumped.gravity_points), ca.SX(0)))
+
+    @cached_property
+    def rotational(self) -> tuple[ca.SX, ca.SX]:
+        return dyn.rotational_terms(self.xi, self.xid, self.pv, self.samples, self.lumped)
+
+    @cached_property
+    def m_xi(self) -> ca.SX:
+        return dyn.mass_matrix(self.xi, self.lumped) + self.rotational[0]
+
+    @cached_property
+    def c_qd_xi(self) -> ca.SX:
+        return dyn.coriolis_vector(self.xi, self.xid, self.lumped) + self.rotational[1]
+
+    @cached_property
+    def c_xi(self) -> ca.SX:
+        return dyn.coriolis_matrix(self.xi, self.xid, self.lumped) \
+            + dyn.rotational_coriolis_matrix(self.xi, self.xid, self.rotational[0])
+
+    @cached_property
+    def g_xi(self) -> ca.SX:
+        return dyn.gravity_vector(self.xi, self.pv, self.lumped)
+
+    @cached_property
+    def bias_xi(self) -> ca.SX:
+        """``C xid + G + D xid + J^T f_ext`` in xi (2n,)."""
+        return self.c_qd_xi + self.g_xi \
+            + ca.mtimes(dyn.damping_matrix_xi(self.xi, self.pv), self.xid) \
+            + ca.mtimes(self.jac_xi.T, self.f_ext)
+
+    # ------------------------------------------------------------ function groups
+    def kinematics_functions(self) -> list[ca.Function]:
+        q, qd, p, pv, xi, xid, n = self.q, self.qd, self.p, self.pv, self.xi, self.xid, self.n
+        q_ik, res_ik = kin.inverse_kinematics(self.x, pv)
+        frames = kin.section_frames(q, pv)
+        backbone = ca.vertcat(*[kin.point_on_section(q, pv, i, self.sigma[i]
+                                                     * pv.section(i).length, frames)
+                                for i in range(n)])
+        q_of_xi, qd_of_xi = kin.q_from_xi(xi, xid)
+        return [
+            _function("fk", {"q": q, "p": p}, {"x": self.xk}),
+            _function("jacobian", {"q": q, "p": p}, {"J": self.jac}),
+            _function("jacobian_dot", {"q": q, "qd": qd, "p": p},
+                      {"Jdot": ca.jtimes(self.jac, q, qd)}),
+            _function("ik", {"x": self.x, "p": p}, {"q": q_ik, "residual": res_ik}),
+            _function("tendon_lengths", {"q": q, "p": p}, {"l": self.lengths}),
+            _function("tendon_to_tau", {"q": q, "f_tendon": self.f_tendon, "p": p},
+                      {"tau": -ca.mtimes(ca.jacobian(self.lengths, q).T, self.f_tendon)}),
+            _function("backbone", {"q": q, "sigma": self.sigma, "p": p}, {"points": backbone}),
+            # The regular coordinates: conversions, kinematics in xi.
+            _function("xi_from_q", {"q": q, "qd": qd, "p": p},
+                      {"xi": self.xi_q, "xid": self.xid_q}),
+            _function("q_from_xi", {"xi": xi, "xid": xid, "p": p},
+                      {"q": q_of_xi, "qd": qd_of_xi}),
+            _function("xi_jacobian", {"q": q, "p": p}, {"A": self.a_q}),
+            _function("fk_xi", {"xi": xi, "p": p}, {"x": self.x_xi}),
+            _function("jacobian_xi", {"xi": xi, "p": p}, {"J": self.jac_xi}),
+            _function("jacobian_dot_xi", {"xi": xi, "xid": xid, "p": p},
+                      {"Jdot": ca.jtimes(self.jac_xi, xi, xid)}),
+            _function("tendon_lengths_xi", {"xi": xi, "p": p},
+                      {"l": kin.xi_tendon_lengths(xi, pv)}),
+            ca.Function("default_params", [], [ca.DM(self.robot.to_vector())], [], ["p"]),
+        ]
+
+    def energy_functions(self) -> list[ca.Function]:
+        """The potential energy: all that statics needs besides kinematics and tendons."""
+        return [
+            _function("potential_energy", {"q": self.q, "p": self.p},
+                      {"V": dyn.potential_energy(self.q, self.pv, self.samples)}),
+            _function("potential_energy_xi", {"xi": self.xi, "p": self.p}, {"V": self.pe_xi}),
+        ]
+
+    def dynamics_functions(self) -> list[ca.Function]:
+        q, qd, qdd, tau, f_ext, p = self.q, self.qd, self.qdd, self.tau, self.f_ext, self.p
+        xi, xid, xidd, pv = self.xi, self.xid, self.xidd, self.pv
+        m_xi, c_qd_xi, c_xi, g_xi, bias_xi = self.m_xi, self.c_qd_xi, self.c_xi, self.g_xi, \
+            self.bias_xi
+        # q -> xi and the paper's functions by composition: M = A^T M_xi A, A = dxi/dq, ...
+        xi_q, a_q, xid_q = self.xi_q, self.a_q, self.xid_q
+        m_at = ca.Function("m_xi", [xi, p], [m_xi])(xi_q, p)
+        m = ca.mtimes([a_q.T, m_at, a_q])
+        c_qd = ca.mtimes(a_q.T, ca.Function("cqd_xi", [xi, xid, p], [c_qd_xi])(xi_q, xid_q, p)
+                         + ca.mtimes(m_at, dyn._velocity_product(xi_q, q, qd)))
+        c = ca.mtimes(a_q.T, ca.mtimes(ca.Function("c_xi", [xi, xid, p], [c_xi])(xi_q, xid_q, p),
+                                       a_q) + ca.mtimes(m_at, ca.jtimes(a_q, q, qd)))
+        g = ca.mtimes(a_q.T, ca.Function("g_xi", [xi, p], [g_xi])(xi_q, p))
+        ke = dyn.kinetic_energy(q, qd, pv, self.samples)
+        d_qd = ca.mtimes(dyn.damping_matrix(q, pv), qd)
+        bias = c_qd + g + d_qd + ca.mtimes(self.jac.T, f_ext)
+        fd_xi = dyn.cholesky_solve(m_xi, tau - bias_xi)
+        fd_xi_fun = ca.Function("fd_xi", [xi, xid, tau, f_ext, p], [fd_xi])
+        qdd_fd = _forward_dynamics_q(q, qd, tau, f_ext, p, fd_xi_fun)
+        return [
+            _function("mass_matrix", {"q": q, "p": p}, {"M": m}),
+            _function("coriolis_matrix", {"q": q, "qd": qd, "p": p}, {"C": c}),
+            _function("coriolis", {"q": q, "qd": qd, "p": p}, {"C_qd": c_qd}),
+            _function("gravity", {"q": q, "p": p}, {"G": g}),
+            _function("kinetic_energy", {"q": q, "qd": qd, "p": p}, {"T": ke}),
+            _function("forward_dynamics",
+                      {"q": q, "qd": qd, "tau": tau, "f_ext": f_ext, "p": p}, {"qdd": qdd_fd}),
+            _function("inverse_dynamics",
+                      {"q": q, "qd": qd, "qdd": qdd, "f_ext": f_ext, "p": p},
+                      {"tau": ca.mtimes(m, qdd) + bias}),
+            _function("mass_matrix_xi", {"xi": xi, "p": p}, {"M": m_xi}),
+            _function("coriolis_matrix_xi", {"xi": xi, "xid": xid, "p": p}, {"C": c_xi}),
+            _function("coriolis_xi", {"xi": xi, "xid": xid, "p": p}, {"C_qd": c_qd_xi}),
+            _function("gravity_xi", {"xi": xi, "p": p}, {"G": g_xi}),
+            _function("kinetic_energy_xi", {"xi": xi, "xid": xid, "p": p},
+                      {"T": dyn.kinetic_energy_xi(xi, xid, pv, self.samples, self.lumped)}),
+            _function("forward_dynamics_xi",
+                      {"xi": xi, "xid": xid, "tau": tau, "f_ext": f_ext, "p": p},
+                      {"xidd": fd_xi}),
+            _function("inverse_dynamics_xi",
+                      {"xi": xi, "xid": xid, "xidd": xidd, "f_ext": f_ext, "p": p},
+                      {"tau": ca.mtimes(m_xi, xidd) + bias_xi}),
+        ]
+
+
+#: The model's function groups and their names, in the order of the C library.
+FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
+    "kinematics": ("fk", "jacobian", "jacobian_dot", "ik", "tendon_lengths", "tendon_to_tau",
+                   "backbone", "xi_from_q", "q_from_xi", "xi_jacobian", "fk_xi",
+                   "jacobian_xi", "jacobian_dot_xi", "tendon_lengths_xi", "default_params"),
+    "energy": ("potential_energy", "potential_energy_xi"),
+    "dynamics": ("mass_matrix", "coriolis_matrix", "coriolis", "gravity", "kinetic_energy",
+                 "forward_dynamics", "inverse_dynamics", "mass_matrix_xi",
+                 "coriolis_matrix_xi", "coriolis_xi", "gravity_xi", "kinetic_energy_xi",
+                 "forward_dynamics_xi", "inverse_dynamics_xi"),
+}
+
+
 def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) -> Model:
-    """Build every symbolic function of the robot's structure once.
+    """The symbolic model of the robot's structure; each group of functions is built once,
+    on first use (:class:`LazyFunctions`).
+
+    Kinematics, tendon lengths and the potential energy are ready in well under a
+    second even for many sections; the dynamics (mass matrix, Coriolis terms,
+    forward and inverse dynamics) are built when first asked for (seconds for two
+    sections, a minute for eight).
 
     Parameters
     ----------
@@ -364,110 +631,8 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
         raise ValueError(f"robot must be a RobotParams, got {robot!r}")
     if isinstance(n_quad, bool) or not isinstance(n_quad, (int, np.integer)) or n_quad < 2:
         raise ValueError(f"n_quad must be an integer >= 2, got {n_quad!r}")
-    n = robot.n_sections
-    nq, nx = 2 * n, 3 * n
-    q = ca.SX.sym("q", nq)
-    qd = ca.SX.sym("qd", nq)
-    qdd = ca.SX.sym("qdd", nq)
-    tau = ca.SX.sym("tau", nq)
-    f_ext = ca.SX.sym("f_ext", nx)
-    x = ca.SX.sym("x", nx)
-    f_tendon = ca.SX.sym("f_tendon", N_TENDONS * n)
-    sigma = ca.SX.sym("sigma", n)
-    p = ca.SX.sym("p", n_params(n))
-    pv = SymbolicParams(p, n)
-    samples = dyn.ArcSamples.build(robot.disks, int(n_quad))
-
-    xk = kin.forward_kinematics(q, pv)
-    jac = ca.jacobian(xk, q)
-    jac_dot = ca.jtimes(jac, q, qd)
-    q_ik, res_ik = kin.inverse_kinematics(x, pv)
-    lengths = kin.tendon_lengths(q, pv)
-    frames = kin.section_frames(q, pv)
-    backbone = ca.vertcat(*[kin.point_on_section(q, pv, i, sigma[i] * pv.section(i).length,
-                                                 frames) for i in range(n)])
-    # The dynamics are built in the regular coordinates xi, where they are analytic at the
-    # straight pose, and mapped to the paper's q through xi(q) (docs/MODEL.md).
-    xi = ca.SX.sym("xi", nq)
-    xid = ca.SX.sym("xid", nq)
-    xidd = ca.SX.sym("xidd", nq)
-    lumped = dyn.lumped_inertia(xi, pv, samples)
-    m_rot, c_rot = dyn.rotational_terms(xi, xid, pv, samples, lumped)
-    m_xi = dyn.mass_matrix(xi, lumped) + m_rot
-    c_qd_xi = dyn.coriolis_vector(xi, xid, lumped) + c_rot
-    c_xi = dyn.coriolis_matrix(xi, xid, lumped) + dyn.rotational_coriolis_matrix(xi, xid, m_rot)
-    g_xi = dyn.gravity_vector(xi, pv, lumped)
-    x_xi = kin.xi_forward_kinematics(xi, pv)
-    jac_xi = ca.jacobian(x_xi, xi)
-    bias_xi = c_qd_xi + g_xi + ca.mtimes(dyn.damping_matrix_xi(xi, pv), xid) \
-        + ca.mtimes(jac_xi.T, f_ext)
-    ke_xi = dyn.kinetic_energy_xi(xi, xid, pv, samples, lumped)
-    pe_xi = ca.dot(bending_energy_weights(pv), xi * xi) - lumped.chain.finalize(
-        sum((m_k * ca.dot(pv.gravity, y) for m_k, y in lumped.gravity_points), ca.SX(0)))
-    q_of_xi, qd_of_xi = kin.q_from_xi(xi, xid)
-
-    # q -> xi and the paper's functions by composition: M = A^T M_xi A, A = dxi/dq, ...
-    xi_q = kin.xi_from_q(q)
-    a_q = ca.jacobian(xi_q, q)
-    xid_q = ca.mtimes(a_q, qd)
-    fm = ca.Function("m_xi", [xi, p], [m_xi])
-    m_at = fm(xi_q, p)
-    m = ca.mtimes([a_q.T, m_at, a_q])
-    c_qd = ca.mtimes(a_q.T, ca.Function("cqd_xi", [xi, xid, p], [c_qd_xi])(xi_q, xid_q, p)
-                     + ca.mtimes(m_at, dyn._velocity_product(xi_q, q, qd)))
-    c = ca.mtimes(a_q.T, ca.mtimes(ca.Function("c_xi", [xi, xid, p], [c_xi])(xi_q, xid_q, p), a_q)
-                  + ca.mtimes(m_at, ca.jtimes(a_q, q, qd)))
-    g = ca.mtimes(a_q.T, ca.Function("g_xi", [xi, p], [g_xi])(xi_q, p))
-    pe = dyn.potential_energy(q, pv, samples)
-    ke = dyn.kinetic_energy(q, qd, pv, samples)
-    d_qd = ca.mtimes(dyn.damping_matrix(q, pv), qd)
-    bias = c_qd + g + d_qd + ca.mtimes(jac.T, f_ext)
-    fd_xi_fun = ca.Function("fd_xi", [xi, xid, tau, f_ext, p],
-                            [dyn.cholesky_solve(m_xi, tau - bias_xi)])
-    qdd_fd = _forward_dynamics_q(q, qd, tau, f_ext, p, fd_xi_fun)
-    tau_id = ca.mtimes(m, qdd) + bias
-
-    fns = [
-        _function("fk", {"q": q, "p": p}, {"x": xk}),
-        _function("jacobian", {"q": q, "p": p}, {"J": jac}),
-        _function("jacobian_dot", {"q": q, "qd": qd, "p": p}, {"Jdot": jac_dot}),
-        _function("ik", {"x": x, "p": p}, {"q": q_ik, "residual": res_ik}),
-        _function("tendon_lengths", {"q": q, "p": p}, {"l": lengths}),
-        _function("tendon_to_tau", {"q": q, "f_tendon": f_tendon, "p": p},
-                  {"tau": -ca.mtimes(ca.jacobian(lengths, q).T, f_tendon)}),
-        _function("backbone", {"q": q, "sigma": sigma, "p": p}, {"points": backbone}),
-        _function("mass_matrix", {"q": q, "p": p}, {"M": m}),
-        _function("coriolis_matrix", {"q": q, "qd": qd, "p": p}, {"C": c}),
-        _function("coriolis", {"q": q, "qd": qd, "p": p}, {"C_qd": c_qd}),
-        _function("gravity", {"q": q, "p": p}, {"G": g}),
-        _function("kinetic_energy", {"q": q, "qd": qd, "p": p}, {"T": ke}),
-        _function("potential_energy", {"q": q, "p": p}, {"V": pe}),
-        _function("forward_dynamics", {"q": q, "qd": qd, "tau": tau, "f_ext": f_ext, "p": p},
-                  {"qdd": qdd_fd}),
-        _function("inverse_dynamics", {"q": q, "qd": qd, "qdd": qdd, "f_ext": f_ext, "p": p},
-                  {"tau": tau_id}),
-        # The regular coordinates: conversions, and every function of the dynamics in xi.
-        _function("xi_from_q", {"q": q, "qd": qd, "p": p}, {"xi": xi_q, "xid": xid_q}),
-        _function("q_from_xi", {"xi": xi, "xid": xid, "p": p}, {"q": q_of_xi, "qd": qd_of_xi}),
-        _function("xi_jacobian", {"q": q, "p": p}, {"A": a_q}),
-        _function("fk_xi", {"xi": xi, "p": p}, {"x": x_xi}),
-        _function("jacobian_xi", {"xi": xi, "p": p}, {"J": jac_xi}),
-        _function("jacobian_dot_xi", {"xi": xi, "xid": xid, "p": p},
-                  {"Jdot": ca.jtimes(jac_xi, xi, xid)}),
-        _function("tendon_lengths_xi", {"xi": xi, "p": p}, {"l": kin.xi_tendon_lengths(xi, pv)}),
-        _function("mass_matrix_xi", {"xi": xi, "p": p}, {"M": m_xi}),
-        _function("coriolis_matrix_xi", {"xi": xi, "xid": xid, "p": p}, {"C": c_xi}),
-        _function("coriolis_xi", {"xi": xi, "xid": xid, "p": p}, {"C_qd": c_qd_xi}),
-        _function("gravity_xi", {"xi": xi, "p": p}, {"G": g_xi}),
-        _function("kinetic_energy_xi", {"xi": xi, "xid": xid, "p": p}, {"T": ke_xi}),
-        _function("potential_energy_xi", {"xi": xi, "p": p}, {"V": pe_xi}),
-        _function("forward_dynamics_xi",
-                  {"xi": xi, "xid": xid, "tau": tau, "f_ext": f_ext, "p": p},
-                  {"xidd": dyn.cholesky_solve(m_xi, tau - bias_xi)}),
-        _function("inverse_dynamics_xi",
-                  {"xi": xi, "xid": xid, "xidd": xidd, "f_ext": f_ext, "p": p},
-                  {"tau": ca.mtimes(m_xi, xidd) + bias_xi}),
-        ca.Function("default_params", [], [ca.DM(robot.to_vector())], [], ["p"]),
-    ]
-    return Model(robot=robot, n_quad=int(n_quad),
-                 functions=MappingProxyType({f.name(): f for f in fns}))
+    ex = _Expressions(robot, int(n_quad))
+    builders = {"kinematics": ex.kinematics_functions, "energy": ex.energy_functions,
+                "dynamics": ex.dynamics_functions}
+    functions = LazyFunctions({g: (names, builders[g]) for g, names in FUNCTION_GROUPS.items()})
+    return Model(robot=robot, n_quad=int(n_quad), functions=functions)

@@ -54,3 +54,35 @@ def test_structure_is_part_of_the_identity():
     c = build_model(RobotParams.paper(), n_quad=8)
     assert len({a.structure_id, b.structure_id, c.structure_id}) == 3
     assert len({a.fingerprint, b.fingerprint, c.fingerprint}) == 3
+
+
+def test_kinematics_and_energy_do_not_wait_for_the_dynamics():
+    """A 20-section model answers kinematics and V without building M, C, or the dynamics."""
+    import time
+
+    start = time.perf_counter()
+    model = build_model(RobotParams.uniform(20))
+    q = np.tile([0.1, 0.3], 20)
+    x = model.fk(q)
+    model.potential_energy(q)
+    model.tendon_lengths(q)
+    elapsed = time.perf_counter() - start
+    assert model.functions.built_groups() == ["kinematics", "energy"]
+    assert np.isfinite(x).all()
+    # Building the dynamics of 8 sections alone takes about a minute; these take seconds.
+    assert elapsed < 30.0, elapsed
+
+
+def test_function_groups_build_once_under_threads():
+    """Many threads asking for one function at once get the same object, built once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    model = build_model(RobotParams.uniform(1))
+    assert model.functions.built_groups() == []
+    assert "forward_dynamics" in model.functions and len(model.functions) == len(INPUTS)
+    with ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda _: model.functions["forward_dynamics"], range(16)))
+    assert all(f is got[0] for f in got)
+    assert model.functions.built_groups() == ["dynamics"]
+    with pytest.raises(KeyError):
+        model.functions["no_such_function"]
