@@ -399,14 +399,16 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     if failure is not None:
         if progress:
             sys.stderr.write("\n")
-        last = tsa[-1]
+        # The loop integrates xi; say the state in the paper's (theta, phi), as documented.
+        q_last, qd_last = result.q[-1], result.qd[-1]
         raise SimulationDiverged(
-            f"simulation diverged after t = {last[0]:.6g} s ({loop.controller.kind}, "
+            f"simulation diverged after t = {result.t[-1]:.6g} s ({loop.controller.kind}, "
             f"{opt.method}, dt = {opt.dt:g} s): last finite state q = "
-            f"{np.array2string(last[1:1 + loop.model.nq], precision=4)}, qd = "
-            f"{np.array2string(last[1 + loop.model.nq:1 + 2 * loop.model.nq], precision=4)}; "
+            f"{np.array2string(q_last, precision=4)}, qd = "
+            f"{np.array2string(qd_last, precision=4)}; "
             + ("try a smaller dt or the sdirk3 integrator" if opt.method == "rk4"
-               else "try a smaller dt or more newton_iters"), float(last[0]), last[1:], result)
+               else "try a smaller dt or more newton_iters"), float(result.t[-1]),
+            np.concatenate([q_last, qd_last, result.z[-1]]), result)
     return result
 
 

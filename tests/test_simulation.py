@@ -33,6 +33,9 @@ def test_diverging_run_reports_time_state_and_keeps_partial_result():
     part = err.partial
     assert isinstance(part, SimResult) and part.t[-1] == pytest.approx(err.time)
     assert np.isfinite(part.q).all() and len(part.t) >= 1
+    # The state is the paper's [q; qd; z] (the loop integrates xi; it once reported xi).
+    assert np.array_equal(err.state, np.concatenate([part.q[-1], part.qd[-1], part.z[-1]]))
+    assert np.array2string(part.q[-1], precision=4) in str(err)
 
 
 def test_rk4_below_its_stability_limit_agrees_with_sdirk3():
@@ -60,8 +63,12 @@ def test_sampled_data_control():
     assert fast.meta["control_rate"] == 5000.0
     assert np.abs(fast.f_ext[:, 3] - cont.f_ext[:, 3]).max() < 1e-3
     assert 0 < np.abs(fast.x - cont.x).max() < 1e-4
-    with pytest.raises(SimulationDiverged, match="admittance"):
+    with pytest.raises(SimulationDiverged, match="admittance") as info:
         run_experiment("B", "admittance", control_rate=1000.0, **kw)
+    # Its last state is the paper's [q; qd; z] (phi != 0 here, so xi would differ).
+    part = info.value.partial
+    assert np.array_equal(info.value.state,
+                          np.concatenate([part.q[-1], part.qd[-1], part.z[-1]]))
 
 
 def test_result_files_roundtrip(tmp_path):
