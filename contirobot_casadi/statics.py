@@ -135,7 +135,12 @@ def _residual_terms(model) -> ca.Function:  # noqa: ANN001 - Model
     """``(xi, f_tendon, F_tip, M_tip, p) -> (residual, scale, tip, l)`` as one SX Function.
 
     ``scale`` is the largest entry of any of the four generalised forces, the
-    yardstick of :data:`RESIDUAL_TOLERANCE`.
+    yardstick of :data:`RESIDUAL_TOLERANCE`.  Each term is one reverse sweep (a
+    gradient of a scalar) rather than a Jacobian: ``(dL/dxi)^T f = d(f.L)/dxi``,
+    ``J^T F = d(F.x_tip)/dxi`` and, for the moment, ``J_w^T M = d/dxi of
+    -tr([M]x R(xi) Rbar^T) / 2`` at ``Rbar = R`` held fixed (for a skew
+    ``S = [s]x``, ``M.s = -tr([M]x S)/2``, and ``S = dR/dxi_k R^T``); this keeps a
+    20-section model's balance a few times the size of its energy.
     """
     nq, nt, n_p = _sizes(model)
     xi = ca.SX.sym("xi", nq)
@@ -146,14 +151,17 @@ def _residual_terms(model) -> ca.Function:  # noqa: ANN001 - Model
     v = model.functions["potential_energy_xi"](xi, p)
     lengths = model.functions["tendon_lengths_xi"](xi, p)
     tip = model.functions["fk_xi"](xi, p)[nq // 2 * 3 - 3:]
-    terms = [ca.gradient(v, xi),
-             ca.mtimes(ca.jacobian(lengths, xi).T, f),
-             -ca.mtimes(ca.jacobian(tip, xi).T, force),
-             -ca.mtimes(angular_jacobian(tip_rotation_xi(xi), xi).T, moment)]
+    rot = tip_rotation_xi(xi)
+    rot_bar = ca.SX.sym("rot_bar", 3, 3)
+    m_cross = ca.skew(moment)
+    work_moment = -0.5 * ca.trace(ca.mtimes([m_cross, rot, rot_bar.T]))
+    moment_term = ca.substitute(ca.gradient(work_moment, xi), ca.vec(rot_bar), ca.vec(rot))
+    terms = [ca.gradient(v, xi), ca.gradient(ca.dot(f, lengths), xi),
+             -ca.gradient(ca.dot(force, tip), xi), -moment_term]
     residual = terms[0] + terms[1] + terms[2] + terms[3]
     scale = ca.mmax(ca.vertcat(*[ca.fabs(t) for t in terms]))
     return ca.Function("statics_terms", [xi, f, force, moment, p],
-                       [ca.cse(residual), ca.cse(scale), tip, lengths],
+                       [residual, scale, tip, lengths],
                        ["xi", "f_tendon", "F_tip", "M_tip", "p"],
                        ["residual", "scale", "tip", "l"])
 
@@ -202,7 +210,7 @@ class _Statics:
         xis = model.functions["xi_from_q"](qs, ca.SX.zeros(self.nq), ps)[0]
         res_q, scale_q = terms(xis, fs, forces, moments, ps)[:2]
         self.residual = ca.Function("statics_residual", [qs, fs, forces, moments, ps],
-                                    [ca.cse(res_q), ca.cse(scale_q)],
+                                    [res_q, scale_q],
                                     ["q", "f_tendon", "F_tip", "M_tip", "p"],
                                     ["residual", "scale"])
 

@@ -1,5 +1,6 @@
 """Statics against closed forms: exact arcs, the virtual-work equation of a straight tendon,
 Euler-Bernoulli's cantilever and the Ritz error of piecewise constant curvature."""
+import dataclasses
 import math
 
 import casadi as ca
@@ -268,3 +269,44 @@ def test_generated_c_statics_equals_the_symbolic_function(compiled2, model2):
     # and the compiled model solves through its library
     assert_close(compiled2.statics(args[0], args[1], args[2]),
                  model2.statics(args[0], args[1], args[2]), EXACT, "compiled statics")
+
+
+def test_balance_terms_against_their_jacobians(rng):
+    """The residual's reverse-sweep terms equal the textbook products: G = dV/dxi,
+    (dL/dxi)^T f, -J^T F and -J_w^T M, J_w's columns vee(dR/dxi_k R^T) of the tip frame."""
+    from contirobot_casadi.robot_files import load_robot
+    from contirobot_casadi.statics import angular_jacobian, tip_rotation_xi
+
+    model = build_model(dataclasses.replace(load_robot("rao2021"), gravity=(1.0, -9.81, 2.0)))
+    xi_s = ca.SX.sym("xi", model.nq)
+    rot = tip_rotation_xi(xi_s)
+    jw = ca.Function("jw", [xi_s], [angular_jacobian(rot, xi_s)])
+    res = statics_functions(model)["statics_residual"]
+    for _ in range(3):
+        q = rng.uniform(-1.0, 1.0, model.nq)
+        xi = np.array(model.functions["xi_from_q"](q, np.zeros(model.nq), model.p)[0]).ravel()
+        f, force, moment = rng.uniform(0, 3, 6), rng.normal(size=3), rng.normal(size=3) * 0.01
+        # gravity_xi is dV/dxi of the dynamics, built by its own chain rule.
+        expected = (np.array(model.functions["gravity_xi"](xi, model.p)).ravel()
+                    + np.array(model.functions["tendon_jacobian_xi"](xi, model.p)).T @ f
+                    - np.array(model.functions["jacobian_xi"](xi, model.p))[-3:].T @ force
+                    - np.array(jw(xi)).T @ moment)
+        got = np.array(res(q, f, force, moment, model.p)[0]).ravel()
+        assert_close(got, expected, EXACT, "balance")
+
+
+def test_subdivisions_leave_a_tension_only_equilibrium_unchanged():
+    """With tensions only (no gravity, no tip load) a straight tendon's length is a sum of
+    chords, each depending on one inter-disk arc only, so the balance separates per arc
+    and equal arcs of a section balance alike: k subdivisions give the same shape as one
+    arc per section.  A tip force breaks this (the moment then varies along the section)."""
+    from contirobot_casadi.robot_files import load_robot
+
+    rao = load_robot("rao2021")
+    coarse, fine = build_model(rao), build_model(rao, subdivisions=2)
+    tensions = [3.0, 0.0, 0.5, 0.0, 2.0, 0.0]
+    a, b = solve_statics(coarse, tensions), solve_statics(fine, tensions)
+    assert_close(b.tip, a.tip, 1e-12, "tip")
+    assert_close(b.tendon_lengths, a.tendon_lengths, 1e-12, "lengths")
+    a, b = (solve_statics(m, tensions, tip_force=(0.0, 0.0, -0.5)) for m in (coarse, fine))
+    assert np.max(np.abs(b.tip - a.tip)) > 1e-4
