@@ -10,7 +10,7 @@ from nbclient import NotebookClient
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 #: The notebooks whose outputs and figures are checked for presentation (titles,
 #: no raw float reprs, no stray return values).
-PRESENTED = {"03_compliant_behaviour", "04_force_tracking", "05_c_library"}
+PRESENTED = {"03_compliant_behaviour", "04_force_tracking", "05_c_library", "06_tendon_statics"}
 
 #: Run after every code cell: note the cell of each figure without any title, close all.
 _CHECK = '''
