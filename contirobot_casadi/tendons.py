@@ -100,24 +100,61 @@ def holes(tendon: TendonParams, pv: SymbolicParams, ca_: ca.SX, sa: ca.SX,
     return pts
 
 
+def _local_disks(xi: ca.SX, pv: SymbolicParams, i: int, m: int
+                 ) -> list[tuple[ca.SX, ca.SX]]:
+    """Frames ``(R, o)`` of section ``i``'s ``m`` disks in the frame at the section's start."""
+    return [kin.xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length, d / m)
+            for d in range(1, m + 1)]
+
+
+def _straight_length(tendon: TendonParams, xi: ca.SX, pv: SymbolicParams, ca_: ca.SX,
+                     sa: ca.SX, local: dict[int, list]) -> ca.SX:
+    """Length [m] of a straight tendon: the segments between consecutive holes, summed.
+
+    Each segment is counted in the section of its distal hole and computed in that
+    section's start frame: the proximal sections move both of its ends rigidly, so
+    its length is a function of that section's ``xi_i`` alone (and the sum is the
+    same as over the holes of :func:`holes`, which the tests check).  This keeps the
+    lengths and their Jacobian O(disks) instead of O(sections x disks).
+    """
+    u = ca.vertcat(ca_, sa, 0)
+    prev = _radius(tendon, pv, tendon.start_section - 1) * u  # the start plate's hole
+    total = ca.SX(0)
+    for i in tendon.section_indices:
+        radius = _radius(tendon, pv, i)
+        disks = local[i]
+        if not disks:
+            # No disks: the segment continues into the next section; carry its start
+            # over into that section's start frame (then it depends on this xi_i too).
+            rot, org = kin.xi_section_transform(xi[2 * i:2 * i + 2], pv.section(i).length)
+            prev = ca.mtimes(rot.T, prev - org)
+            continue
+        pts = [prev] + [o + radius * ca.mtimes(rot, u) for rot, o in disks]
+        # Consecutive holes are never at one place (the backbone is inextensible and
+        # the disks are apart), so the norms are smooth.
+        total = total + sum((ca.norm_2(b - a) for a, b in zip(pts[:-1], pts[1:])), ca.SX(0))
+        # The next section's start frame is this section's last disk frame.
+        prev = radius * u
+    return total
+
+
 def xi_tendon_lengths(xi: ca.SX, pv: SymbolicParams, robot: RobotParams) -> ca.SX:
     """Lengths (nt,) [m] of every tendon of ``robot`` (input order) from ``xi`` (2n,).
 
     ``pv`` must describe ``robot``'s structure (its sections); ``robot`` supplies
     the structural data: disks per section and the tendons.
     """
-    frames = None
+    local: dict[int, list] = {}
     out = []
     for k, tendon in enumerate(robot.tendons):  # type: ignore[arg-type]
         ca_, sa = _hole_angle(robot, k, pv)
         if tendon.path == "arc":
             out.append(_arc_length(tendon, xi, pv, ca_, sa))
             continue
-        frames = disk_frames(xi, pv, robot.disks) if frames is None else frames
-        pts = holes(tendon, pv, ca_, sa, frames)
-        # Consecutive holes are never at one place (the backbone is inextensible and
-        # the disks are apart), so the norms are smooth.
-        out.append(sum((ca.norm_2(b - a) for a, b in zip(pts[:-1], pts[1:])), ca.SX(0)))
+        for i in tendon.section_indices:
+            if i not in local:
+                local[i] = _local_disks(xi, pv, i, robot.disks[i])
+        out.append(_straight_length(tendon, xi, pv, ca_, sa, local))
     return ca.vertcat(*out) if out else ca.SX(0, 1)
 
 
@@ -155,13 +192,18 @@ def tendon_functions(robot: RobotParams, pv: SymbolicParams, q: ca.SX, xi: ca.SX
     f_tendon = ca.SX.sym("f_tendon", nt)
     l_xi = xi_tendon_lengths(xi, pv, robot)
     j_xi = ca.jacobian(l_xi, xi)
-    lengths_xi = ca.Function("tendon_lengths_xi", [xi, p], [l_xi])
-    l_q = lengths_xi(kin.xi_from_q(q), p)
-    j_q = ca.jacobian(l_q, q)
+    xi_q = kin.xi_from_q(q)
+    l_q = ca.Function("l_xi", [xi, p], [l_xi])(xi_q, p)
+    # dL/dq = dL/dxi A with A = dxi/dq: the chain rule through the sparse A is about
+    # three times leaner than differentiating the composition (xi_i holds every phi_k<=i).
+    j_q = ca.mtimes(ca.Function("j_xi", [xi, p], [j_xi])(xi_q, p), ca.jacobian(xi_q, q))
 
     def fn(name: str, inputs: dict, outputs: dict) -> ca.Function:
-        outs = [ca.cse(o) for o in outputs.values()]
-        return ca.Function(name, list(inputs.values()), outs, list(inputs), list(outputs))
+        # No common-subexpression pass: the disk frames are built once per section and
+        # shared already (it saves ~2 % of the instructions of a 20-section robot's
+        # lengths and costs more time than everything else here).
+        return ca.Function(name, list(inputs.values()), list(outputs.values()), list(inputs),
+                           list(outputs))
 
     return [
         fn("tendon_lengths", {"q": q, "p": p}, {"l": l_q}),

@@ -210,3 +210,40 @@ def test_backbone_count_enters_mass_and_stiffness(one):
                      tendons=ONE.tendons).to_vector()  # same structure, no gravity
     assert_close(float(one.functions["potential_energy"]([0.6, 1.0], p0)),
                  n_b * ei * 0.36 / (2 * length), EXACT, "bending")
+
+
+def test_straight_lengths_are_the_polylines_through_the_holes(rng):
+    """The section-local sum of segments against the holes placed in the base frame.
+
+    Three sections, the middle one without disks and with another pitch radius (the
+    segments across it and across the change of radius are diagonal).
+    """
+    import casadi as ca
+
+    from contirobot_casadi import tendons as tdn
+    from contirobot_casadi.parameters import SymbolicParams
+
+    robot = RobotParams(
+        sections=(SectionParams(length=0.1, n_disks=3, pitch_radius=5e-3, backbone_count=1),
+                  SectionParams(length=0.05, n_disks=0, pitch_radius=4e-3, backbone_count=1),
+                  SectionParams(length=0.08, n_disks=2, pitch_radius=6e-3, backbone_count=1)),
+        tendons=(TendonParams(angle_deg=40.0, end_section=3),
+                 TendonParams(angle_deg=-100.0, start_section=2, end_section=3),
+                 TendonParams(angle_deg=10.0, end_section=1, radius=2e-3)))
+    n = robot.n_sections
+    xi = ca.SX.sym("xi", 2 * n)
+    pv = SymbolicParams(ca.DM(robot.to_vector()), n, robot.backbone_counts)
+    lengths = ca.Function("l", [xi], [tdn.xi_tendon_lengths(xi, pv, robot)])
+    frames = tdn.disk_frames(xi, pv, robot.disks)
+    polylines = []
+    for t in robot.tendons:
+        a = math.radians(t.angle_deg)
+        pts = tdn.holes(t, pv, ca.SX(math.cos(a)), ca.SX(math.sin(a)), frames)
+        polylines.append(sum((ca.norm_2(b - c) for c, b in zip(pts[:-1], pts[1:])), ca.SX(0)))
+    poly = ca.Function("poly", [xi], [ca.vertcat(*polylines)])
+    for x in [np.zeros(2 * n)] + [rng.uniform(-1.2, 1.2, 2 * n) for _ in range(4)]:
+        assert_close(np.array(lengths(x)).ravel(), np.array(poly(x)).ravel(), EXACT,
+                     "local sums vs base-frame holes")
+    # Straight: the diagonal segments across the disk-less section and the radius change.
+    diag = math.hypot(0.05 + 0.08 / 2, 6e-3 - 5e-3)
+    assert_close(float(lengths(np.zeros(2 * n))[0]), 0.1 + diag + 0.04, EXACT, "straight")
