@@ -34,10 +34,11 @@ from . import kinematics as kin
 from .parameters import N_TENDONS, RobotParams, SymbolicParams, TendonParams
 
 
-def _hole_angle(robot: RobotParams, k: int, pv: SymbolicParams) -> tuple[ca.SX, ca.SX]:
-    """``(cos a, sin a)`` of tendon ``k``'s hole angle ``a``."""
+def _hole_angle(robot: RobotParams, k: int, pv: SymbolicParams, paper: bool
+                ) -> tuple[ca.SX, ca.SX]:
+    """``(cos a, sin a)`` of tendon ``k``'s hole angle ``a`` (``paper``: the paper's rods)."""
     tendon = robot.tendons[k]  # type: ignore[index]
-    if robot.has_paper_rods:
+    if paper:
         # Rod j of section i: a = -j beta, beta the runtime tendon_spacing.
         i, j = divmod(k, N_TENDONS)
         a = -j * pv.section(i).tendon_spacing
@@ -146,8 +147,9 @@ def xi_tendon_lengths(xi: ca.SX, pv: SymbolicParams, robot: RobotParams) -> ca.S
     """
     local: dict[int, list] = {}
     out = []
+    paper = robot.has_paper_rods
     for k, tendon in enumerate(robot.tendons):  # type: ignore[arg-type]
-        ca_, sa = _hole_angle(robot, k, pv)
+        ca_, sa = _hole_angle(robot, k, pv, paper)
         if tendon.path == "arc":
             out.append(_arc_length(tendon, xi, pv, ca_, sa))
             continue
