@@ -247,3 +247,26 @@ def test_straight_lengths_are_the_polylines_through_the_holes(rng):
     # Straight: the diagonal segments across the disk-less section and the radius change.
     diag = math.hypot(0.05 + 0.08 / 2, 6e-3 - 5e-3)
     assert_close(float(lengths(np.zeros(2 * n))[0]), 0.1 + diag + 0.04, EXACT, "straight")
+
+
+def test_rod_sliding_and_backbone_count_in_the_mass_matrix(one):
+    """M (built from lumped points in xi) against the kinetic energy built in q.
+
+    KE is quadratic in qd, so M_ij = KE(e_i + e_j) - KE(e_i) - KE(e_j) exactly; the
+    rod's sliding ``1/2 rho A L Ldot^2`` is in both, the massless tendons in neither.
+    """
+    q = np.array([0.7, 0.4])
+    eye = np.eye(2)
+    ke = [[one.kinetic_energy(q, eye[i] + eye[j]) - one.kinetic_energy(q, eye[i])
+           - one.kinetic_energy(q, eye[j]) for j in range(2)] for i in range(2)]
+    m = one.mass_matrix(q)
+    assert_close(m, ke, 1e-9, "M vs KE")
+    # The same robot with the rod made a (massless) tendon lacks exactly the rod's sliding.
+    sec = ONE.sections[0]
+    rod = one.tendon_jacobian(q)[2]
+    slide = sec.density * sec.backbone_area * sec.length * np.outer(rod, rod)
+    cable = ONE.tendons[2].__class__(angle_deg=200.0, end_section=1, path="arc")
+    massless = build_model(RobotParams(sections=ONE.sections, gravity=ONE.gravity,
+                                       tendons=ONE.tendons[:2] + (cable,)))
+    assert_close(m - massless.mass_matrix(q), slide, EXACT, "rod sliding", scale=np.abs(m).max())
+    assert np.abs(slide).max() > 1e-6 * np.abs(m).max()
