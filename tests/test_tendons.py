@@ -210,3 +210,63 @@ def test_backbone_count_enters_mass_and_stiffness(one):
                      tendons=ONE.tendons).to_vector()  # same structure, no gravity
     assert_close(float(one.functions["potential_energy"]([0.6, 1.0], p0)),
                  n_b * ei * 0.36 / (2 * length), EXACT, "bending")
+
+
+def test_straight_lengths_are_the_polylines_through_the_holes(rng):
+    """The section-local sum of segments against the holes placed in the base frame.
+
+    Three sections, the middle one without disks and with another pitch radius (the
+    segments across it and across the change of radius are diagonal).
+    """
+    import casadi as ca
+
+    from contirobot_casadi import tendons as tdn
+    from contirobot_casadi.parameters import SymbolicParams
+
+    robot = RobotParams(
+        sections=(SectionParams(length=0.1, n_disks=3, pitch_radius=5e-3, backbone_count=1),
+                  SectionParams(length=0.05, n_disks=0, pitch_radius=4e-3, backbone_count=1),
+                  SectionParams(length=0.08, n_disks=2, pitch_radius=6e-3, backbone_count=1)),
+        tendons=(TendonParams(angle_deg=40.0, end_section=3),
+                 TendonParams(angle_deg=-100.0, start_section=2, end_section=3),
+                 TendonParams(angle_deg=10.0, end_section=1, radius=2e-3)))
+    n = robot.n_sections
+    xi = ca.SX.sym("xi", 2 * n)
+    pv = SymbolicParams(ca.DM(robot.to_vector()), n, robot.backbone_counts)
+    lengths = ca.Function("l", [xi], [tdn.xi_tendon_lengths(xi, pv, robot)])
+    frames = tdn.disk_frames(xi, pv, robot.disks)
+    polylines = []
+    for t in robot.tendons:
+        a = math.radians(t.angle_deg)
+        pts = tdn.holes(t, pv, ca.SX(math.cos(a)), ca.SX(math.sin(a)), frames)
+        polylines.append(sum((ca.norm_2(b - c) for c, b in zip(pts[:-1], pts[1:])), ca.SX(0)))
+    poly = ca.Function("poly", [xi], [ca.vertcat(*polylines)])
+    for x in [np.zeros(2 * n)] + [rng.uniform(-1.2, 1.2, 2 * n) for _ in range(4)]:
+        assert_close(np.array(lengths(x)).ravel(), np.array(poly(x)).ravel(), EXACT,
+                     "local sums vs base-frame holes")
+    # Straight: the diagonal segments across the disk-less section and the radius change.
+    diag = math.hypot(0.05 + 0.08 / 2, 6e-3 - 5e-3)
+    assert_close(float(lengths(np.zeros(2 * n))[0]), 0.1 + diag + 0.04, EXACT, "straight")
+
+
+def test_rod_sliding_and_backbone_count_in_the_mass_matrix(one):
+    """M (built from lumped points in xi) against the kinetic energy built in q.
+
+    KE is quadratic in qd, so M_ij = KE(e_i + e_j) - KE(e_i) - KE(e_j) exactly; the
+    rod's sliding ``1/2 rho A L Ldot^2`` is in both, the massless tendons in neither.
+    """
+    q = np.array([0.7, 0.4])
+    eye = np.eye(2)
+    ke = [[one.kinetic_energy(q, eye[i] + eye[j]) - one.kinetic_energy(q, eye[i])
+           - one.kinetic_energy(q, eye[j]) for j in range(2)] for i in range(2)]
+    m = one.mass_matrix(q)
+    assert_close(m, ke, 1e-9, "M vs KE")
+    # The same robot with the rod made a (massless) tendon lacks exactly the rod's sliding.
+    sec = ONE.sections[0]
+    rod = one.tendon_jacobian(q)[2]
+    slide = sec.density * sec.backbone_area * sec.length * np.outer(rod, rod)
+    cable = ONE.tendons[2].__class__(angle_deg=200.0, end_section=1, path="arc")
+    massless = build_model(RobotParams(sections=ONE.sections, gravity=ONE.gravity,
+                                       tendons=ONE.tendons[:2] + (cable,)))
+    assert_close(m - massless.mass_matrix(q), slide, EXACT, "rod sliding", scale=np.abs(m).max())
+    assert np.abs(slide).max() > 1e-6 * np.abs(m).max()
