@@ -251,12 +251,7 @@ def generate_model(model, name: str = "contirobot") -> GeneratedCode:  # noqa: A
     title = (f"PCC continuum robot model, {model.n_sections} section(s), disks "
              f"{list(model.robot.disks)}, {model.n_quad} quadrature points per section; "
              f"q is {model.nq}x1, X is {model.nx}x1, p is {model.np}x1")
-    functions = dict(model.functions)
-    if "statics" not in functions:  # until the model's own function groups hold it
-        from .statics import statics_functions
-
-        functions.update(statics_functions(model))
-    return generate(functions, name, title)
+    return generate(model.functions, name, title)
 
 
 # --------------------------------------------------------------------------- build

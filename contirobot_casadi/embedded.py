@@ -395,10 +395,6 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
     if model is None:
         raise ValueError("generate needs a loop or a model")
     fns: dict[str, ca.Function] = dict(model.functions) if with_model else {}
-    if with_model and "statics" not in fns:  # until the model's function groups hold it
-        from .statics import statics_functions
-
-        fns.update(statics_functions(model))
     descriptions = dict(codegen.DESCRIPTIONS) | DESCRIPTIONS
     ctrl_fns = []
     for c in controllers:

@@ -643,6 +643,8 @@ FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
                  "forward_dynamics", "inverse_dynamics", "mass_matrix_xi",
                  "coriolis_matrix_xi", "coriolis_xi", "gravity_xi", "kinetic_energy_xi",
                  "forward_dynamics_xi", "inverse_dynamics_xi"),
+    # Built from the kinematics, tendon and energy groups (statics.py), not the dynamics.
+    "statics": ("statics", "statics_residual"),
 }
 
 
@@ -687,8 +689,17 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD,
         raise ValueError(f"n_quad must be an integer >= 2, got {n_quad!r}")
     robot = robot.subdivided(subdivisions)
     ex = _Expressions(robot, int(n_quad))
+    built: list[Model] = []  # the statics are functions of the model's other groups
+
+    def statics() -> list[ca.Function]:
+        from .statics import statics_functions
+
+        return list(statics_functions(built[0]).values())
+
     builders = {"kinematics": ex.kinematics_functions, "energy": ex.energy_functions,
-                "dynamics": ex.dynamics_functions, "tendons": ex.tendon_functions}
+                "dynamics": ex.dynamics_functions, "tendons": ex.tendon_functions,
+                "statics": statics}
     functions = LazyFunctions({g: (names, builders[g]) for g, names in FUNCTION_GROUPS.items()})
-    return Model(robot=robot, n_quad=int(n_quad), functions=functions,
-                 subdivisions=int(subdivisions))
+    built.append(Model(robot=robot, n_quad=int(n_quad), functions=functions,
+                       subdivisions=int(subdivisions)))
+    return built[0]

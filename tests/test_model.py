@@ -21,7 +21,9 @@ INPUTS = {"fk": ["q", "p"], "jacobian": ["q", "p"], "jacobian_dot": ["q", "qd", 
           "gravity_xi": ["xi", "p"], "kinetic_energy_xi": ["xi", "xid", "p"],
           "potential_energy_xi": ["xi", "p"],
           "forward_dynamics_xi": ["xi", "xid", "tau", "f_ext", "p"],
-          "inverse_dynamics_xi": ["xi", "xid", "xidd", "f_ext", "p"]}
+          "inverse_dynamics_xi": ["xi", "xid", "xidd", "f_ext", "p"],
+          "statics": ["f_tendon", "F_tip", "M_tip", "q0", "p"],
+          "statics_residual": ["q", "f_tendon", "F_tip", "M_tip", "p"]}
 
 
 @pytest.mark.parametrize("n", [1, 3])
@@ -33,7 +35,8 @@ def test_functions_and_input_names(n):
         for i, arg in enumerate(inputs):
             size = {"q": 2 * n, "qd": 2 * n, "qdd": 2 * n, "tau": 2 * n, "x": 3 * n,
                     "xi": 2 * n, "xid": 2 * n, "xidd": 2 * n, "sigma": n,
-                    "f_ext": 3 * n, "f_tendon": 3 * n, "p": n_params(n)}[arg]
+                    "f_ext": 3 * n, "f_tendon": 3 * n, "p": n_params(n), "F_tip": 3,
+                    "M_tip": 3, "q0": 2 * n}[arg]
             assert f.numel_in(i) == size, (name, arg)
     assert np.array_equal(np.array(model.functions["default_params"]()["p"]).ravel(), model.p)
     assert set(model.functions) == set(INPUTS)
@@ -58,8 +61,8 @@ def test_structure_is_part_of_the_identity():
     assert len({a.fingerprint, b.fingerprint, c.fingerprint}) == 3
 
 
-def test_kinematics_and_energy_do_not_wait_for_the_dynamics():
-    """A 20-section model answers kinematics and V without building M, C, or the dynamics."""
+def test_kinematics_energy_and_statics_do_not_wait_for_the_dynamics():
+    """A 20-section model answers kinematics, V and statics without building the dynamics."""
     import time
 
     start = time.perf_counter()
@@ -68,8 +71,10 @@ def test_kinematics_and_energy_do_not_wait_for_the_dynamics():
     x = model.fk(q)
     model.potential_energy(q)
     model.tendon_lengths(q)
+    bent = model.statics(np.r_[1.0, np.zeros(model.n_tendons - 1)])
     elapsed = time.perf_counter() - start
-    assert model.functions.built_groups() == ["kinematics", "tendons", "energy"]
+    assert model.functions.built_groups() == ["kinematics", "tendons", "energy", "statics"]
+    assert bent[0] > 0
     assert np.isfinite(x).all()
     # Building the dynamics of 8 sections alone takes about a minute; these take seconds.
     assert elapsed < 30.0, elapsed
