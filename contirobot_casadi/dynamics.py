@@ -235,17 +235,25 @@ def _rotary_sums(pv: SymbolicParams, samples: ArcSamples, i: int, t2: ca.SX,
     for a, c, bodies in groups:
         if not bodies:
             continue
-        inner = [ca.SX(0)] * 11
+        # inner[j] = sum_k wt_k coef_j(sigma_k) prod_j(body k): eight products of the
+        # factors per body, each scaled once by one folded numeric constant (the weight
+        # times the power of sigma), so that neither the weight nor sigma costs an
+        # operation (nor, in the slopes, its derivative).  inner[5] + t2 inner[11] is
+        # the sum of 2 sigma^4 sinc g + sigma^6 t2 g^2.
+        inner = [ca.SX(0)] * 12
+        inner[0] = ca.SX(float(sum(float(wt) for _, wt in bodies)))
         for sig, wt in bodies:
             sig, wt = float(sig), float(wt)
             sinc_u, f, g, cos_u = kin.even_factors(t2, sig) if table is None \
                 else table.factors(i, sig, t2)
-            # 1 - u^2 g = sinc(u)
-            terms = (1.0, sig * sinc_u, sig ** 3 * g, sig ** 2 * f, sig ** 2 * sinc_u * sinc_u,
-                     2 * sig ** 4 * sinc_u * g + sig ** 6 * g * g * t2, sig ** 4 * f * f,
-                     cos_u * cos_u, sig * sinc_u * cos_u, sig ** 2 * f * cos_u,
-                     sig ** 3 * f * sinc_u)
-            inner = [acc + wt * term for acc, term in zip(inner, terms)]
+            terms = ((1, sig, sinc_u), (2, sig ** 3, g), (3, sig ** 2, f),
+                     (4, sig ** 2, sinc_u * sinc_u), (5, 2 * sig ** 4, sinc_u * g),
+                     (11, sig ** 6, g * g), (6, sig ** 4, f * f), (7, 1.0, cos_u * cos_u),
+                     (8, sig, sinc_u * cos_u), (9, sig ** 2, f * cos_u),
+                     (10, sig ** 3, f * sinc_u))
+            for j, coef, prod in terms:
+                inner[j] = inner[j] + (wt * coef) * prod
+        inner[5] = inner[5] + t2 * inner[11]
         a_sums = [acc + a * inner[j] for j, acc in enumerate(a_sums)]
         b_sums = [acc + c * inner[j] for j, acc in zip((7, 8, 4, 9, 10, 6), b_sums)]
     return a_sums + b_sums
