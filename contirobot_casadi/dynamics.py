@@ -76,6 +76,13 @@ class Chain:
         self.f2 = ca.SX.sym("arc_d2", 3 * m)
         self._args = ca.vertcat(xi, self.f0, self.f1)
 
+    def rates(self, i: int, sigma: float) -> ca.SX:
+        """The symbols ``dF/dt2`` (3 scalars) of the factor entry of section ``i`` at ``sigma``."""
+        for k, (sec, sig, _, _) in enumerate(self.table.entries):
+            if sec == i and sig == float(sigma):
+                return self.f1[3 * k], self.f1[3 * k + 1], self.f1[3 * k + 2]
+        raise KeyError(f"no factor entry for section {i} at sigma = {sigma}")
+
     def _t2_rate(self, v: ca.SX) -> ca.SX:
         """``d t2 / dt`` of every factor entry (3 per entry) along ``v``."""
         rates = []
@@ -218,20 +225,22 @@ def rotary_samples(pv: SymbolicParams, samples: ArcSamples, i: int) -> list[tupl
 
 
 def _rotary_sums(pv: SymbolicParams, samples: ArcSamples, i: int, t2: ca.SX,
-                 table: kin.FactorTable | None) -> list[ca.SX]:
+                 table: kin.FactorTable | None, rates=None) -> list[ca.SX]:
     """The 13 per-section sums ``A_0..A_6, B_0..B_5`` of :func:`rotational_energy`.
 
     The bodies come in two groups of common ``(a, c)`` up to a numeric weight (the
     backbone's Gauss nodes, the disks), so each distinct term is summed once per group
-    with numeric weights and scaled once.
+    with numeric weights and scaled once.  With ``rates(sigma)``, the derivatives
+    ``(sinc', f', g')`` of a body's factors with respect to ``t2``, the 13 slopes
+    ``d/dt2`` follow (by the product rule, per group before the scaling), as a second list.
     """
     sec = pv.section(i)
     a_line = N_BACKBONES * sec.density * sec.backbone_second_moment * sec.length
     groups = [(a_line, a_line, list(zip(samples.quad_s[i], samples.quad_w[i]))),
               (sec.disk_inertia, sec.disk_polar_inertia - sec.disk_inertia,
                [(frac, 1.0) for frac in samples.disk_s[i]])]
-    a_sums = [ca.SX(0)] * 7
-    b_sums = [ca.SX(0)] * 6
+    a_sums, b_sums = [ca.SX(0)] * 7, [ca.SX(0)] * 6
+    a_slopes, b_slopes = [ca.SX(0)] * 7, [ca.SX(0)] * 6
     for a, c, bodies in groups:
         if not bodies:
             continue
@@ -242,6 +251,7 @@ def _rotary_sums(pv: SymbolicParams, samples: ArcSamples, i: int, t2: ca.SX,
         # the sum of 2 sigma^4 sinc g + sigma^6 t2 g^2.
         inner = [ca.SX(0)] * 12
         inner[0] = ca.SX(float(sum(float(wt) for _, wt in bodies)))
+        slope = [ca.SX(0)] * 12
         for sig, wt in bodies:
             sig, wt = float(sig), float(wt)
             sinc_u, f, g, cos_u = kin.even_factors(t2, sig) if table is None \
@@ -253,10 +263,27 @@ def _rotary_sums(pv: SymbolicParams, samples: ArcSamples, i: int, t2: ca.SX,
                      (10, sig ** 3, f * sinc_u))
             for j, coef, prod in terms:
                 inner[j] = inner[j] + (wt * coef) * prod
+            if rates is None:
+                continue
+            ds, df, dg = rates(sig)
+            dc = -sig * sig * (f + t2 * df)  # cos u = 1 - sigma^2 t2 f
+            # (coef, d prod / dt2); factors 2 of the squares go into the constant
+            dterms = ((1, sig, ds), (2, sig ** 3, dg), (3, sig ** 2, df),
+                      (4, 2 * sig ** 2, sinc_u * ds), (5, 2 * sig ** 4, ds * g + sinc_u * dg),
+                      (11, 2 * sig ** 6, g * dg), (6, 2 * sig ** 4, f * df),
+                      (7, 2.0, cos_u * dc), (8, sig, ds * cos_u + sinc_u * dc),
+                      (9, sig ** 2, df * cos_u + f * dc), (10, sig ** 3, df * sinc_u + f * ds))
+            for j, coef, dprod in dterms:
+                slope[j] = slope[j] + (wt * coef) * dprod
+        slope[5] = slope[5] + inner[11] + t2 * slope[11]
         inner[5] = inner[5] + t2 * inner[11]
         a_sums = [acc + a * inner[j] for j, acc in enumerate(a_sums)]
         b_sums = [acc + c * inner[j] for j, acc in zip((7, 8, 4, 9, 10, 6), b_sums)]
-    return a_sums + b_sums
+        a_slopes = [acc + a * slope[j] for j, acc in enumerate(a_slopes)]
+        b_slopes = [acc + c * slope[j] for j, acc in zip((7, 8, 4, 9, 10, 6), b_slopes)]
+    if rates is None:
+        return a_sums + b_sums
+    return a_sums + b_sums, a_slopes + b_slopes
 
 
 def _rotary_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, sums: list, ends: list
@@ -327,8 +354,9 @@ def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamp
 
     By automatic differentiation of the energy written on symbols for the per-section
     sums (functions of ``theta_i^2`` only) and the section-end factors, whose derivatives
-    with respect to ``theta^2`` are formed once, by the chain rule through ``lumped``'s
-    factor table.
+    with respect to ``theta^2`` are formed once, by the product rule on the symbols
+    ``dF/dt2`` of ``lumped``'s factor table (:meth:`Chain.rates`), which
+    :meth:`Chain.finalize` fills in.
     """
     lumped = lumped_inertia(xi, pv, samples) if lumped is None else lumped
     chain = lumped.chain
@@ -339,17 +367,12 @@ def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamp
     energy = _rotary_energy(xi, xid, pv, sums, ends)
     values, slopes = [], []
     for i in range(n):
-        t2s = ca.SX.sym("t2")
         x, y = xi[2 * i], xi[2 * i + 1]
         t2 = x * x + y * y
-        own = ca.vertcat(*_rotary_sums(pv, samples, i, t2s, chain.table),
-                         *chain.table.factors(i, 1.0, t2s)[:3])
-        # d/dt2 = explicit + through the factors (F' = chain.f1 of the same entries)
-        slope = ca.jacobian(own, t2s)
-        fac = ca.vertcat(chain.f0)
-        slope += ca.mtimes(ca.jacobian(own, fac), chain.f1)
-        values.append(ca.substitute(own, t2s, t2))
-        slopes.append(ca.substitute(slope, t2s, t2))
+        own, own_slopes = _rotary_sums(pv, samples, i, t2, chain.table,
+                                       lambda sig, i=i: chain.rates(i, sig))
+        values.append(ca.vertcat(*own, *chain.table.factors(i, 1.0, t2)[:3]))
+        slopes.append(ca.vertcat(*own_slopes, *chain.rates(i, 1.0)))
     values, slopes = ca.vertcat(*values), ca.vertcat(*slopes)
     rate = ca.vertcat(*[ca.repmat(2.0 * ca.dot(xi[2 * i:2 * i + 2], xid[2 * i:2 * i + 2]), 16, 1)
                         for i in range(n)])
