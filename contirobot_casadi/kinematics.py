@@ -73,6 +73,10 @@ def arc_factors(u: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
 FAMILY_THRESHOLD = 0.3
 #: Terms of those series: the first neglected one at u = 0.3 is below 0.09^7/15! ~ 4e-20.
 _FAMILY_TERMS = 7
+#: From this member on one term fewer does: its first neglected term at u = 0.3,
+#: 0.09^6/18! ~ 8e-23, is 6e-20 of c_6, and its second derivative in u^2 (what the
+#: integrators' Jacobians of the dynamics reach) 6e-13 of c_6's.
+_FAMILY_SHORT_FROM = 6
 
 
 def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
@@ -107,7 +111,8 @@ def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
         closed.append((1.0 / math.factorial(k) - closed[k - 1]) * inv_uu)
     # The series of the top two members; below them the downward recursion
     # c_k = 1/k! - u^2 c_{k+2}, which is stable where u is small.
-    series = {k: _series_u2(u2, k, _FAMILY_TERMS) for k in (count - 1, count) if k >= 1}
+    series = {k: _series_u2(u2, k, _FAMILY_TERMS - (k >= _FAMILY_SHORT_FROM))
+              for k in (count - 1, count) if k >= 1}
     for k in range(count - 2, 0, -1):
         series[k] = 1.0 / math.factorial(k) - u2 * series[k + 2]
     return [closed[k] + small * (series[k + 1] - closed[k]) for k in range(count)]
