@@ -92,7 +92,8 @@ def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
     ``t2 >= FAMILY_THRESHOLD^2``, which holds wherever ``u >= FAMILY_THRESHOLD`` since
     ``sigma <= 1``, and it is the same expression for every ``sigma`` (one square root
     per section).  Where the series is used the closed forms are evaluated at ``u = 1``
-    instead, so that they stay of the size of the series and finite, and the choice is
+    instead (at small u their upward recursion grows by 1/u^2 per step), so that they stay
+    of the size of the series and finite, and the choice is
     ``closed + small (series - closed)`` with ``small`` 0 or 1: exactly the closed form
     where it is used, the series to a rounding of its own size where that is, in three
     operations where CasADi's ``if_else`` takes four and, in C, two branches (measured:

@@ -417,3 +417,28 @@ def test_disk_polar_inertia_parameter():
     u = 0.7 * np.arange(1, 6) / 5
     assert_close(dm, np.diag([0.0, -1e-7 * np.sum((1 - np.cos(u)) ** 2)]), 1e-9, "dM/dI_p",
                  scale=1e-7)
+
+
+def test_rotary_sum_slopes_against_automatic_differentiation():
+    # The 13 per-section sums of the rotational energy have their t2-slopes written out by
+    # the product rule (what rotational_terms uses); here CasADi differentiates the same
+    # sums built on the factors' own expressions, below and above the series threshold.
+    from contirobot_casadi import dynamics as dyn
+    from contirobot_casadi import kinematics as kin
+    from contirobot_casadi.parameters import SymbolicParams
+
+    robot = RobotParams.paper()
+    pv = SymbolicParams(ca.DM(robot.to_vector()), robot.n_sections)
+    samples = dyn.ArcSamples.build(robot.disks, DEFAULT_N_QUAD)
+    t2 = ca.SX.sym("t2")
+
+    def rates(sig):
+        return [ca.jacobian(v, t2) for v in kin.even_factors(t2, sig)[:3]]
+
+    for i in range(robot.n_sections):
+        sums, slopes = dyn._rotary_sums(pv, samples, i, t2, None, rates)
+        auto = ca.jacobian(ca.vertcat(*sums), t2)
+        fn = ca.Function("f", [t2], [ca.vertcat(*slopes), auto])
+        for theta in [0.0, 0.02, 0.29, 0.31, 1.0, 2.5, 6.0]:
+            mine, ref = (np.array(v).ravel() for v in fn(theta * theta))
+            assert_close(mine, ref, EXACT, f"section {i} slopes at theta = {theta}")

@@ -293,3 +293,33 @@ def test_even_family_derivative_identities():
             h = 1e-4 * u * u
             fd = (np.array(fn(u * u + h)[0]).ravel() - np.array(fn(u * u - h)[0]).ravel()) / (2 * h)
             assert np.allclose(dc[:3], fd[:3], rtol=1e-6, atol=0), u
+
+
+@pytest.mark.parametrize("sigma", [1.0, 0.5, 0.0337652429, 1e-3])
+def test_even_family_values_against_high_precision(sigma):
+    # The members of the family (series, downward recursion, closed forms and the choice
+    # between them) against their defining series summed in 50-digit arithmetic, on both
+    # sides of the threshold; a small sigma puts u below the threshold while theta is
+    # above it.  Below it every member is exact to rounding; above it the upward
+    # recursion of the closed forms loses (k+2)!/(k! u^2) per step (FAMILY_THRESHOLD's
+    # note): 1e-13 up to c_4, ~5e-12 for c_5 and c_6 at u = 0.3, and c_7 (only in second
+    # derivatives of g) is not checked there.
+    mpmath = pytest.importorskip("mpmath")
+    import casadi as ca
+
+    from contirobot_casadi.kinematics import FAMILY_THRESHOLD, even_family
+
+    mpmath.mp.dps = 50
+    t2 = ca.SX.sym("t2")
+    fn = ca.Function("f", [t2], [ca.vertcat(*even_family(t2, sigma, 7))])
+    thr = FAMILY_THRESHOLD
+    for theta in [0.0, 1e-8, 0.1, 0.999 * thr, 1.001 * thr, 0.999 * thr / sigma,
+                  1.001 * thr / sigma, 1.0, 3.0, 6.2]:
+        c = np.array(fn(theta * theta)).ravel()
+        u = mpmath.mpf(sigma) * mpmath.mpf(theta)
+        small = sigma * theta < thr
+        for k in range(1, 8 if small else 7):
+            exact = mpmath.nsum(lambda j: (-1) ** int(j) * u ** (2 * int(j))
+                                / mpmath.factorial(2 * int(j) + k), [0, mpmath.inf])
+            rel = 1e-13 if small or k <= 4 else 1e-11
+            assert abs(c[k - 1] - float(exact)) <= rel * abs(float(exact)), (theta, k)
