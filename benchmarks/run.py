@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results.json"
 #: Hand-measured sections (callgrind runs outside the pytest suite), copied into the report.
-HAND_SECTIONS = (HERE / "step_cost.md",)
+HAND_SECTIONS = (HERE / "fd_cost.md", HERE / "step_cost.md")
 
 
 def run_suite() -> None:
@@ -143,8 +143,9 @@ def report(data: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-NOTES = """- **Forward dynamics in C (target 1.5 µs).** callgrind on the C loop counts about 17k
-  machine instructions per call: the generated arithmetic (Jacobians of 22 sample points —
+NOTES = """- **Forward dynamics in C (target 1.5 µs).** callgrind on the C loop counted about 17k
+  machine instructions per call before the rotary-inertia fix (19.3k after it, see the
+  forward dynamics cost section): the generated arithmetic (Jacobians of 22 sample points —
   6 Gauss points and 5 disks per section — and their second directional derivatives for
   C qd) and one `sincos` per point. Three changes, each measured side by side, brought it from
   2.8 µs: one `sincos` of u/2 per point instead of separate sine and cosine calls; a shorter
