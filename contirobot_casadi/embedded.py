@@ -72,7 +72,8 @@ def param_layout(loop: ClosedLoop) -> list[tuple[str, int, int, np.ndarray]]:
     (:meth:`RobotParams.param_names`), per wall its stiffness [N/m], positions
     [m] and switch times [s], the reference ``q_start`` [rad], ``q_rate``
     [rad/s] and ``offset`` [m], then the controller's gains in
-    :meth:`Controller.gains` order.
+    :meth:`Controller.gains` order; with tendon actuation the tension bounds
+    ``f_min``, ``f_max`` [N] (nt each) last.
     """
     model, env, ref = loop.model, loop.environment, loop.reference
     entries: list[tuple[str, np.ndarray]] = [("p", np.asarray(model.p, dtype=float))]
@@ -86,6 +87,9 @@ def param_layout(loop: ClosedLoop) -> list[tuple[str, int, int, np.ndarray]]:
                 ("reference.q_rate", np.array(ref.q_rate)),
                 ("reference.offset", np.array(ref.offset))]
     entries += list(loop.controller.gains(model.nx).items())
+    if loop.allocation is not None:
+        lo, hi = loop.allocation.bounds(model)
+        entries += [("tensions.f_min", lo), ("tensions.f_max", hi)]
     out, off = [], 0
     for name, val in entries:
         out.append((name, off, int(val.size), val))
@@ -213,10 +217,12 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
     out: dict[str, ca.Function] = {}
     if sampled:
         plant = step_function(fns["plant"], method, newton_iters, "plant_hold")
-        sp, tau = ca.MX.sym("s_plant", 2 * nq), ca.MX.sym("tau", nq)
+        # the held input: tau (nq), or the tensions f (nt) of a tendon-actuated loop
+        u_name = fns["control"].name_out(0)
+        sp, tau = ca.MX.sym("s_plant", 2 * nq), ca.MX.sym(u_name, fns["plant"].sparsity_in(2))
         nxt = plant(ca.vertcat(t, sp), tau, prm, h)
         out["plant_step"] = ca.Function("plant_step", [t, sp, tau, prm, h], [nxt[0], nxt[1:]],
-                                        ["t", "s_plant", "tau", "P", "h"],
+                                        ["t", "s_plant", u_name, "P", "h"],
                                         ["t_next", "s_plant_next"])
         out["loop_control"] = fns["control"]  # generated under the name of its key
     else:
@@ -272,6 +278,7 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
                   for gname, off, size, val in cf.gains]
     if loop is not None:
         nq, nz, ns, nx = loop.model.nq, loop.controller.n_states, loop.ns, loop.model.nx
+        nt, ny = loop.n_tendons, loop.n_outputs
         n_p = loop.param_vector().size
         mode = ("sampled-data control: loop_control at each tick, plant_step sub-steps"
                 if sampled else "continuous control: loop_step")
@@ -288,7 +295,10 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             " *   t [s] is the loop's time (the wall switches and the reference use it);",
             " *   the step re-quantises t_next to the grid of h.",
             f" *   outputs: x [{nx}] (tip = x[{nx - 3}..{nx - 1}]) [m], x_d [{nx}] [m],",
-            f" *   f_ext [{nx}] force on the environment [N], tau [{nq}] [N m].",
+            f" *   f_ext [{nx}] force on the environment [N], tau [{nq}] [N m]"
+            + (f" (applied: B f),\n *   f [{nt}] tendon tensions [N], tau_c [{nq}] the "
+               "controller's command [N m];\n *   loop_control returns (and plant_step holds)"
+               " f, not tau." if nt else "."),
             f" *   P [{n_p}] (offset size name" + (" = value at generation" if values else "")
             + "; p is the robot's",
             f" *   parameter vector: {name}_default_params, RobotParams.param_names in Python):",
@@ -320,8 +330,8 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             f" *   {name}_loop_run_work(&n_arg, &n_res, &n_iw, &n_w);",
             f" *   n = {name}_loop_run(ts0, P, h, substeps, ticks_per_log, n_log, bound,",
             " *                       ts_log, y_log, arg, res, iw, w);",
-            f" *   ts0 [1+{ns}] = [t; s]; ts_log [(1+{ns}) x n_log], y_log [{3 * nx + nq} x n_log]"
-            " = [x; x_d; f_ext; tau]",
+            f" *   ts0 [1+{ns}] = [t; s]; ts_log [(1+{ns}) x n_log], y_log [{ny} x n_log]"
+            " = [x; x_d; f_ext; tau" + ("; f; tau_c]" if nt else "]"),
             " *   (column-major); a tick is one step h (continuous control) or substeps",
             " *   plant steps (sampled); returns the samples written (< n_log: the last",
             " *   one diverged: non-finite or |s_i| > bound), or < 0 on an error.",
@@ -433,6 +443,7 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
         nq, nx = loop.model.nq, loop.model.nx
         defines = (f"#define CR_PREFIX {name}\n#define CR_NS {loop.ns}\n#define CR_NQ {nq}\n"
                    f"#define CR_NZ {loop.controller.n_states}\n#define CR_NX {nx}\n"
+                   f"#define CR_NT {loop.n_tendons}\n"
                    f"#define CR_SAMPLED {int(bool(sampled))}\n")
         sources[f"{name}_loop_run.c"] = defines + _runtime_source()
     return dataclasses.replace(code, header=header, sources=sources,

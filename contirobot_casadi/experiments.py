@@ -21,6 +21,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .allocation import TensionAllocation
 from .controllers import CONTROLLERS, Admittance, Compliance, Controller, Impedance, \
     ImpedanceForce, PositionControl
 from .environment import Environment, Wall
@@ -134,6 +135,8 @@ PAPER_RUNS = {"A": ("compliance", "impedance"), "B": ("impedance_force", "admitt
 _OPTION_KEYS = {f.name for f in dataclasses.fields(SimOptions)}
 #: Settings of a run that are neither gains nor integrator options.
 RUN_SETTINGS = ("duration", "q0", "compiled", "progress", "build_dir")
+#: Tension bounds of tendon actuation [N]: fields of the run's TensionAllocation.
+TENSION_KEYS = ("f_min", "f_max")
 #: What ``wall.<field>`` and ``walls[i].<field>`` may set.
 WALL_FIELDS = ("stiffness", "position", "positions")
 _WALL = re.compile(r"^(wall|walls\[(\d+)\])\.(\w+)$")
@@ -145,7 +148,7 @@ def _names_help(ctrl: Controller) -> str:
     inner_txt = "" if inner is None else \
         f", inner.<{'|'.join(sorted(f.name for f in dataclasses.fields(inner)))}>"
     return (f"gains of {type(ctrl).__name__} are {fields}{inner_txt}; options are "
-            f"{sorted(_OPTION_KEYS)}; run settings are {list(RUN_SETTINGS)}; walls: "
+            f"{sorted(_OPTION_KEYS)} (tension bounds: {list(TENSION_KEYS)}); run settings are {list(RUN_SETTINGS)}; walls: "
             f"wall.<{'|'.join(WALL_FIELDS)}> or walls[i].<...>; robot: robot=RobotParams "
             "or sections[i].<field>, gravity[k]")
 
@@ -169,7 +172,7 @@ def _split_overrides(ctrl: Controller, overrides: Mapping[str, object], n_sectio
         if not isinstance(k, str):
             raise ValueError(f"override names must be strings, got {k!r}")
         wall = _WALL.match(k)
-        if k in _OPTION_KEYS:
+        if k in _OPTION_KEYS or k in TENSION_KEYS:
             opts[k] = v
         elif k == "integrator":
             opts["method"] = v
@@ -302,7 +305,18 @@ def setup(name: str, controller: str | Controller, **overrides: object
                          f"{sorted(CONTROLLERS)}")
     ctrl, opts, run, wall_changes, robot_changes = _split_overrides(ctrl, overrides,
                                                                     base.n_sections)
+    bounds = {k: opts.pop(k) for k in TENSION_KEYS if k in opts}
+    if bounds:
+        if "allocation" in opts:
+            raise ValueError(f"give the tension bounds as allocation=TensionAllocation(...) or "
+                             f"as {sorted(bounds)}=..., not both")
+        if opts.get("actuation", exp.options.actuation) != "tendons":
+            raise ValueError(f"overrides {sorted(bounds)} are tension bounds: they need "
+                             "actuation='tendons'")
+        opts["allocation"] = TensionAllocation(**bounds)
     for k, v in opts.items():  # SimOptions checks values; the types are checked here
+        if k in ("actuation", "allocation"):
+            continue  # SimOptions names what it expects
         ok = (isinstance(v, str) if k == "method" else
               isinstance(v, (int, np.integer)) if k in ("newton_iters", "chunk") else
               v is None or isinstance(v, (int, float, np.number)) if k == "control_rate"
@@ -319,7 +333,8 @@ def setup(name: str, controller: str | Controller, **overrides: object
         exp = experiment(name, dataclasses.replace(base, robot=robot))
     if wall_changes:
         exp = dataclasses.replace(exp, walls=_replace_walls(exp.name, exp.walls, wall_changes))
-    loop = build_loop(base, ctrl, Environment(exp.walls), exp.reference)
+    loop = build_loop(base, ctrl, Environment(exp.walls), exp.reference,
+                      options.tension_allocation)
     params = loop.param_vector()
     if robot_changes:
         params[:base.np] = robot.to_vector()
@@ -342,7 +357,9 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     **overrides
         Controller gains (``Kp=...``, ``force=...``, ``inner.Kp=...``, ``inner=Compliance()``),
         integration options (``dt``, ``method``/``integrator``, ``newton_iters``,
-        ``log_dt``, ``control_rate``), run settings (``duration`` [s],
+        ``log_dt``, ``control_rate``; ``actuation="tendons"`` with the tension bounds
+        ``f_min``, ``f_max`` [N], one number or one per tendon, or
+        ``allocation=TensionAllocation(...)``), run settings (``duration`` [s],
         ``q0`` [rad], ``compiled``, ``progress``), walls (``wall.stiffness`` [N/m]
         sets every wall's; ``wall.position`` [m] or ``wall.positions`` for an
         experiment with one wall; ``walls[i].<field>`` for wall ``i``), and the

@@ -20,6 +20,7 @@ from typing import Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from .allocation import TensionAllocation, n_tendons, tendon_groups, tendon_matrix
 from .controllers import ControlContext, Controller
 from .environment import Environment
 from .model import Model, as_vector
@@ -79,9 +80,17 @@ class ClosedLoop:
     reference : Reference
     functions : Mapping[str, casadi.Function]
         ``rhs(t, s, u, P)`` (continuous closed loop, ``u`` an unused scalar),
-        ``plant(t, s_plant, tau, P)``, ``control(t, s, P) -> (tau, zdot)`` and
+        ``plant(t, s_plant, u, P)``, ``control(t, s, P) -> (u, zdot)`` and
         ``outputs(t, s, P) -> (x, x_d, f_ext, tau)``.  ``s = [xi; xid; z]`` and ``tau``
-        is the generalised force of ``xi`` (:meth:`to_paper` maps it to ``q``).
+        is the generalised force of ``xi`` (:meth:`to_paper` maps it to ``q``).  The
+        held input ``u`` is ``tau`` (nq,), or with tendon actuation the tensions
+        ``f`` (nt,) [N], which the plant applies as ``B(xi) f``; then ``outputs``
+        also gives ``f`` and the commanded ``tau_c``, and ``tau`` is the applied
+        ``B f``.
+    allocation : TensionAllocation or None
+        None: the controller's generalised force acts on the robot directly
+        (``SimOptions.actuation = "torque"``); else tendon actuation, whose bounds
+        are the last ``2 nt`` entries of ``P``.
     """
 
     model: Model
@@ -89,6 +98,7 @@ class ClosedLoop:
     environment: Environment
     reference: Reference
     functions: Mapping[str, ca.Function] = field(repr=False)
+    allocation: TensionAllocation | None = None
 
     @property
     def ns(self) -> int:
@@ -96,15 +106,32 @@ class ClosedLoop:
         return 2 * self.model.nq + self.controller.n_states
 
     @property
+    def actuation(self) -> str:
+        """``"torque"`` or ``"tendons"``."""
+        return "torque" if self.allocation is None else "tendons"
+
+    @property
+    def n_tendons(self) -> int:
+        """Tensions logged per sample: nt with tendon actuation, else 0."""
+        return 0 if self.allocation is None else n_tendons(self.model)
+
+    @property
+    def n_outputs(self) -> int:
+        """Rows of ``outputs``: ``(x, x_d, f_ext, tau[, f, tau_c])``."""
+        nt = self.n_tendons
+        return 3 * self.model.nx + self.model.nq + (nt + self.model.nq if nt else 0)
+
+    @property
     def gain_names(self) -> list[str]:
         return list(self.controller.gains(self.model.nx))
 
     def param_vector(self) -> np.ndarray:
-        """``P = [p, environment, reference, gains]`` at the loop's own values."""
+        """``P = [p, environment, reference, gains(, f_min, f_max)]`` at the loop's own values."""
         gains = self.controller.gains(self.model.nx)
+        bounds = [] if self.allocation is None else [self.allocation.param_vector(self.model)]
         return np.concatenate([self.model.p, self.environment.param_vector(),
                                self.reference.param_vector(),
-                               *[gains[k].ravel() for k in gains]])
+                               *[gains[k].ravel() for k in gains], *bounds])
 
     def initial_state(self, q0: Sequence[float], qd0: Sequence[float] | None = None) -> np.ndarray:
         """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``."""
@@ -124,8 +151,9 @@ class ClosedLoop:
         so a section that swings through straight in one plane changes the sign of
         ``theta_i``, as an integration in ``(theta, phi)`` would.  While a section is
         exactly straight it keeps its last plane, with ``phid_i = 0`` relative to it.
-        ``outputs`` (N, 3 * 3n + 2n), rows ``(x, x_d, f_ext, tau)``, gets
-        ``tau_q = (dxi/dq)^T tau_xi`` at that ``q`` (``tau_Phi_i = theta_i e_t . tau_xi``).
+        ``outputs`` (N, :attr:`n_outputs`), rows ``(x, x_d, f_ext, tau[, f, tau_c])``,
+        gets ``tau_q = (dxi/dq)^T tau_xi`` at that ``q`` (``tau_Phi_i = theta_i e_t . tau_xi``),
+        for ``tau`` and the commanded ``tau_c``.
         """
         nq, n = self.model.nq, self.model.n_sections
         s = np.array(states, dtype=float, ndmin=2)
@@ -161,14 +189,16 @@ class ClosedLoop:
         if outputs is None:
             return out_s, None
         y_out = np.array(outputs, dtype=float, ndmin=2).copy()
-        nx = self.model.nx
-        tau = y_out[:, 3 * nx:3 * nx + nq]
-        t_theta = c * tau[:, 0::2] + sn * tau[:, 1::2]
-        t_big_phi = theta * (-sn * tau[:, 0::2] + c * tau[:, 1::2])
-        tau_q = np.empty_like(tau)
-        tau_q[:, 0::2] = t_theta
-        tau_q[:, 1::2] = np.cumsum(t_big_phi[:, ::-1], axis=1)[:, ::-1]  # sum over i >= j
-        y_out[:, 3 * nx:3 * nx + nq] = tau_q
+        nx, nt = self.model.nx, self.n_tendons
+        starts = [3 * nx] + ([3 * nx + nq + nt] if nt else [])  # tau, and tau_c
+        for a in starts:
+            tau = y_out[:, a:a + nq]
+            t_theta = c * tau[:, 0::2] + sn * tau[:, 1::2]
+            t_big_phi = theta * (-sn * tau[:, 0::2] + c * tau[:, 1::2])
+            tau_q = np.empty_like(tau)
+            tau_q[:, 0::2] = t_theta
+            tau_q[:, 1::2] = np.cumsum(t_big_phi[:, ::-1], axis=1)[:, ::-1]  # sum over i >= j
+            y_out[:, a:a + nq] = tau_q
         return out_s, y_out
 
     def structure_digest(self) -> str:
@@ -176,6 +206,8 @@ class ClosedLoop:
         h = hashlib.sha256()
         h.update(self.model.fingerprint.encode())
         h.update(repr(_structure(self.controller, self.environment, self.model.nx)).encode())
+        if self.allocation is not None:  # torque loops keep the digest they always had
+            h.update(repr(("tendons", self.allocation.sweeps)).encode())
         return h.hexdigest()
 
 
@@ -195,14 +227,21 @@ _LOOPS: dict = {}
 
 
 def build_loop(model: Model, controller: Controller, environment: Environment,
-               reference: Reference) -> ClosedLoop:
+               reference: Reference, allocation: TensionAllocation | None = None
+               ) -> ClosedLoop:
     """Assemble the closed-loop functions symbolically (once).
+
+    ``allocation`` None: the controller's generalised force acts on the robot
+    (torque actuation, the paper's setting); a :class:`TensionAllocation`: it is
+    realised by tendon tensions within bounds (docs/MODEL.md, "Tension
+    allocation"), whose values are the last ``2 nt`` entries of ``P``.
 
     Raises
     ------
     ValueError
         On a wall on a component the robot does not have, a controller whose
-        contact component has no wall, or gains of the wrong size.
+        contact component has no wall, gains of the wrong size, or tension bounds
+        that do not fit the robot's tendons.
     """
     if not isinstance(controller, Controller):
         raise ValueError(f"controller must be a Controller, got {controller!r}")
@@ -216,22 +255,29 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         raise ValueError(f"{type(controller).__name__}.component = {comp}, but the task "
                          f"space has {nx} components (0..{nx - 1})")
     gains = controller.gains(nx)
-    key = (id(model), model.fingerprint, _structure(controller, environment, nx))
+    if allocation is not None and not isinstance(allocation, TensionAllocation):
+        raise ValueError(f"allocation must be a TensionAllocation or None, got {allocation!r}")
+    nt = 0 if allocation is None else n_tendons(model)
+    if allocation is not None:
+        allocation.bounds(model)  # the bounds fit the tendons: checked before building
+    key = (id(model), model.fingerprint, _structure(controller, environment, nx),
+           None if allocation is None else allocation.sweeps)
     cached = _LOOPS.get(key)
     if cached is not None:
         return ClosedLoop(model=model, controller=controller, environment=environment,
-                          reference=reference, functions=cached)
+                          reference=reference, functions=cached, allocation=allocation)
     nz = controller.n_states
     n_env = environment.n_params
 
     t = ca.SX.sym("t")
     s = ca.SX.sym("s", 2 * nq + nz)
     xi, xid, z = s[:nq], s[nq:2 * nq], s[2 * nq:]
-    sizes = [model.np, n_env, 2 * nq + nx] + [gains[k].size for k in gains]
+    sizes = [model.np, n_env, 2 * nq + nx] + [gains[k].size for k in gains] \
+        + ([2 * nt] if nt else [])
     prm = ca.SX.sym("P", int(sum(sizes)))
     parts = ca.vertsplit(prm, list(np.concatenate([[0], np.cumsum(sizes)]).astype(int)))
     p, env_p, ref_p = parts[0], parts[1], parts[2]
-    g_sym = dict(zip(gains, parts[3:]))
+    g_sym = dict(zip(gains, parts[3:3 + len(gains)]))
 
     f_fun = model.functions["fk_xi"]
     q_path = ref_p[:nq] + ref_p[nq:2 * nq] * t
@@ -245,15 +291,29 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         raise ValueError(f"{type(controller).__name__}.law returned {zdot.numel()} state "
                          f"derivatives for {nz} states")
     fd = model.functions["forward_dynamics_xi"]
-    xidd = fd(xi, xid, tau, f_ext, p)
+    sp = ca.SX.sym("s_plant", 2 * nq)
+    if allocation is None:
+        tau_app, held, extra = tau, tau, []
+        u_in = ca.SX.sym("tau", nq)
+        tau_p = u_in
+    else:
+        # Where the controller's tau meets the plant: tensions f within the bounds
+        # realise it, and the robot gets B(xi) f.  Sampled control holds f (the
+        # actuators hold tensions), so the held force follows B(xi) between ticks.
+        f_lo, f_hi = parts[-1][:nt], parts[-1][nt:]
+        b_mat = tendon_matrix(model, xi, p)
+        _, f_t = allocation.law(b_mat, tau, f_lo, f_hi, tendon_groups(model))
+        tau_app = ca.mtimes(b_mat, f_t)
+        held, extra = f_t, [f_t, tau]
+        u_in = ca.SX.sym("f", nt)
+        tau_p = ca.mtimes(tendon_matrix(model, sp[:nq], p), u_in)
+    xidd = fd(xi, xid, tau_app, f_ext, p)
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
-    tau_in = ca.SX.sym("tau", nq)
-    sp = ca.SX.sym("s_plant", 2 * nq)
     x_p = f_fun(sp[:nq], p)
     f_p = environment.force(x_p, t, env_p)
-    qdd_p = fd(sp[:nq], sp[nq:], tau_in, f_p, p)
+    qdd_p = fd(sp[:nq], sp[nq:], tau_p, f_p, p)
     def fn(name, ins, outs, names_in, names_out):  # noqa: ANN001
         # cse merges what the controller and the dynamics both compute (G, J, M):
         # a quarter to a half fewer instructions.
@@ -262,15 +322,17 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     fns = {
         "rhs": fn("rhs", [t, s, empty, prm], [ca.vertcat(xid, xidd, zdot)],
                   ["t", "s", "u", "P"], ["sdot"]),
-        "plant": fn("plant", [t, sp, tau_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
+        "plant": fn("plant", [t, sp, u_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
                     ["t", "s", "u", "P"], ["sdot"]),
-        "control": fn("control", [t, s, prm], [tau, zdot], ["t", "s", "P"], ["tau", "zdot"]),
-        "outputs": fn("outputs", [t, s, prm], [x, x_d, f_ext, tau], ["t", "s", "P"],
-                      ["x", "x_d", "f_ext", "tau"]),
+        "control": fn("control", [t, s, prm], [held, zdot], ["t", "s", "P"],
+                      ["tau" if allocation is None else "f", "zdot"]),
+        "outputs": fn("outputs", [t, s, prm], [x, x_d, f_ext, tau_app, *extra],
+                      ["t", "s", "P"],
+                      ["x", "x_d", "f_ext", "tau"] + (["f", "tau_c"] if extra else [])),
     }
     _LOOPS[key] = fns
     return ClosedLoop(model=model, controller=controller, environment=environment,
-                      reference=reference, functions=fns)
+                      reference=reference, functions=fns, allocation=allocation)
 
 
 __all__ = ["Reference", "ClosedLoop", "build_loop"]

@@ -132,11 +132,14 @@ def read_manifest(folder: str | Path, manifest: str = "manifest.json") -> dict:
     return info
 
 
-def csv_columns(n_sections: int, n_z: int, controller: str = "") -> list[str]:
+def csv_columns(n_sections: int, n_z: int, controller: str = "", n_tendons: int = 0
+                ) -> list[str]:
     """Column names of :meth:`SimResult.save_csv`, with units.
 
     Section end points are ``x_i, y_i, z_i`` (section ``i``, 1-based), as in the
-    figures; configuration ``theta_i, phi_i``.
+    figures; configuration ``theta_i, phi_i``.  With ``n_tendons`` > 0 (tendon
+    actuation) the tensions ``f_k [N]`` (tendon ``k``, 1-based) and the commanded
+    ``tau_c_theta_i``, ``tau_c_phi_i [N m]`` follow.
     """
     task = [f"{a}_{i}" for i in range(1, n_sections + 1) for a in "xyz"]
     joint = [f"{a}_{i}" for i in range(1, n_sections + 1) for a in ("theta", "phi")]
@@ -145,7 +148,9 @@ def csv_columns(n_sections: int, n_z: int, controller: str = "") -> list[str]:
         z = [f"state_{k} [-]" for k in range(1, n_z + 1)]
     return (["t [s]"] + [f"{j} [rad]" for j in joint] + [f"{j}_dot [rad/s]" for j in joint]
             + z + [f"{c} [m]" for c in task] + [f"{c}_desired [m]" for c in task]
-            + [f"F_{c} [N]" for c in task] + [f"tau_{j} [N m]" for j in joint])
+            + [f"F_{c} [N]" for c in task] + [f"tau_{j} [N m]" for j in joint]
+            + ([f"f_{k} [N]" for k in range(1, n_tendons + 1)]
+               + [f"tau_c_{j} [N m]" for j in joint] if n_tendons else []))
 
 
 #: Names and units of the controllers' own states (:attr:`SimResult.z`).
@@ -163,7 +168,13 @@ class SimResult:
     z : (N, n_z) controller state
     x, x_d : (N, 3n) [m] task-space position and reference
     f_ext : (N, 3n) [N] force on the environment
-    tau : (N, 2n) [N m] generalised control force (at the sample instants)
+    tau : (N, 2n) [N m] generalised control force acting on the robot (at the sample
+        instants); with tendon actuation the realised ``B f``
+    tensions : (N, nt) [N] or None
+        Tendon tensions (tendon actuation, ``SimOptions.actuation = "tendons"``).
+    tau_command : (N, 2n) [N m] or None
+        The controller's commanded generalised force (tendon actuation); it differs
+        from ``tau`` while the tensions saturate.
     metrics : dict
     meta : dict
         Controller, gains, integrator, timing.
@@ -179,14 +190,19 @@ class SimResult:
     tau: np.ndarray
     metrics: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    tensions: np.ndarray | None = None
+    tau_command: np.ndarray | None = None
 
     SERIES = ("t", "q", "qd", "z", "x", "x_d", "f_ext", "tau")
+    #: Series only tendon-actuated runs have.
+    OPTIONAL = ("tensions", "tau_command")
 
     def save_npz(self, path: str | Path) -> Path:
         """Save the series, metrics and metadata to ``path`` (.npz), atomically."""
         path = Path(path)
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a file: numpy adds no suffix
-            np.savez_compressed(fh, **{k: getattr(self, k) for k in self.SERIES},
+            extra = {k: getattr(self, k) for k in self.OPTIONAL if getattr(self, k) is not None}
+            np.savez_compressed(fh, **{k: getattr(self, k) for k in self.SERIES}, **extra,
                                 metrics=json.dumps(self.metrics), meta=json.dumps(self.meta))
         return path
 
@@ -195,7 +211,8 @@ class SimResult:
         """Read a result written by :meth:`save_npz`."""
         with np.load(path) as d:
             return cls(**{k: d[k] for k in cls.SERIES}, metrics=json.loads(str(d["metrics"])),
-                       meta=json.loads(str(d["meta"])))
+                       meta=json.loads(str(d["meta"])),
+                       **{k: d[k] for k in cls.OPTIONAL if k in d.files})
 
     def save_csv(self, path: str | Path) -> Path:
         """One row per sample, atomically; columns :func:`csv_columns` (names with units).
@@ -206,10 +223,12 @@ class SimResult:
         ``tau_theta_i``, ``tau_phi_i [N m]``.
         """
         path = Path(path)
+        nt = 0 if self.tensions is None else self.tensions.shape[1]
         cols = csv_columns(self.q.shape[1] // 2, self.z.shape[1],
-                           str(self.meta.get("controller", "")))
+                           str(self.meta.get("controller", "")), nt)
+        extra = [self.tensions, self.tau_command] if nt else []
         data = np.hstack([self.t[:, None], self.q, self.qd, self.z, self.x, self.x_d,
-                          self.f_ext, self.tau])
+                          self.f_ext, self.tau, *extra])
         with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(cols)
@@ -244,11 +263,13 @@ class SimulationDiverged(RuntimeError):
 def result_from_log(loop, ts: np.ndarray, y: np.ndarray) -> SimResult:  # noqa: ANN001 - ClosedLoop
     """A :class:`SimResult` from logged ``[t; s]`` rows ``ts`` and output rows ``y``."""
     nq, nx = loop.model.nq, loop.model.nx
+    nt = getattr(loop, "n_tendons", 0)
     s, y = loop.to_paper(ts[:, 1:], y)  # the loop integrates xi; results are in (theta, phi)
-    cuts = np.cumsum([nx, nx, nx])
-    x, x_d, f_ext, tau = np.split(y, cuts, axis=1)
+    cuts = np.cumsum([nx, nx, nx] + ([nq, nt] if nt else []))
+    x, x_d, f_ext, tau, *extra = np.split(y, cuts, axis=1)
+    tensions, tau_c = extra if nt else (None, None)
     return SimResult(t=ts[:, 0], q=s[:, :nq], qd=s[:, nq:2 * nq], z=s[:, 2 * nq:], x=x,
-                     x_d=x_d, f_ext=f_ext, tau=tau)
+                     x_d=x_d, f_ext=f_ext, tau=tau, tensions=tensions, tau_command=tau_c)
 
 
 __all__ = ["SimResult", "SimulationDiverged", "result_from_log", "atomic_path", "write_text",

@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 
 from . import codegen, embedded
+from .allocation import ACTUATIONS, TensionAllocation
 from .compiled import load_build
 from .embedded import LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
@@ -62,6 +63,16 @@ class SimOptions:
         the ticks, as a real digital controller would.
     chunk : int
         Log samples per compiled call (a progress and divergence check each).
+    actuation : {"torque", "tendons"}
+        ``"torque"`` (default, the paper's setting): the controller's generalised
+        force acts on the robot.  ``"tendons"``: it is realised by tendon tensions
+        within bounds (:mod:`contirobot_casadi.allocation`), which the result logs
+        (:attr:`SimResult.tensions`); compiled into the loop.
+    allocation : TensionAllocation or None
+        With ``"tendons"``: the tension bounds [N] (runtime entries of ``P``, no
+        rebuild); None: :class:`TensionAllocation` defaults (a pretension of
+        :data:`~contirobot_casadi.allocation.DEFAULT_PRETENSION` on pull-only
+        tendons, rods unbounded, no ``f_max``).
     """
 
     dt: float = 1e-3
@@ -70,6 +81,8 @@ class SimOptions:
     log_dt: float = 1e-2
     control_rate: float | None = None
     chunk: int = 250
+    actuation: str = "torque"
+    allocation: TensionAllocation | None = None
 
     def __post_init__(self) -> None:
         # Messages name the field as ``SimOptions.<field>``; the command line
@@ -114,6 +127,15 @@ class SimOptions:
         # with them.  Two converge at the default steps; 20 is far beyond any use.
         integer("newton_iters", 20)
         integer("chunk", None)
+        if self.actuation not in ACTUATIONS:
+            raise ValueError(f"SimOptions.actuation must be one of {list(ACTUATIONS)}, got "
+                             f"{self.actuation!r}")
+        if self.allocation is not None and not isinstance(self.allocation, TensionAllocation):
+            raise ValueError(f"SimOptions.allocation must be a TensionAllocation or None, got "
+                             f"{self.allocation!r}")
+        if self.allocation is not None and self.actuation != "tendons":
+            raise ValueError("SimOptions.allocation sets tension bounds, which need "
+                             "SimOptions.actuation = 'tendons'")
         if self.method not in METHODS:
             raise ValueError(f"SimOptions.method: unknown integrator {self.method!r}; "
                              f"choose one of {sorted(METHODS)}")
@@ -125,6 +147,13 @@ class SimOptions:
                   f"choose SimOptions.control_rate = 1/(k SimOptions.dt), e.g. "
                   f"{1 / (self.dt * max(1, np.ceil(1 / (self.control_rate * self.dt)))):g} Hz")
             whole("SimOptions.log_dt", self.log_dt, period, 1.0 / self.control_rate)
+
+    @property
+    def tension_allocation(self) -> TensionAllocation | None:
+        """The allocation the loop runs with: None for torque actuation."""
+        if self.actuation == "torque":
+            return None
+        return TensionAllocation() if self.allocation is None else self.allocation
 
     @property
     def tick(self) -> float:
@@ -210,6 +239,14 @@ _LIBRARIES_LOCK = threading.Lock()
 LIBRARY_NAME = "contirobot"
 
 
+def actuated(loop: ClosedLoop, options: SimOptions) -> ClosedLoop:
+    """``loop`` with the actuation of ``options`` (rebuilt only if it differs; cached)."""
+    alloc = options.tension_allocation
+    if loop.allocation == alloc:
+        return loop
+    return build_loop(loop.model, loop.controller, loop.environment, loop.reference, alloc)
+
+
 def library_key(loop: ClosedLoop, options: SimOptions) -> tuple:
     """What a compiled loop depends on: structure and integrator, not dt or gains."""
     return (loop.structure_digest(), options.method, options.newton_iters,
@@ -252,7 +289,10 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
     ``compiled=False`` (or no C compiler) the chunk runs on CasADi's virtual
     machine: the same numbers, slower.  ``announce`` prints one line on stderr
     before a compile (a string names the loop in it, e.g. ``"impedance/A"``).
+    The loop is given the actuation of ``options`` (:func:`actuated`): the
+    returned ``CompiledLoop.loop`` is the one whose ``P`` :func:`simulate` takes.
     """
+    loop = actuated(loop, options)
     if compiled:
         key = library_key(loop, options) + (None if build_dir is None else str(build_dir),)
         with _LIBRARIES_LOCK:
@@ -293,8 +333,7 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
     what = (f"the closed loop for {label} ({options.method}"
             f"{', sampled-data' if sampled else ''})")
     res = build_announced(code, out, what, announce=bool(announce))
-    nx, nq = loop.model.nx, loop.model.nq
-    runner = LoopRunner(load_build(res)[1], LIBRARY_NAME, loop.ns, 3 * nx + nq)
+    runner = LoopRunner(load_build(res)[1], LIBRARY_NAME, loop.ns, loop.n_outputs)
     return runner, res
 
 
@@ -359,7 +398,9 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     own = loop.param_vector()
     prm = own if params is None else np.asarray(params, dtype=float)
     if prm.size != own.size:
-        raise ValueError(f"params must have {own.size} entries, got {prm.size}")
+        raise ValueError(f"params must have {own.size} entries, got {prm.size}"
+                         + ("" if loop.allocation is None else
+                            " (the tendon-actuated loop's P ends with f_min and f_max)"))
     s0 = as_vector("s0", s0, loop.ns)
     n_logs = int(np.ceil(t_final / opt.log_dt - 1e-9))
     n_chunks = int(np.ceil(n_logs / opt.chunk))
@@ -395,7 +436,14 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                         "dt": opt.dt, "newton_iters": opt.newton_iters,
                         "control_rate": opt.control_rate, "log_dt": opt.log_dt,
                         "wall_time_s": wall, "compiled": cl.build is not None,
-                        "steps": int(round(result.t[-1] / opt.dt))})
+                        "steps": int(round(result.t[-1] / opt.dt)),
+                        "actuation": loop.actuation})
+    if loop.allocation is not None:
+        nt = loop.n_tendons
+        bounds = prm[prm.size - 2 * nt:]
+        # JSON has no infinity: an absent bound is null
+        result.meta.update({k: [None if not np.isfinite(v) else float(v) for v in b]
+                            for k, b in (("f_min", bounds[:nt]), ("f_max", bounds[nt:]))})
     if failure is not None:
         if progress:
             sys.stderr.write("\n")
@@ -410,7 +458,8 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     return result
 
 
-__all__ = ["Reference", "ClosedLoop", "build_loop", "SimOptions", "CompiledLoop",
+__all__ = ["Reference", "ClosedLoop", "build_loop", "SimOptions", "CompiledLoop", "actuated",
+           "TensionAllocation",
            "chunk_function", "compile_loop", "library_key", "build_announced", "SimResult",
            "SimulationDiverged", "simulate",
            "switch_segments", "cvodes_integrators", "run_integrators", "reference_solution"]

@@ -12,6 +12,9 @@
  *   CR_NQ       configuration size (the plant state is the first 2 CR_NQ entries)
  *   CR_NZ       controller-state size
  *   CR_NX       task-space size
+ *   CR_NT       tensions logged per sample (tendon actuation), 0 with torque actuation;
+ *               then loop_outputs has two more outputs (f, tau_c) and the held input
+ *               of loop_control / plant_step is f (CR_NT) instead of tau (CR_NQ)
  *   CR_SAMPLED  1: sampled-data control (loop_control + plant_step),
  *               0: continuous control (loop_step)
  *
@@ -46,9 +49,19 @@ CR_DECLARE(plant_step)
 CR_DECLARE(loop_step)
 #endif
 
+#ifndef CR_NT
+#define CR_NT 0
+#endif
+#if CR_NT
+/* y = [x; x_d; f_ext; tau; f; tau_c], the held input is f */
+#define CR_NY (3 * CR_NX + 2 * CR_NQ + CR_NT)
+#define CR_NU CR_NT
+#else
 #define CR_NY (3 * CR_NX + CR_NQ)
-/* Own doubles at the start of w: two copies of [t; s], then tau and zdot. */
-#define CR_OWN_W (2 * (1 + CR_NS) + CR_NQ + CR_NZ)
+#define CR_NU CR_NQ
+#endif
+/* Own doubles at the start of w: two copies of [t; s], then the held input and zdot. */
+#define CR_OWN_W (2 * (1 + CR_NS) + CR_NU + CR_NZ)
 
 static void cr_max(cr_work work, casadi_int* sz) {
   casadi_int s[4];
@@ -114,7 +127,7 @@ int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
   casadi_real* a = w;
   casadi_real* b = w + (1 + CR_NS);
   casadi_real* tau = w + 2 * (1 + CR_NS);
-  casadi_real* zdot = tau + CR_NQ;
+  casadi_real* zdot = tau + CR_NU;
   casadi_real* sub_w = w + CR_OWN_W;
   casadi_int i, j, k;
   if (!(h > 0) || substeps < 1 || ticks_per_log < 1 || n_log < 0) return -2;
@@ -130,6 +143,9 @@ int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
     for (i = 0; i < 1 + CR_NS; ++i) ts_log[k * (1 + CR_NS) + i] = a[i];
     arg[0] = a; arg[1] = a + 1; arg[2] = P;
     res[0] = y; res[1] = y + CR_NX; res[2] = y + 2 * CR_NX; res[3] = y + 3 * CR_NX;
+#if CR_NT
+    res[4] = y + 3 * CR_NX + CR_NQ; res[5] = y + 3 * CR_NX + CR_NQ + CR_NT;
+#endif
     if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
     /* Stop at the first sample that diverged (it is returned, for the report). */
     for (i = 0; i < 1 + CR_NS; ++i)
