@@ -104,7 +104,8 @@ class TensionAllocation:
         if isinstance(hi, float) and hi == -math.inf:
             raise ValueError("TensionAllocation.f_max must be > -inf, got -inf")
         if isinstance(lo, float) and isinstance(hi, float) and lo > hi:
-            raise ValueError(f"TensionAllocation.f_min = {lo:g} N is above f_max = {hi:g} N")
+            raise ValueError(f"TensionAllocation.f_min = {lo:g} N is above "
+                             f"TensionAllocation.f_max = {hi:g} N")
 
     # ------------------------------------------------------------------ bounds
     def bounds(self, model) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001 - Model
@@ -128,8 +129,8 @@ class TensionAllocation:
             if hi[k] == -math.inf:
                 raise ValueError(f"TensionAllocation.f_max[{k}] must be > -inf, got -inf")
             if lo[k] > hi[k]:
-                raise ValueError(f"TensionAllocation: tendon {k + 1} has f_min = {lo[k]:g} N "
-                                 f"above f_max = {hi[k]:g} N")
+                raise ValueError(f"TensionAllocation.f_min[{k}] = {lo[k]:g} N is above "
+                                 f"TensionAllocation.f_max[{k}] = {hi[k]:g} N (tendon {k + 1})")
             if kinds[k] == "tendon" and lo[k] < 0:
                 raise ValueError(f"TensionAllocation.f_min: tendon {k + 1} can only pull, so "
                                  f"its f_min must be >= 0 N, got {lo[k]:g} N")

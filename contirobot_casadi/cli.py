@@ -50,11 +50,12 @@ EXIT_INTERRUPTED = 130
 # ----------------------------------------------------------------------- helpers
 #: SimOptions fields and the flags that set them (error messages name the flag).
 _OPTION_FLAGS = {"dt": "--dt", "log_dt": "--log-dt", "newton_iters": "--newton-iters",
-                 "control_rate": "--control-rate", "method": "--integrator"}
+                 "control_rate": "--control-rate", "method": "--integrator",
+                 "actuation": "--actuation"}
 #: Options that take a number, so that ``--dt -1e-3`` reaches our check (argparse
 #: would read ``-1e-3`` as an option).
 _NUMERIC_FLAGS = {"--dt", "--duration", "--log-dt", "--control-rate", "--newton-iters",
-                  "--sections", "--n-quad"}
+                  "--sections", "--n-quad", "--f-min", "--f-max"}
 
 
 def _numbers_as_values(argv: Sequence[str]) -> list[str]:
@@ -64,7 +65,8 @@ def _numbers_as_values(argv: Sequence[str]) -> list[str]:
     for a in it:
         if a in _NUMERIC_FLAGS:
             nxt = next(it, None)
-            if nxt is not None and nxt.startswith("-") and _is_number(nxt):
+            if nxt is not None and nxt.startswith("-") and \
+                    all(_is_number(x) for x in nxt.split(",")):
                 out.append(f"{a}={nxt}")
                 continue
             out.append(a)
@@ -73,6 +75,19 @@ def _numbers_as_values(argv: Sequence[str]) -> list[str]:
         else:
             out.append(a)
     return out
+
+
+def _tension_bound(flag: str, text: str) -> float | list[float]:
+    """``--f-min 0.5`` or ``--f-max 5,5,5,inf,inf,inf``: one bound [N] or one per tendon."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"{flag} {text!r}: expected a tension [N] or a comma-separated list "
+                         "of one per tendon (inf for no limit)") from None
+    if any(math.isnan(v) for v in vals):
+        raise ValueError(f"{flag} {text!r}: a tension bound must not be NaN")
+    return vals[0] if len(vals) == 1 else vals
 
 
 def _is_number(text: str) -> bool:
@@ -318,10 +333,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             if getattr(args, k) is not None}
     if args.integrator:
         opts["method"] = args.integrator
+    if args.actuation:
+        opts["actuation"] = args.actuation
+    bounds = {k: _tension_bound(flag, getattr(args, k))
+              for k, flag in (("f_min", "--f-min"), ("f_max", "--f-max"))
+              if getattr(args, k) is not None}
+    if bounds and args.actuation != "tendons":
+        raise ValueError(f"{' and '.join('--' + k.replace('_', '-') for k in bounds)} "
+                         "set tension bounds: give --actuation tendons")
     try:
         options = dataclasses.replace(exp.options, **opts)
+        if bounds:
+            from .allocation import TensionAllocation
+
+            alloc = TensionAllocation(**bounds)
+            alloc.bounds(default_model())  # per-tendon checks now, naming the flag
+            options = dataclasses.replace(options, allocation=alloc)
     except ValueError as exc:
-        raise ValueError(_flags(str(exc))) from None
+        raise ValueError(_flags(re.sub(r"TensionAllocation\.f_(min|max)", r"--f-\1",
+                                       str(exc)))) from None
     duration = exp.duration if args.duration is None else args.duration
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"--duration {duration!r}: the simulated time t_final must be a "
@@ -336,6 +366,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out = _writable_dir(args.out) if args.out else None
     _use_cache(args)
     overrides.update(opts, duration=duration)
+    if options.allocation is not None:
+        overrides["allocation"] = options.allocation
     stem = f"{args.experiment}_{args.controller}"
     title = f"Experiment {args.experiment}, {args.controller}"
     try:
@@ -547,6 +579,16 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
     p.add_argument("--log-dt", dest="log_dt", type=float,
                    help="output sampling interval [s], a whole multiple of --dt (default: "
                    "A 0.05, B 0.01)")
+    p.add_argument("--actuation", choices=["torque", "tendons"],
+                   help="torque (default, the paper's setting): the controller's generalised "
+                   "force acts on the robot; tendons: it is realised by bounded tendon tensions, "
+                   "logged per sample")
+    p.add_argument("--f-min", dest="f_min", metavar="N[,N...]",
+                   help="with --actuation tendons: lower tension bound [N], one value or one per "
+                   "tendon (default: 0.1 N pretension on pull-only tendons, -inf on rods)")
+    p.add_argument("--f-max", dest="f_max", metavar="N[,N...]",
+                   help="with --actuation tendons: upper tension bound [N], one value or one per "
+                   "tendon (default: inf)")
     p.add_argument("--no-compile", action="store_true",
                    help="run on CasADi's virtual machine instead of compiled C")
     p.add_argument("--out", type=Path, help="write .npz, .csv, metrics, a figure and a "

@@ -47,7 +47,8 @@ def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
     (B: contact-component position minus ``x_e + F_d/k_e``; A: final
     ``|x - x_d|``); ``rms_path_error_m`` (RMS of ``|x - x_d|`` over the run, and
     per phase); ``first_contact_s`` (first sample with any wall force > 0);
-    ``contact_spike_N`` (:func:`contact_spike`).
+    ``contact_spike_N`` (:func:`contact_spike`); with tendon actuation
+    ``peak_tension_N`` and ``time_saturated_s`` (:func:`tension_metrics`).
     """
     t, c = res.t, exp.force_component
     f = res.f_ext[:, c]
@@ -77,7 +78,44 @@ def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
     contact = np.flatnonzero(np.any(res.f_ext[:, [w.component for w in exp.walls]] > 0, axis=1))
     m["first_contact_s"] = float(t[contact[0]]) if contact.size else None
     m["contact_spike_N"] = contact_spike(t, f)
+    if getattr(res, "tensions", None) is not None:
+        m.update(tension_metrics(res))
     return m
+
+
+#: Relative mismatch ``|tau - tau_c| / max(|tau_c|, TAU_FLOOR)`` above which the
+#: tensions did not realise the command (a bound clipped them): far above the
+#: allocation's round-off (1e-15), far below any saturation that matters.
+SATURATION_TOLERANCE = 1e-9
+#: Smallest command scale [N m] the mismatch is measured against.
+TAU_FLOOR = 1e-9
+
+
+def saturated(res) -> np.ndarray:  # noqa: ANN001 - SimResult
+    """Per sample (N,): some tendon at ``f_max``, or the tensions not realising the command.
+
+    ``f_max`` is ``res.meta["f_max"]`` (None entries: no limit).  A tendon held at
+    ``f_min`` by the pretension lift is not saturated; one clipped to ``f_min``
+    (the command would need it lower) is, because then ``tau != tau_c``.
+    """
+    f, tau, tau_c = res.tensions, res.tau, res.tau_command
+    f_max = np.array([np.inf if v is None else v for v in
+                      res.meta.get("f_max") or [None] * f.shape[1]], dtype=float)
+    at_max = np.any(f >= f_max - 1e-12 * np.maximum(1.0, np.abs(f_max)), axis=1)
+    scale = np.maximum(np.max(np.abs(tau_c), axis=1), TAU_FLOOR)
+    missed = np.max(np.abs(tau - tau_c), axis=1) > SATURATION_TOLERANCE * scale
+    return at_max | missed
+
+
+def tension_metrics(res) -> dict:  # noqa: ANN001 - SimResult
+    """``peak_tension_N`` (the largest logged tension) and ``time_saturated_s``.
+
+    The time saturated is the summed length of the log intervals ending in a
+    :func:`saturated` sample (resolution: the log interval).
+    """
+    sat = saturated(res)
+    return {"peak_tension_N": float(np.max(res.tensions)),
+            "time_saturated_s": float(np.sum(np.diff(res.t)[sat[1:]]))}
 
 
 #: Window after the first contact in which a force spike is looked for [s].
