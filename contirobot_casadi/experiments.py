@@ -148,7 +148,8 @@ def _names_help(ctrl: Controller) -> str:
     inner_txt = "" if inner is None else \
         f", inner.<{'|'.join(sorted(f.name for f in dataclasses.fields(inner)))}>"
     return (f"gains of {type(ctrl).__name__} are {fields}{inner_txt}; options are "
-            f"{sorted(_OPTION_KEYS)} (tension bounds: {list(TENSION_KEYS)}); run settings are {list(RUN_SETTINGS)}; walls: "
+            f"{sorted(_OPTION_KEYS)} (tension bounds: {list(TENSION_KEYS)}); run settings "
+            f"are {list(RUN_SETTINGS)}; walls: "
             f"wall.<{'|'.join(WALL_FIELDS)}> or walls[i].<...>; robot: robot=RobotParams "
             "or sections[i].<field>, gravity[k]")
 

@@ -118,6 +118,17 @@ BAD_INPUTS = [
     (["simulate", "-c", "admittance", "-g", "inner.Kp=-1"], "--gain inner.Kp: gain Kp must be"),
     (["simulate", "--dt", "abc"], "argument --dt: invalid float value: 'abc'"),
     (["simulate", "-e", "C"], "argument --experiment/-e: invalid choice: 'C'"),
+    (["simulate", "--actuation", "cables"], "argument --actuation: invalid choice: 'cables'"),
+    (["simulate", "--f-max", "5"], "--f-max set tension bounds: give --actuation tendons"),
+    (["simulate", "--actuation", "tendons", "--f-min", "2", "--f-max", "1"],
+     "--f-min = 2 N is above --f-max = 1 N"),
+    (["simulate", "--actuation", "tendons", "--f-min", "nan"], "must not be NaN"),
+    (["simulate", "--actuation", "tendons", "--f-max", "1,2"],
+     "--f-max must have one entry per tendon (6), got 2"),
+    (["simulate", "--actuation", "tendons", "--f-max", "abc"], "--f-max 'abc': expected a"),
+    (["simulate", "--actuation", "tendons", "--f-max", "-inf"], "--f-max must be > -inf"),
+    (["simulate", "--actuation", "tendons", "--f-min", "-1,0,0,0,0,0", "--f-max", "-2"],
+     "--f-min[0] = -1 N is above --f-max[0] = -2 N (tendon 1)"),
 ]
 
 

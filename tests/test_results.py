@@ -108,3 +108,20 @@ def test_save_npz_writes_the_path_it_is_given(tmp_path):
     path = res.save_npz(tmp_path / "result")  # no suffix: numpy would append ".npz"
     assert path == tmp_path / "result" and [p.name for p in tmp_path.iterdir()] == ["result"]
     assert np.array_equal(SimResult.load_npz(path).q, res.q)
+
+
+def test_tendon_series_round_trip_and_name_their_csv_columns(tmp_path):
+    res = _result(n_sections=2)
+    rng = np.random.default_rng(1)
+    res.tensions, res.tau_command = rng.random((5, 6)), rng.random((5, 4))
+    back = SimResult.load_npz(res.save_npz(tmp_path / "r.npz"))
+    assert np.array_equal(back.tensions, res.tensions)
+    assert np.array_equal(back.tau_command, res.tau_command)
+    plain = SimResult.load_npz(_result().save_npz(tmp_path / "p.npz"))
+    assert plain.tensions is None and plain.tau_command is None
+    with open(res.save_csv(tmp_path / "r.csv"), newline="") as fh:
+        rows = list(csv.reader(fh))
+    head = rows[0]
+    assert head[-10:] == [f"f_{k} [N]" for k in range(1, 7)] + [
+        "tau_c_theta_1 [N m]", "tau_c_phi_1 [N m]", "tau_c_theta_2 [N m]", "tau_c_phi_2 [N m]"]
+    assert float(rows[2][head.index("f_4 [N]")]) == res.tensions[1, 3]
