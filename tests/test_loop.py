@@ -76,3 +76,36 @@ def test_every_controller_starts_at_the_straight_pose(experiment, controller):
     assert np.ptp(straight.x[:, 3]) > 1e-3  # it really moves
     assert np.abs(straight.x[:, 3:] - near.x[:, 3:]).max() <= 1e-6
     assert np.array_equal(straight.q[0], np.zeros(4))
+
+
+def test_tendon_actuation_adds_bounds_to_p_and_tensions_to_the_outputs(loop_b):
+    # The allocation's bounds are the last 2 nt entries of P (runtime, no rebuild); the
+    # outputs gain f (nt) and tau_c; the plant's held input is f.
+    from contirobot_casadi.allocation import TensionAllocation
+    from contirobot_casadi.embedded import param_layout
+    from contirobot_casadi.loop import build_loop
+
+    alloc = TensionAllocation(f_min=-2.0, f_max=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0))
+    lt = build_loop(loop_b.model, loop_b.controller, loop_b.environment, loop_b.reference,
+                    alloc)
+    assert lt.actuation == "tendons" and loop_b.actuation == "torque"
+    p0, p1 = loop_b.param_vector(), lt.param_vector()
+    assert np.array_equal(p1[:p0.size], p0)
+    assert p1[p0.size:].tolist() == [-2.0] * 6 + [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    assert param_layout(lt)[-2][0] == "tensions.f_min" and param_layout(lt)[-1][2] == 6
+    assert lt.structure_digest() != loop_b.structure_digest()
+    f = lt.functions
+    assert f["plant"].size1_in(2) == 6 and f["control"].name_out(0) == "f"
+    assert lt.n_outputs == 3 * 6 + 4 + 6 + 4
+    assert sum(f["outputs"].size1_out(i) for i in range(f["outputs"].n_out())) == lt.n_outputs
+    # the bounds bind at run time: at a pose where the controller pulls hard, the applied
+    # tau is B clip(f), and a wider f_max gives the command back
+    s = lt.initial_state([0.5, 0.3, 0.8, -0.2])
+    out = [np.array(o).ravel() for o in f["outputs"](0.0, s, p1)]
+    tau, tens, tau_c = out[3], out[4], out[5]
+    assert np.all(tens <= p1[-6:] + 1e-12) and np.all(tens >= -2.0 - 1e-12)
+    wide = p1.copy()
+    wide[-12:] = np.concatenate([np.full(6, -np.inf), np.full(6, np.inf)])
+    out_w = [np.array(o).ravel() for o in f["outputs"](0.0, s, wide)]
+    assert_close(out_w[3], out_w[5], EXACT, "unbounded rods realise the command")
+    assert_close(out_w[5], tau_c, EXACT, "the command does not depend on the bounds")

@@ -133,3 +133,29 @@ def test_one_compiled_loop_shared_by_four_threads():
     for a, b in zip(seq, par):
         assert np.array_equal(a.x, b.x) and np.array_equal(a.f_ext, b.f_ext)
     assert len({float(r.x[-1, 3]) for r in par}) == 4
+
+
+def test_actuation_options_are_checked():
+    from contirobot_casadi.allocation import TensionAllocation
+    from contirobot_casadi.simulation import SimOptions
+
+    with pytest.raises(ValueError, match="SimOptions.actuation must be one of"):
+        SimOptions(actuation="cable")
+    with pytest.raises(ValueError, match="need SimOptions.actuation = 'tendons'"):
+        SimOptions(allocation=TensionAllocation(f_max=1.0))
+    with pytest.raises(ValueError, match="SimOptions.allocation must be a TensionAllocation"):
+        SimOptions(actuation="tendons", allocation={"f_max": 1.0})
+    assert SimOptions().tension_allocation is None
+    assert SimOptions(actuation="tendons").tension_allocation == TensionAllocation()
+
+
+@pytest.mark.slow
+def test_tendon_loop_on_the_virtual_machine_matches_the_compiled_one():
+    # The CasADi chunk (fold/mapaccum) and the C driver with its tension outputs (CR_NT)
+    # run the same loop: every logged series agrees.
+    kw = {"duration": 0.1, "actuation": "tendons", "f_max": 3.0}
+    c = run_experiment("B", "impedance_force", **kw)
+    v = run_experiment("B", "impedance_force", compiled=False, **kw)
+    for name in ("x", "tau", "tensions", "tau_command"):
+        assert np.allclose(getattr(c, name), getattr(v, name), rtol=1e-9, atol=1e-12), name
+    assert c.tensions.shape == (11, 6)
