@@ -41,7 +41,7 @@ from .dynamics import cholesky_solve
 #: the cables taut (a rod's default lower bound is -inf: it pushes too).
 DEFAULT_PRETENSION = 0.1
 #: Default Gauss-Seidel sweeps of the pretension lift (see :meth:`TensionAllocation.law`).
-DEFAULT_SWEEPS = 4
+DEFAULT_SWEEPS = 6
 #: The two actuation modes of a closed loop (:attr:`SimOptions.actuation`).
 ACTUATIONS = ("torque", "tendons")
 

@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 from tolerances import EXACT, FD, FD_STEP, assert_close
 
+from contirobot_casadi import build_model
 from contirobot_casadi.allocation import (DEFAULT_PRETENSION, TensionAllocation, n_tendons,
                                           tendon_groups, tendon_matrix)
 from contirobot_casadi.experiments import default_model, run_experiment
 from contirobot_casadi.metrics import saturated
 from contirobot_casadi.parameters import TendonParams
+from contirobot_casadi.robot_files import load_robot
 
 
 def fd_matrix(model, xi):
@@ -32,16 +34,28 @@ def fd_matrix(model, xi):
     return np.array(cols)  # row k: -dL/dxi_k, i.e. B (nq, nt)
 
 
-@pytest.fixture(scope="module")
-def law():
+def law_of(model):
     """The allocation as a function of a numeric B, so B can come from finite differences."""
-    model = default_model()
     nq, nt = model.nq, n_tendons(model)
     b, tau = ca.SX.sym("B", nq, nt), ca.SX.sym("tau", nq)
     lo, hi = ca.SX.sym("lo", nt), ca.SX.sym("hi", nt)
     f_alloc, f = TensionAllocation().law(b, tau, lo, hi, tendon_groups(model))
     fn = ca.Function("alloc", [b, tau, lo, hi], [f_alloc, f])
     return lambda *a: [np.array(o).ravel() for o in fn(*a)]
+
+
+@pytest.fixture(scope="module")
+def law():
+    return law_of(default_model())
+
+
+@pytest.fixture(scope="module", params=["paper", "single_backbone"])
+def robot_law(request):
+    """The paper's rods, and a one-backbone robot whose distal tendons run through the
+    proximal section (routed tendons couple the groups' lifts)."""
+    model = default_model() if request.param == "paper" else \
+        build_model(load_robot(request.param))
+    return model, law_of(model)
 
 
 def test_tendon_matrix_is_minus_length_jacobian(rng):
@@ -81,18 +95,20 @@ def test_inactive_bounds_keep_the_minimum_norm_solution(law, rng):
         assert_close(f, f0, EXACT, "inactive bounds")
 
 
-def test_pretension_is_the_minimum_norm_feasible_solution(law, rng):
+def test_pretension_is_the_minimum_norm_feasible_solution(robot_law, rng):
     # Pull-only tendons with pretension: B f = tau to 1e-12, f >= f_min, and f solves
     # min |f|^2 s.t. B f = tau, f >= f_min: the KKT conditions f = B^T nu + mu with
     # mu >= 0 supported on the tendons at f_min.
-    model = default_model()
+    model, law = robot_law
     nt = n_tendons(model)
     f_min = np.full(nt, DEFAULT_PRETENSION)
     lifted = 0
+    # commands of a size that needs tensions of a few N on this robot
+    scale = np.max(np.abs(fd_matrix(model, np.zeros(model.nq)))) / 3e-3
     for _ in range(40):
         xi = rng.normal(size=model.nq) * 0.6
         b = fd_matrix(model, xi)
-        tau = rng.normal(size=model.nq) * 0.02
+        tau = rng.normal(size=model.nq) * 0.02 * scale
         f_alloc, f = law(b, tau, f_min, np.full(nt, np.inf))
         assert_close(f, f_alloc, EXACT, "unsaturated: clipping only round-off")
         assert_close(b @ f, tau, EXACT, "B f = tau")
