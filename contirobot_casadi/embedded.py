@@ -290,7 +290,8 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             f" *   s [{ns}] = [xi ({nq}); xid ({nq}); controller state z ({nz})], the",
             " *   regular coordinates xi_i = theta_i (cos Phi_i, sin Phi_i) [rad] of the",
             " *   paper's (theta_i, phi_i), Phi_i = phi_1 + ... + phi_i (xi_from_q converts);",
-            " *   tau (of loop_outputs and loop_control) is the generalised force of xi,",
+            " *   tau (of loop_outputs" + ("" if nt else " and loop_control")
+            + ") is the generalised force of xi,",
             " *   tau_q = (dxi/dq)^T tau (xi_jacobian).",
             " *   t [s] is the loop's time (the wall switches and the reference use it);",
             " *   the step re-quantises t_next to the grid of h.",
@@ -415,6 +416,15 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
         ctrl_fns.append(cf)
     if loop is not None:
         fns.update(loop_functions(loop, method, newton_iters, sampled))
+        if loop.n_tendons:  # tendon actuation: the held input is the tensions
+            descriptions["loop_control"] = ("the controller of the loop and its tension "
+                                            "allocation, held between ticks: tendon tensions f "
+                                            "[N] and zdot")
+            descriptions["plant_step"] = ("one fixed plant step with the tensions f [N] held: "
+                                          "(t, [xi; xid]) -> (t_next, [xi; xid]_next)")
+            descriptions["loop_outputs"] = (DESCRIPTIONS["loop_outputs"] + " (applied, B f), "
+                                            "f: tendon tensions [N], tau_c: the controller's "
+                                            "command [N m]")
         if initial_state is not None:
             s0 = np.asarray(initial_state, dtype=float).ravel()
             if s0.size != loop.ns:
