@@ -101,8 +101,9 @@ def saturated(res) -> np.ndarray:  # noqa: ANN001 - SimResult
     f, tau, tau_c = res.tensions, res.tau, res.tau_command
     f_max = np.array([np.inf if v is None else v for v in
                       res.meta.get("f_max") or [None] * f.shape[1]], dtype=float)
-    limit = np.where(np.isfinite(f_max), f_max - 1e-12 * np.maximum(1.0, np.abs(f_max)),
-                     np.inf)
+    finite = np.isfinite(f_max)
+    bound = np.where(finite, f_max, 0.0)  # no inf - inf below
+    limit = np.where(finite, bound - 1e-12 * np.maximum(1.0, np.abs(bound)), np.inf)
     at_max = np.any(f >= limit, axis=1)
     scale = np.maximum(np.max(np.abs(tau_c), axis=1), TAU_FLOOR)
     missed = np.max(np.abs(tau - tau_c), axis=1) > SATURATION_TOLERANCE * scale

@@ -233,3 +233,21 @@ def test_bounds_need_tendon_actuation():
     with pytest.raises(ValueError, match=r"one entry per tendon \(6\), got 2"):
         run_experiment("B", "impedance_force", actuation="tendons", f_max=(1.0, 2.0),
                        duration=0.01)
+
+
+@pytest.mark.slow
+def test_pull_only_tendons_with_pretension_reproduce_torque_actuation():
+    # The field's benchmark robot (one backbone, three pull-only tendons per section, the
+    # distal ones through the proximal section): B f = tau_c holds with every tension at
+    # or above the 0.1 N pretension, so the run is the torque run; a tight f_max is not.
+    model = build_model(load_robot("rao2021"))
+    kw = {"model": model, "duration": 2.0}
+    torque = run_experiment("B", "impedance_force", **kw)
+    tendons = run_experiment("B", "impedance_force", actuation="tendons", **kw)
+    assert np.max(np.abs(tendons.x - torque.x)) < 1e-9, "tip path"
+    assert np.min(tendons.tensions) >= DEFAULT_PRETENSION - 1e-12
+    assert np.any(np.abs(tendons.tensions - DEFAULT_PRETENSION) < 1e-12), "pretension binds"
+    assert tendons.metrics["time_saturated_s"] == 0.0
+    tight = run_experiment("B", "impedance_force", actuation="tendons", f_max=0.5, **kw)
+    assert tight.metrics["time_saturated_s"] > 0 and np.max(tight.tensions) <= 0.5 + 1e-12
+    assert np.max(np.abs(tight.x - torque.x)) > 1e-4
