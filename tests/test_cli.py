@@ -335,3 +335,17 @@ def test_help_states_the_experiments_defaults():
     assert (a.duration, b.duration) == (100.0, 20.0) and "(default: A 100, B 20)" in text
     assert (a.options.log_dt, b.options.log_dt) == (0.05, 0.01) and "A 0.05, B 0.01" in text
     assert a.options.newton_iters == b.options.newton_iters == 2 and "(default: 2)" in text
+
+
+@pytest.mark.slow
+def test_simulate_with_tendon_actuation_logs_tensions(tmp_path, capsys):
+    code = main(["simulate", "-e", "B", "-c", "impedance_force", "--duration", "0.5",
+                 "--actuation", "tendons", "--f-max", "2", "--out", str(tmp_path)])
+    assert code == 0
+    metrics = json.loads((tmp_path / "B_impedance_force_metrics.json").read_text())
+    assert metrics["peak_tension_N"] <= 2.0 + 1e-12 and metrics["time_saturated_s"] > 0
+    res = SimResult.load_npz(tmp_path / "B_impedance_force.npz")
+    assert res.tensions.shape == (51, 6) and res.meta["f_max"] == [2.0] * 6
+    assert metrics["peak_tension_N"] == np.max(res.tensions)
+    head = (tmp_path / "B_impedance_force.csv").read_text().splitlines()[0]
+    assert "f_6 [N]" in head and "tau_c_phi_2 [N m]" in head
