@@ -25,7 +25,8 @@ import numpy as np
 
 from . import dynamics as dyn
 from . import kinematics as kin
-from .parameters import N_BACKBONES, N_TENDONS, RobotParams, SymbolicParams, n_params
+from . import tendons as tdn
+from .parameters import RobotParams, SymbolicParams, n_params
 
 #: Gauss-Legendre points per section: the smallest order whose successor changes
 #: M and G of the default robot by < 1e-9 relative (tests/test_dynamics.py shows it).
@@ -61,17 +62,24 @@ class Model:
     Attributes
     ----------
     robot : RobotParams
-        The robot whose parameters the numpy methods use (and ``default_params`` returns).
+        The robot as modelled, whose parameters the numpy methods use (and
+        ``default_params`` returns).  Built with ``subdivisions = k``, it is the
+        physical robot's :meth:`RobotParams.subdivided` ``(k)``: ``k n`` sections, so
+        ``q`` has ``2 k n`` entries, ``p`` those of ``k n`` sections and ``X`` the end
+        points of all ``k n`` sub-sections; the tendons are the physical ones.
     n_quad : int
-        Gauss-Legendre points per section (structural).
+        Gauss-Legendre points per (sub-)section (structural).
     functions : Mapping[str, casadi.Function]
         Named functions, each group built on first use (:class:`LazyFunctions`); inputs are named ``q``, ``qd``, ``qdd``, ``tau``,
         ``f_ext``, ``x``, ``f_tendon``, ``sigma``, ``p``.
+    subdivisions : int
+        Constant-curvature sections per physical section (default 1).
     """
 
     robot: RobotParams
     n_quad: int
     functions: Mapping[str, ca.Function] = field(repr=False)
+    subdivisions: int = 1
 
     @property
     def n_sections(self) -> int:
@@ -101,10 +109,17 @@ class Model:
         return p
 
     @property
+    def n_tendons(self) -> int:
+        """Number of tendons and rods ``nt`` (the length of ``f_tendon``)."""
+        return self.robot.n_tendons
+
+    @property
     def structure(self) -> dict:
-        """What fixes the generated code: sections, disks per section, quadrature order."""
+        """What fixes the generated code: sections, disks per section, quadrature order
+        (and, not in :attr:`structure_id`, the backbone counts and the tendons)."""
         return {"n_sections": self.n_sections, "disks": list(self.robot.disks),
-                "n_quad": self.n_quad}
+                "n_quad": self.n_quad, "backbones": list(self.robot.backbone_counts),
+                "n_tendons": self.n_tendons}
 
     @property
     def structure_id(self) -> str:
@@ -200,12 +215,18 @@ class Model:
         return q
 
     def tendon_lengths(self, q: Sequence[float]) -> np.ndarray:
-        """Secondary-backbone lengths ``L_ij`` (3n,) [m], section-major."""
+        """Lengths ``L`` (nt,) [m] of the robot's tendons and rods along their paths, in
+        the robot's tendon order (the paper's robot: ``L_ij``, section-major)."""
         return self._call("tendon_lengths", self._q(q))[0].ravel()
 
+    def tendon_jacobian(self, q: Sequence[float]) -> np.ndarray:
+        """``dL/dq`` (nt, 2n) [m/rad]."""
+        return self._call("tendon_jacobian", self._q(q))[0].reshape(self.n_tendons, self.nq)
+
     def tendon_to_tau(self, q: Sequence[float], f_tendon: Sequence[float]) -> np.ndarray:
-        """Generalised forces ``tau = -(dL/dq)^T f`` (2n,) [N m] from tendon forces (3n,) [N]."""
-        f = as_vector("f_tendon", f_tendon, N_TENDONS * self.n_sections)
+        """Generalised forces ``tau = -(dL/dq)^T f`` (2n,) [N m] from tendon tensions
+        ``f`` (nt,) [N] (positive pulls)."""
+        f = as_vector("f_tendon", f_tendon, self.n_tendons)
         return self._call("tendon_to_tau", self._q(q), f)[0].ravel()
 
     def backbone_points(self, q: Sequence[float], n_points: int = 20) -> np.ndarray:
@@ -293,7 +314,8 @@ def bending_energy_weights(pv: SymbolicParams) -> ca.SX:
     out = []
     for i in range(pv.n_sections):
         sec = pv.section(i)
-        k = N_BACKBONES * sec.youngs_modulus * sec.backbone_second_moment / (2.0 * sec.length)
+        k = sec.backbone_count * sec.youngs_modulus * sec.backbone_second_moment \
+            / (2.0 * sec.length)
         out += [k, k]
     return ca.vertcat(*out)
 
@@ -419,10 +441,9 @@ class _Expressions:
         self.tau = ca.SX.sym("tau", nq)
         self.f_ext = ca.SX.sym("f_ext", nx)
         self.x = ca.SX.sym("x", nx)
-        self.f_tendon = ca.SX.sym("f_tendon", N_TENDONS * n)
         self.sigma = ca.SX.sym("sigma", n)
         self.p = ca.SX.sym("p", n_params(n))
-        self.pv = SymbolicParams(self.p, n)
+        self.pv = SymbolicParams(self.p, n, robot.backbone_counts)
         self.samples = dyn.ArcSamples.build(robot.disks, int(n_quad))
         # The dynamics are built in the regular coordinates xi, where they are analytic at
         # the straight pose, and mapped to the paper's q through xi(q) (docs/MODEL.md).
@@ -438,10 +459,6 @@ class _Expressions:
     @cached_property
     def jac(self) -> ca.SX:
         return ca.jacobian(self.xk, self.q)
-
-    @cached_property
-    def lengths(self) -> ca.SX:
-        return kin.tendon_lengths(self.q, self.pv)
 
     @cached_property
     def x_xi(self) -> ca.SX:
@@ -467,7 +484,11 @@ class _Expressions:
     # ------------------------------------------------------------ energy, inertia
     @cached_property
     def lumped(self) -> dyn.LumpedInertia:
-        return dyn.lumped_inertia(self.xi, self.pv, self.samples)
+        # The rods' sliding inertia (tendons are massless); the paper's rods as before.
+        robot = self.robot
+        slides = None if robot.has_paper_rods else tdn.rod_slides(
+            robot, self.pv, tdn.xi_tendon_lengths(self.xi, self.pv, robot))
+        return dyn.lumped_inertia(self.xi, self.pv, self.samples, slides)
 
     @cached_property
     def pe_xi(self) -> ca.SX:
@@ -518,9 +539,6 @@ class _Expressions:
             _function("jacobian_dot", {"q": q, "qd": qd, "p": p},
                       {"Jdot": ca.jtimes(self.jac, q, qd)}),
             _function("ik", {"x": self.x, "p": p}, {"q": q_ik, "residual": res_ik}),
-            _function("tendon_lengths", {"q": q, "p": p}, {"l": self.lengths}),
-            _function("tendon_to_tau", {"q": q, "f_tendon": self.f_tendon, "p": p},
-                      {"tau": -ca.mtimes(ca.jacobian(self.lengths, q).T, self.f_tendon)}),
             _function("backbone", {"q": q, "sigma": self.sigma, "p": p}, {"points": backbone}),
             # The regular coordinates: conversions, kinematics in xi.
             _function("xi_from_q", {"q": q, "qd": qd, "p": p},
@@ -532,10 +550,12 @@ class _Expressions:
             _function("jacobian_xi", {"xi": xi, "p": p}, {"J": self.jac_xi}),
             _function("jacobian_dot_xi", {"xi": xi, "xid": xid, "p": p},
                       {"Jdot": ca.jtimes(self.jac_xi, xi, xid)}),
-            _function("tendon_lengths_xi", {"xi": xi, "p": p},
-                      {"l": kin.xi_tendon_lengths(xi, pv)}),
             ca.Function("default_params", [], [ca.DM(self.robot.to_vector())], [], ["p"]),
         ]
+
+    def tendon_functions(self) -> list[ca.Function]:
+        """Tendon lengths, their Jacobian and ``tendon_to_tau``, in q and xi (tendons.py)."""
+        return tdn.tendon_functions(self.robot, self.pv, self.q, self.xi, self.p)
 
     def energy_functions(self) -> list[ca.Function]:
         """The potential energy: all that statics needs besides kinematics and tendons."""
@@ -559,7 +579,10 @@ class _Expressions:
         c = ca.mtimes(a_q.T, ca.mtimes(ca.Function("c_xi", [xi, xid, p], [c_xi])(xi_q, xid_q, p),
                                        a_q) + ca.mtimes(m_at, ca.jtimes(a_q, q, qd)))
         g = ca.mtimes(a_q.T, ca.Function("g_xi", [xi, p], [g_xi])(xi_q, p))
-        ke = dyn.kinetic_energy(q, qd, pv, self.samples)
+        robot = self.robot
+        ke = dyn.kinetic_energy(q, qd, pv, self.samples, None if robot.has_paper_rods else
+                                tdn.rod_slides(robot, pv, tdn.xi_tendon_lengths(
+                                    self.xi_q, pv, robot)))
         d_qd = ca.mtimes(dyn.damping_matrix(q, pv), qd)
         bias = c_qd + g + d_qd + ca.mtimes(self.jac.T, f_ext)
         fd_xi = dyn.cholesky_solve(m_xi, tau - bias_xi)
@@ -593,9 +616,11 @@ class _Expressions:
 
 #: The model's function groups and their names, in the order of the C library.
 FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
-    "kinematics": ("fk", "jacobian", "jacobian_dot", "ik", "tendon_lengths", "tendon_to_tau",
-                   "backbone", "xi_from_q", "q_from_xi", "xi_jacobian", "fk_xi",
-                   "jacobian_xi", "jacobian_dot_xi", "tendon_lengths_xi", "default_params"),
+    "kinematics": ("fk", "jacobian", "jacobian_dot", "ik", "backbone", "xi_from_q",
+                   "q_from_xi", "xi_jacobian", "fk_xi", "jacobian_xi", "jacobian_dot_xi",
+                   "default_params"),
+    "tendons": ("tendon_lengths", "tendon_jacobian", "tendon_to_tau", "tendon_lengths_xi",
+                "tendon_jacobian_xi", "tendon_to_tau_xi"),
     "energy": ("potential_energy", "potential_energy_xi"),
     "dynamics": ("mass_matrix", "coriolis_matrix", "coriolis", "gravity", "kinetic_energy",
                  "forward_dynamics", "inverse_dynamics", "mass_matrix_xi",
@@ -604,7 +629,8 @@ FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
 }
 
 
-def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) -> Model:
+def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD,
+                subdivisions: int = 1) -> Model:
     """The symbolic model of the robot's structure; each group of functions is built once,
     on first use (:class:`LazyFunctions`).
 
@@ -616,23 +642,36 @@ def build_model(robot: RobotParams | None = None, n_quad: int = DEFAULT_N_QUAD) 
     Parameters
     ----------
     robot : RobotParams, optional
-        The robot (default :meth:`RobotParams.paper`).  Its number of sections
-        and disks fix the structure; its physical values become the default
-        ``p`` of the numpy methods.
+        The robot (default :meth:`RobotParams.paper`).  Its sections, disks,
+        backbone counts and tendons fix the structure; its physical values become
+        the default ``p`` of the numpy methods.
     n_quad : int
-        Gauss-Legendre points per section (>= 2).
+        Gauss-Legendre points per (sub-)section (>= 2).
+    subdivisions : int
+        ``k >= 1`` constant-curvature sections per physical section
+        (:meth:`RobotParams.subdivided`; disks and tendons stay where they are).
+        The model's ``robot``, ``q`` and ``p`` are then those of the ``k n``
+        sub-sections (:class:`Model`).
 
     Returns
     -------
     Model
+
+    Raises
+    ------
+    ValueError
+        For an invalid argument, or ``subdivisions`` that do not divide a
+        section's ``n_disks``.
     """
     robot = RobotParams.paper() if robot is None else robot
     if not isinstance(robot, RobotParams):
         raise ValueError(f"robot must be a RobotParams, got {robot!r}")
     if isinstance(n_quad, bool) or not isinstance(n_quad, (int, np.integer)) or n_quad < 2:
         raise ValueError(f"n_quad must be an integer >= 2, got {n_quad!r}")
+    robot = robot.subdivided(subdivisions)
     ex = _Expressions(robot, int(n_quad))
     builders = {"kinematics": ex.kinematics_functions, "energy": ex.energy_functions,
-                "dynamics": ex.dynamics_functions}
+                "dynamics": ex.dynamics_functions, "tendons": ex.tendon_functions}
     functions = LazyFunctions({g: (names, builders[g]) for g, names in FUNCTION_GROUPS.items()})
-    return Model(robot=robot, n_quad=int(n_quad), functions=functions)
+    return Model(robot=robot, n_quad=int(n_quad), functions=functions,
+                 subdivisions=int(subdivisions))

@@ -7,6 +7,8 @@ from contirobot_casadi.parameters import n_params
 
 INPUTS = {"fk": ["q", "p"], "jacobian": ["q", "p"], "jacobian_dot": ["q", "qd", "p"],
           "ik": ["x", "p"], "tendon_lengths": ["q", "p"], "tendon_to_tau": ["q", "f_tendon", "p"],
+          "tendon_jacobian": ["q", "p"], "tendon_jacobian_xi": ["xi", "p"],
+          "tendon_to_tau_xi": ["xi", "f_tendon", "p"],
           "mass_matrix": ["q", "p"], "coriolis_matrix": ["q", "qd", "p"], "gravity": ["q", "p"],
           "kinetic_energy": ["q", "qd", "p"], "potential_energy": ["q", "p"],
           "forward_dynamics": ["q", "qd", "tau", "f_ext", "p"],
@@ -67,7 +69,7 @@ def test_kinematics_and_energy_do_not_wait_for_the_dynamics():
     model.potential_energy(q)
     model.tendon_lengths(q)
     elapsed = time.perf_counter() - start
-    assert model.functions.built_groups() == ["kinematics", "energy"]
+    assert model.functions.built_groups() == ["kinematics", "tendons", "energy"]
     assert np.isfinite(x).all()
     # Building the dynamics of 8 sections alone takes about a minute; these take seconds.
     assert elapsed < 30.0, elapsed
