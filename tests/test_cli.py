@@ -118,6 +118,17 @@ BAD_INPUTS = [
     (["simulate", "-c", "admittance", "-g", "inner.Kp=-1"], "--gain inner.Kp: gain Kp must be"),
     (["simulate", "--dt", "abc"], "argument --dt: invalid float value: 'abc'"),
     (["simulate", "-e", "C"], "argument --experiment/-e: invalid choice: 'C'"),
+    (["simulate", "--actuation", "cables"], "argument --actuation: invalid choice: 'cables'"),
+    (["simulate", "--f-max", "5"], "--f-max set tension bounds: give --actuation tendons"),
+    (["simulate", "--actuation", "tendons", "--f-min", "2", "--f-max", "1"],
+     "--f-min = 2 N is above --f-max = 1 N"),
+    (["simulate", "--actuation", "tendons", "--f-min", "nan"], "must not be NaN"),
+    (["simulate", "--actuation", "tendons", "--f-max", "1,2"],
+     "--f-max must have one entry per tendon (6), got 2"),
+    (["simulate", "--actuation", "tendons", "--f-max", "abc"], "--f-max 'abc': expected a"),
+    (["simulate", "--actuation", "tendons", "--f-max", "-inf"], "--f-max must be > -inf"),
+    (["simulate", "--actuation", "tendons", "--f-min", "-1,0,0,0,0,0", "--f-max", "-2"],
+     "--f-min[0] = -1 N is above --f-max[0] = -2 N (tendon 1)"),
 ]
 
 
@@ -410,3 +421,17 @@ def test_build_takes_a_robot_or_sections_not_both(capsys, tmp_path):
                  "--out", str(tmp_path / "b")]) == 2
     assert "give --robot or --sections, not both" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.slow
+def test_simulate_with_tendon_actuation_logs_tensions(tmp_path, capsys):
+    code = main(["simulate", "-e", "B", "-c", "impedance_force", "--duration", "0.5",
+                 "--actuation", "tendons", "--f-max", "2", "--out", str(tmp_path)])
+    assert code == 0
+    metrics = json.loads((tmp_path / "B_impedance_force_metrics.json").read_text())
+    assert metrics["peak_tension_N"] <= 2.0 + 1e-12 and metrics["time_saturated_s"] > 0
+    res = SimResult.load_npz(tmp_path / "B_impedance_force.npz")
+    assert res.tensions.shape == (51, 6) and res.meta["f_max"] == [2.0] * 6
+    assert metrics["peak_tension_N"] == np.max(res.tensions)
+    head = (tmp_path / "B_impedance_force.csv").read_text().splitlines()[0]
+    assert "f_6 [N]" in head and "tau_c_phi_2 [N m]" in head
