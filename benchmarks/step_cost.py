@@ -74,14 +74,17 @@ def run(exe: Path, lib: Path, h: float, steps: int, per_log: int, tmp: Path, tag
     return callgrind_profile(out)
 
 
-def library(model, case: str, ctrl: str, newton_iters: int | None):  # noqa: ANN001
-    """What ``contirobot build`` compiles for the case, with other Newton iterations."""
+def library(model, case: str, ctrl: str, newton_iters: int | None,  # noqa: ANN001
+            method: str | None = None):
+    """What ``contirobot build`` compiles for the case, with another integrator."""
     from contirobot_casadi import embedded
     from contirobot_casadi.experiments import setup
 
-    if newton_iters is None:
+    if newton_iters is None and method is None:
         return embedded.library_code(model, controller=ctrl, experiment=case)
-    exp, loop, options, _ = setup(case, ctrl, model=model, newton_iters=newton_iters)
+    over = {k: v for k, v in (("newton_iters", newton_iters), ("method", method)) if v}
+    exp, loop, options, _ = setup(case, ctrl, model=model, **over)
+    newton_iters = options.newton_iters
     return embedded.generate("contirobot", loop=loop, model=model, method=options.method,
                              newton_iters=newton_iters,
                              controllers=embedded.default_controllers(model),
@@ -96,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", default="BA")
     ap.add_argument("--newton-iters", type=int, default=None,
                     help="Newton iterations per stage (default: the experiment's)")
+    ap.add_argument("--method", default=None, help="integrator (default: the experiment's)")
     args = ap.parse_args(argv)
     import contirobot_casadi
     from contirobot_casadi import codegen, embedded
@@ -120,12 +124,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"forward_dynamics: {incl[f] / calls[f]:.0f} Ir per call")
     for case in args.cases:
         ctrl, h, per_log = CASES[case]
-        lib = codegen.build(library(model, case, ctrl, args.newton_iters)).library
+        lib = codegen.build(library(model, case, ctrl, args.newton_iters, args.method)).library
         n = args.steps - args.steps % per_log
         a = run(exe, lib, h, n, per_log, tmp, f"{case}1")
         b = run(exe, lib, h, 2 * n, per_log, tmp, f"{case}2")
         iters = args.newton_iters or "default"
-        print(f"\n{case} {ctrl}, h = {h:g} s, newton_iters = {iters}, {n} steps "
+        print(f"\n{case} {ctrl}, {args.method or 'default method'}, h = {h:g} s, "
+              f"newton_iters = {iters}, {n} steps "
               f"(difference of {2 * n} and {n})")
         print(f"{'function':44s} {'calls/step':>10s} {'Ir/call':>9s} {'Ir/step':>9s}")
         rows = []

@@ -212,7 +212,8 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
     t, prm, h = ca.MX.sym("t"), ca.MX.sym("P", fns["rhs"].sparsity_in(3)), ca.MX.sym("h")
     out: dict[str, ca.Function] = {}
     if sampled:
-        plant = step_function(fns["plant"], method, newton_iters, "plant_hold")
+        plant = step_function(fns["plant"], method, newton_iters, "plant_hold",
+                              implicit=fns["plant_implicit"])
         sp, tau = ca.MX.sym("s_plant", 2 * nq), ca.MX.sym("tau", nq)
         nxt = plant(ca.vertcat(t, sp), tau, prm, h)
         out["plant_step"] = ca.Function("plant_step", [t, sp, tau, prm, h], [nxt[0], nxt[1:]],
@@ -221,7 +222,7 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
         out["loop_control"] = fns["control"]  # generated under the name of its key
     else:
         s = ca.MX.sym("s", ns)
-        step = step_function(fns["rhs"], method, newton_iters)
+        step = step_function(fns["rhs"], method, newton_iters, implicit=fns["implicit"])
         nxt = step(ca.vertcat(t, s), ca.MX(0.0), prm, h)
         out["loop_step"] = ca.Function("loop_step", [t, s, prm, h], [nxt[0], nxt[1:]],
                                        ["t", "s", "P", "h"], ["t_next", "s_next"])

@@ -44,7 +44,7 @@ _SDIRK3_A = ((_G, 0.0, 0.0),
 _SDIRK3_C = (_G, (1 + _G) / 2, 1.0)
 
 #: Integrators by name, with their order.
-METHODS = {"rk4": 4, "sdirk3": 3, "euler": 1}
+METHODS = {"rk4": 4, "sdirk3": 3, "sdirk3_id": 3, "euler": 1}
 
 
 def _check(method: str) -> None:
@@ -53,7 +53,7 @@ def _check(method: str) -> None:
 
 
 def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 2,
-                  name: str = "step") -> ca.Function:
+                  name: str = "step", implicit: ca.Function | None = None) -> ca.Function:
     """One fixed step of ``method`` for ``rhs(t, s, u, P)``.
 
     Parameters
@@ -64,6 +64,10 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
         One of :data:`METHODS`.
     newton_iters : int
         Simplified-Newton iterations per implicit stage (>= 1).
+    implicit : casadi.Function, optional
+        ``(t, s, u, P, a) -> [M a + bias - tau; zdot]``, the second-order form of
+        ``rhs`` for ``s = [q; qd; z]`` and an acceleration ``a`` (n_q,): required by
+        ``sdirk3_id`` (:func:`contirobot_casadi.loop.build_loop` makes it).
 
     Returns
     -------
@@ -83,7 +87,11 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
     def f(ti: ca.MX, si: ca.MX) -> ca.MX:
         return rhs(ti, si, u, prm)
 
-    if method == "rk4":
+    if method == "sdirk3_id":
+        if implicit is None:
+            raise ValueError("method 'sdirk3_id' needs the loop's implicit function")
+        s_next = _sdirk_second_order(implicit, t, s, u, prm, h, newton_iters)
+    elif method == "rk4":
         k1 = f(t, s)
         k2 = f(t + h / 2, s + h / 2 * k1)
         k3 = f(t + h / 2, s + h / 2 * k2)
@@ -131,6 +139,78 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
     t_next = (ca.floor(t / h + 0.5) + 1) * h
     return ca.Function(name, [ts, u, prm, h], [ca.vertcat(t_next, s_next)],
                        ["ts", "u", "P", "h"], ["ts_next"])
+
+
+def _sdirk_second_order(implicit: ca.Function, t: ca.MX, s: ca.MX, u: ca.MX, prm: ca.MX,
+                        h: ca.MX, newton_iters: int) -> ca.MX:
+    """The SDIRK3 step solved for each stage's acceleration and controller state.
+
+    A stage ``y = base + h gamma f(y)`` of ``s = [q; v; z]`` is, exactly,
+    ``v = v_b + h gamma a``, ``q = q_b + h gamma v`` and the ``n_q + n_z`` equations
+    ``R(a, z) = [M(q) a + bias(q, v) - tau(q, v, z); z - z_b - h gamma zdot(q, v, z)] = 0``.
+    Simplified Newton on ``R`` with ``W = dR/d(a, z)`` once per step, at the first stage's
+    predictor (``a = 0``): its dynamics block is ``M + h gamma dF/dv + (h gamma)^2 dF/dq``
+    with ``F = M a + bias - tau`` (forward directional derivatives of the inverse
+    dynamics, never through ``M^-1``).
+    """
+    nq = implicit.size1_in(4)
+    ns = s.size1()
+    nz = ns - 2 * nq
+    gamma = _G
+    t_s, s_s = ca.SX.sym("t"), ca.SX.sym("s", ns)
+    u_s, p_s = ca.SX.sym("u", implicit.sparsity_in(2)), ca.SX.sym("P", implicit.sparsity_in(3))
+    hg_s, a_s, z_s = ca.SX.sym("hg"), ca.SX.sym("a", nq), ca.SX.sym("z", nz)
+
+    def residual(ti, base, a, z, hg, ui, pi):  # noqa: ANN001, ANN202 - SX or MX alike
+        bq, bv, bz = base[:nq], base[nq:2 * nq], base[2 * nq:]
+        v = bv + hg * a
+        out = implicit(ti, ca.vertcat(bq + hg * v, v, z), ui, pi, a)
+        return ca.vertcat(out[:nq], z - bz - hg * out[nq:])
+
+    x_s = ca.vertcat(a_s, z_s)
+    r_s = residual(t_s, s_s, a_s, z_s, hg_s, u_s, p_s)
+    ins = [t_s, s_s, u_s, p_s, hg_s]
+    newton = _cheaper([ca.Function("rhs_newton_id", ins, ca.cse(ca.substitute(
+        [r_s, householder_inverse(w_s)], [a_s, z_s], [ca.DM.zeros(nq), s_s[2 * nq:]])),
+        ["t", "s", "u", "P", "hg"], ["r", "w_inv"]) for w_s in _jacobians(r_s, x_s)])
+    hg = h * gamma
+    r_first, w_inv = newton(t + _SDIRK3_C[0] * h, s, u, prm, hg)
+    ks: list[ca.MX] = []
+    for i, row in enumerate(_SDIRK3_A):
+        base = s
+        for j in range(i):
+            base = base + h * row[j] * ks[j]
+        bv, bz = base[nq:2 * nq], base[2 * nq:]
+        ti = t + _SDIRK3_C[i] * h
+        # Predictor a = 0 (W's point at the first stage), z its explicit part.  The
+        # previous stage's acceleration was tried: worse after one iteration in A.
+        a, z = ca.MX.zeros(nq), bz
+        for it in range(newton_iters):
+            r = r_first if (i == 0 and it == 0) else residual(ti, base, a, z, hg, u, prm)
+            dx = ca.mtimes(w_inv, r)
+            a, z = a - dx[:nq], z - dx[nq:]
+        v = bv + hg * a
+        ks.append(ca.vertcat(v, a, (z - bz) / hg))
+    s_next = s
+    for bj, kj in zip(_SDIRK3_A[-1], ks):  # stiffly accurate: b = last row of A
+        s_next = s_next + h * bj * kj
+    return s_next
+
+
+def _jacobians(expr: ca.SX, x: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """``d expr / dx`` by forward and by reverse mode (SX, the same values)."""
+    eye = ca.SX.eye(x.numel())
+    return ca.jtimes(expr, x, eye), ca.jtimes(expr, x, eye, True).T
+
+
+def _cheaper(candidates: list[ca.Function]) -> ca.Function:
+    """The candidate with the fewest SX instructions.
+
+    Which AD mode gives the shorter code depends on the controller: reverse mode is
+    8 % shorter for B impedance_force's Newton function, forward mode 15 % shorter
+    for B admittance's (BENCHMARKS.md, "Where the step's time goes").
+    """
+    return min(candidates, key=lambda f: f.n_instructions())
 
 
 def householder_inverse(a: ca.SX) -> ca.SX:

@@ -80,8 +80,12 @@ class ClosedLoop:
     functions : Mapping[str, casadi.Function]
         ``rhs(t, s, u, P)`` (continuous closed loop, ``u`` an unused scalar),
         ``plant(t, s_plant, tau, P)``, ``control(t, s, P) -> (tau, zdot)`` and
-        ``outputs(t, s, P) -> (x, x_d, f_ext, tau)``.  ``s = [xi; xid; z]`` and ``tau``
-        is the generalised force of ``xi`` (:meth:`to_paper` maps it to ``q``).
+        ``outputs(t, s, P) -> (x, x_d, f_ext, tau)``; ``implicit(t, s, u, P, a)`` and
+        ``plant_implicit(t, s_plant, tau, P, a)``, the second-order form of ``rhs`` and
+        ``plant`` for an acceleration ``a``: ``[M a + bias - tau; zdot]``, zero in its
+        first ``n_q`` rows where ``a`` is the forward dynamics' acceleration (``zdot``
+        only in ``implicit``).  ``s = [xi; xid; z]`` and ``tau`` is the generalised force
+        of ``xi`` (:meth:`to_paper` maps it to ``q``).
     """
 
     model: Model
@@ -246,6 +250,10 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
                          f"derivatives for {nz} states")
     fd = model.functions["forward_dynamics_xi"]
     xidd = fd(xi, xid, tau, f_ext, p)
+    # The same loop in second-order (inverse-dynamics) form, for implicit steps that solve
+    # for the acceleration a without M^-1 (integrators, "sdirk3_id"): r = M a + bias - tau.
+    acc = ca.SX.sym("a", nq)
+    idyn = model.functions["inverse_dynamics_xi"]
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
@@ -254,6 +262,7 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     x_p = f_fun(sp[:nq], p)
     f_p = environment.force(x_p, t, env_p)
     qdd_p = fd(sp[:nq], sp[nq:], tau_in, f_p, p)
+    r_p = idyn(sp[:nq], sp[nq:], acc, f_p, p) - tau_in
     def fn(name, ins, outs, names_in, names_out):  # noqa: ANN001
         # cse merges what the controller and the dynamics both compute (G, J, M):
         # a quarter to a half fewer instructions.
@@ -264,6 +273,11 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
                   ["t", "s", "u", "P"], ["sdot"]),
         "plant": fn("plant", [t, sp, tau_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
                     ["t", "s", "u", "P"], ["sdot"]),
+        "implicit": fn("implicit", [t, s, empty, prm, acc],
+                       [ca.vertcat(idyn(xi, xid, acc, f_ext, p) - tau, zdot)],
+                       ["t", "s", "u", "P", "a"], ["r"]),
+        "plant_implicit": fn("plant_implicit", [t, sp, tau_in, prm, acc], [r_p],
+                             ["t", "s", "u", "P", "a"], ["r"]),
         "control": fn("control", [t, s, prm], [tau, zdot], ["t", "s", "P"], ["tau", "zdot"]),
         "outputs": fn("outputs", [t, s, prm], [x, x_d, f_ext, tau], ["t", "s", "P"],
                       ["x", "x_d", "f_ext", "tau"]),

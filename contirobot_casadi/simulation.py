@@ -49,7 +49,9 @@ class SimOptions:
     dt : float
         Integrator step [s].
     method : str
-        ``"sdirk3"`` (default, L-stable), ``"rk4"`` or ``"euler"``.
+        ``"sdirk3"`` (default, L-stable), ``"sdirk3_id"`` (the same method solved in
+        the second-order, inverse-dynamics form: integrators.step_function), ``"rk4"``
+        or ``"euler"``.
     newton_iters : int
         Newton iterations per implicit stage.
     log_dt : float
@@ -178,11 +180,13 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
     h = ca.MX.sym("h")
     ts = ca.MX.sym("ts", ns + 1)
     if options.control_rate is None:
-        step = step_function(fns["rhs"], options.method, options.newton_iters)
+        step = step_function(fns["rhs"], options.method, options.newton_iters,
+                             implicit=fns["implicit"])
         tick = step(ts, ca.MX(0.0), prm, h)
     else:
         plant = multistep(step_function(fns["plant"], options.method, options.newton_iters,
-                                        "plant_step"), options.substeps, "plant_hold")
+                                        "plant_step", implicit=fns["plant_implicit"]),
+                          options.substeps, "plant_hold")
         tau, zdot = fns["control"](ts[0], ts[1:], prm)
         plant_ts = plant(ts[:1 + 2 * nq], tau, prm, h)
         tick = ca.vertcat(plant_ts, ts[1 + 2 * nq:] + options.substeps * h * zdot)

@@ -18,7 +18,7 @@ def _run(step, s0, h, n):
     return ts
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+@pytest.mark.parametrize("method", sorted(set(METHODS) - {"sdirk3_id"}))  # needs `implicit`
 def test_order_of_accuracy(method):
     # s' = lam (s - cos t) - sin t has the solution s = cos t for s(0) = 1.
     step = step_function(_scalar_rhs(-2.0), method, newton_iters=1)  # linear: Newton is exact
@@ -65,6 +65,53 @@ def test_bad_arguments():
         step_function(rhs, "sdirk3", 0)
     with pytest.raises(ValueError, match="n_steps must be an integer >= 1"):
         multistep(step_function(rhs), 0)
+    with pytest.raises(ValueError, match="'sdirk3_id' needs the loop's implicit function"):
+        step_function(rhs, "sdirk3_id")
+
+
+def _mechanical(linear: bool = False):
+    """A 2-dof mechanical loop with a controller state, as rhs and in second-order form.
+
+    ``M(q) a + D v + K q + k3 q^3 = tau = -kz z + sin t``, ``zdot = q_1 - 3 z``, with
+    ``M(q) = [[2 + cos q_2, 0.3], [0.3, 1]]`` (constant when ``linear``).
+    """
+    t, s, u, p = ca.SX.sym("t"), ca.SX.sym("s", 5), ca.SX.sym("u"), ca.SX.sym("P")
+    a = ca.SX.sym("a", 2)
+    q, v, z = s[:2], s[2:4], s[4]
+    m = ca.vertcat(ca.horzcat(2 + (0 if linear else ca.cos(q[1])), 0.3), ca.horzcat(0.3, 1.0))
+    d = ca.DM([[30.0, -5.0], [-5.0, 8.0]])
+    k = ca.DM([[4e3, 0.0], [0.0, 900.0]])
+    force = ca.mtimes(d, v) + ca.mtimes(k, q) + (0 if linear else 50 * q ** 3)
+    tau = ca.vertcat(-40 * z + ca.sin(t), ca.cos(2 * t))
+    zdot = q[0] - 3 * z
+    rhs = ca.Function("rhs", [t, s, u, p], [ca.vertcat(v, ca.solve(m, tau - force), zdot)])
+    implicit = ca.Function("implicit", [t, s, u, p, a],
+                           [ca.vertcat(ca.mtimes(m, a) + force - tau, zdot)])
+    return rhs, implicit
+
+
+@pytest.mark.parametrize("h", [1e-3, 2e-2])
+def test_second_order_form_solves_the_same_stages(h):
+    # Converged, the second-order form's stages are those of sdirk3 on the first-order rhs
+    # (a different unknown, residual and Newton matrix for the same stage equations).
+    rhs, implicit = _mechanical()
+    ts0 = np.array([0.2, 0.3, -0.5, 2.0, -4.0, 0.1])
+    first = np.array(step_function(rhs, "sdirk3", 12)(ts0, 0.0, 0.0, h)).ravel()
+    second = np.array(step_function(rhs, "sdirk3_id", 12, implicit=implicit)(
+        ts0, 0.0, 0.0, h)).ravel()
+    assert np.allclose(first, second, rtol=1e-12, atol=1e-12), first - second
+
+
+def test_second_order_form_one_iteration_exact_when_linear():
+    # With M constant and the loop linear in (q, v, z), R(a, z) is affine and W its exact
+    # derivative: one Newton iteration solves each stage.
+    rhs, implicit = _mechanical(linear=True)
+    ts0 = np.array([0.2, 0.3, -0.5, 2.0, -4.0, 0.1])
+    for h in (1e-3, 0.05):
+        one = np.array(step_function(rhs, "sdirk3_id", 1, implicit=implicit)(
+            ts0, 0.0, 0.0, h)).ravel()
+        ref = np.array(step_function(rhs, "sdirk3", 1)(ts0, 0.0, 0.0, h)).ravel()
+        assert np.allclose(one, ref, rtol=1e-11, atol=1e-12), (h, one - ref)
 
 
 def _linear_rhs(h_stiff):
