@@ -24,6 +24,17 @@ CVODES_TOL = {"A": 1e-3, "B": 1e-3}   # the loosest decade that reaches ACCURACY
 SOLVE_IVP_TOL = {"A": 1e-2, "B": 1e-2}  # likewise (rtol; atol = rtol / 100)
 RUNS = {"A": "compliance", "B": "impedance_force"}
 LOG_DT = {"A": 0.1, "B": 0.02}
+#: Sampled-data control at 1 kHz (test_bench_sampled.py): the controllers run, the
+#: simulated time [s], our settings and the CVODES tolerances timed (each must reach
+#: ACCURACY, asserted there).  B: both controllers over the whole run.  A: compliance only,
+#: over its first 40 s (the path meets the walls at ~25 s): a tight per-tick reference costs
+#: ~15 ms a tick on this machine, ~10 min for A's 100 s per controller.
+SAMPLED = {"A": {"controllers": ("compliance",), "duration": 40.0,
+                 "ours": {"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
+                 "cvodes_tol": (1e-3, 1e-5)},
+           "B": {"controllers": ("impedance_force", "admittance"), "duration": 20.0,
+                 "ours": {"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
+                 "cvodes_tol": (1e-3, 1e-5)}}
 
 
 def c_ns_per_call(exe, library, function, calls=200000, prefix="contirobot"):

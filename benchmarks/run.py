@@ -119,9 +119,11 @@ def report(data: dict) -> str:
         ours = find(experiment=exp, method="ours_sdirk3")
         if not ours:
             continue
-        for meth in ("ours_sdirk3", "cvodes", "cvodes_jit", "solve_ivp_BDF", "solve_ivp_Radau",
-                     "solve_ivp_LSODA", "python_loop_sdirk3"):
+        for meth in ("ours_sdirk3", "ours_sdirk3_id", "cvodes", "cvodes_jit", "solve_ivp_BDF",
+                     "solve_ivp_Radau", "solve_ivp_LSODA", "python_loop_sdirk3"):
             b = find(experiment=exp, method=meth)
+            if b and b["extra_info"].get("sampled"):
+                continue
             if not b:
                 continue
             e = b["extra_info"]
@@ -129,6 +131,8 @@ def report(data: dict) -> str:
             lines.append(f"| {exp} | {meth} | {sett} | {e['tip_error_m']:.1e} m | "
                          f"{_ms(b['stats']['median'])} | "
                          f"{b['stats']['median'] / ours['stats']['median']:.1f}× |")
+    # 3b. sampled-data control
+    lines += sampled_table(bench)
     # 4. build
     fresh, cached = find(kind="fresh"), find(kind="cached")
     if fresh and cached:
@@ -141,6 +145,36 @@ def report(data: dict) -> str:
     lines += [part for f in HAND_SECTIONS if f.exists() for part in ("", f.read_text().strip())]
     lines += ["", "## Notes", "", NOTES]
     return "\n".join(lines) + "\n"
+
+
+def sampled_table(bench: list) -> list[str]:
+    """Target 3: our sampled-data loop against CVODES restarted at every control tick."""
+    rows = [b for b in bench if b["extra_info"].get("sampled")]
+    if not rows:
+        return []
+    lines = ["", "## 3b. Sampled-data control at 1 kHz (zero-order hold), 1e-4 m tip accuracy",
+             "", "`benchmarks/test_bench_sampled.py` (`-m slow`). The controller runs every "
+             "1 ms, its torque held and its state advanced by forward Euler at the ticks. "
+             "CVODES with `jit` is restarted at every tick (a discrete controller with a "
+             "variable-step solver); accuracy: max tip error against the same sampled-data "
+             "loop with CVODES at 1e-9, asserted by each benchmark. Ratio: the row's median "
+             "over ours (CVODES is timed at two tolerance decades: a restarted CVODES is "
+             "not faster at the looser one).", "",
+             "| experiment | controller | method | settings | tip error | median | "
+             "ratio to ours |", "|---|---|---|---|---|---|---|"]
+    keys = sorted({(b["extra_info"]["experiment"], b["extra_info"]["controller"]) for b in rows})
+    for exp, ctrl in keys:
+        mine = [b for b in rows if b["extra_info"]["experiment"] == exp
+                and b["extra_info"]["controller"] == ctrl]
+        ours = next((b for b in mine if b["extra_info"]["method"].startswith("ours")), None)
+        for b in sorted(mine, key=lambda b: (not b["extra_info"]["method"].startswith("ours"),
+                                             b["extra_info"].get("tol", 0))):
+            e = b["extra_info"]
+            sett = ", ".join(f"{k} = {e[k]}" for k in ("dt", "newton_iters", "tol") if k in e)
+            ratio = (f"{b['stats']['median'] / ours['stats']['median']:.1f}×" if ours else "")
+            lines.append(f"| {exp} | {ctrl} | {e['method']} | {sett} | "
+                         f"{e['tip_error_m']:.1e} m | {_ms(b['stats']['median'])} | {ratio} |")
+    return lines
 
 
 NOTES = """- **Forward dynamics in C (target 1.5 µs).** callgrind on the C loop counts about 17k

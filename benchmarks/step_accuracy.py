@@ -1,6 +1,7 @@
 """Accuracy checks behind BENCHMARKS.md "Where the step's time goes".
 
     python benchmarks/step_accuracy.py runs [only=A|B] [KEY=VALUE ...]   e.g. newton_iters=1
+                                                                          method=sdirk3_id
     python benchmarks/step_accuracy.py inverse
 
 ``runs``: every paper run (experiments.PAPER_RUNS; ``only=A``: experiment A's) with
@@ -92,6 +93,6 @@ if __name__ == "__main__":
         kw: dict = {}
         for arg in sys.argv[2:]:
             k, v = arg.split("=", 1)
-            kw[k] = v if k == "only" else int(v) if v.isdigit() else float(v)
+            kw[k] = v if k in ("only", "method") else int(v) if v.isdigit() else float(v)
         only = kw.pop("only", None)
         runs(kw, only)

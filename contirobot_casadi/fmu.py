@@ -162,6 +162,25 @@ def disturbed_rhs(loop: ClosedLoop) -> ca.Function:
                        ["t", "s", "u", "P"], ["sdot"])
 
 
+def disturbed_implicit(loop: ClosedLoop) -> ca.Function:
+    """:func:`disturbed_rhs` in second-order form, for ``sdirk3_id``.
+
+    ``implicit_dist(t, s, f_dist, P, a) -> [M a + bias - tau; zdot]`` with the tip loaded
+    as in :func:`disturbed_rhs` (``loop.functions["implicit"]`` with ``f_dist``).
+    """
+    model, fns = loop.model, loop.functions
+    nq, nx = model.nq, model.nx
+    t, s, a = ca.SX.sym("t"), ca.SX.sym("s", loop.ns), ca.SX.sym("a", nq)
+    f_dist = ca.SX.sym("f_dist", 3)
+    prm = ca.SX.sym("P", fns["rhs"].sparsity_in(3))
+    tau, zdot = fns["control"](t, s, prm)
+    f_net = fns["outputs"](t, s, prm)[2] - ca.vertcat(ca.SX.zeros(nx - 3), f_dist)
+    r = model.functions["inverse_dynamics_xi"](s[:nq], s[nq:2 * nq], a, f_net,
+                                               prm[:model.np]) - tau
+    return ca.Function("implicit_dist", [t, s, f_dist, prm, a], [ca.cse(ca.vertcat(r, zdot))],
+                       ["t", "s", "u", "P", "a"], ["r"])
+
+
 def disturbed_step(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int = 2
                    ) -> ca.Function:
     """``loop_step(t, s, f_dist, P, h) -> s_next``: one fixed step of :func:`disturbed_rhs`.
@@ -170,7 +189,8 @@ def disturbed_step(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
     the one :func:`~contirobot_casadi.simulation.simulate` runs; ``f_dist`` is
     held over the step.
     """
-    step = step_function(disturbed_rhs(loop), method, newton_iters, "step_dist")
+    step = step_function(disturbed_rhs(loop), method, newton_iters, "step_dist",
+                         implicit=disturbed_implicit(loop) if method == "sdirk3_id" else None)
     t, s = ca.MX.sym("t"), ca.MX.sym("s", loop.ns)
     f_dist, prm, h = ca.MX.sym("f_dist", 3), ca.MX.sym("P", loop.param_vector().size), \
         ca.MX.sym("h")
