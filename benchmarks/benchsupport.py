@@ -26,13 +26,10 @@ RUNS = {"A": "compliance", "B": "impedance_force"}
 LOG_DT = {"A": 0.1, "B": 0.02}
 #: Sampled-data control at 1 kHz (test_bench_sampled.py): the controllers run, the
 #: simulated time [s], our settings and the CVODES tolerances timed (each must reach
-#: ACCURACY, asserted there).  B: both controllers over the whole run.  A: compliance only,
-#: over its first 40 s (the path meets the walls at ~25 s): a tight per-tick reference costs
-#: ~15 ms a tick on this machine, ~10 min for A's 100 s per controller.
-SAMPLED = {"A": {"controllers": ("compliance",), "duration": 40.0,
-                 "ours": {"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
-                 "cvodes_tol": (1e-3, 1e-5)},
-           "B": {"controllers": ("impedance_force", "admittance"), "duration": 20.0,
+#: ACCURACY, asserted there).  B only: A's compliance loop has a mode at ~3.6e4 1/s
+#: (docs/MODEL.md), far beyond what a 1 kHz zero-order hold keeps stable (lambda T = 36),
+#: and diverges within its first 0.1 s whatever integrates the plant.
+SAMPLED = {"B": {"controllers": ("impedance_force", "admittance"), "duration": 20.0,
                  "ours": {"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
                  "cvodes_tol": (1e-3, 1e-5)}}
 

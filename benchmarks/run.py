@@ -119,7 +119,7 @@ def report(data: dict) -> str:
         ours = find(experiment=exp, method="ours_sdirk3")
         if not ours:
             continue
-        for meth in ("ours_sdirk3", "ours_sdirk3_id", "cvodes", "cvodes_jit", "solve_ivp_BDF",
+        for meth in ("ours_sdirk3", "cvodes", "cvodes_jit", "solve_ivp_BDF",
                      "solve_ivp_Radau", "solve_ivp_LSODA", "python_loop_sdirk3"):
             b = find(experiment=exp, method=meth)
             if b and b["extra_info"].get("sampled"):

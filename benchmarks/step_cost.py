@@ -3,7 +3,7 @@
     python benchmarks/step_cost.py [--out DIR] [--steps N] [--time]
 
 For experiment B (impedance_force, dt = 5e-4 s) and A (compliance, dt = 5e-3 s) at
-their default settings (SDIRK3, 2 Newton iterations per stage), builds the library
+their default settings (the experiments' integrator and Newton iterations), builds the library
 ``contirobot build`` builds (embedded.library_code), compiles ``step_profile.c`` and runs
 it under callgrind for N and 2N steps from the experiment's initial state.  The
 difference of the two runs, divided by N, is the cost per step without start-up; every

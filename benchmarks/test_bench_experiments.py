@@ -15,16 +15,15 @@ def _record(benchmark, scenario, method, err, **info):
     assert err < ACCURACY, f"{method} missed the accuracy: {err:.2e} m"
 
 
-@pytest.mark.parametrize("method", ["sdirk3", "sdirk3_id"])
-def test_ours_compiled_fixed_step(benchmark, scenario, method):
-    opt = SimOptions(method=method, log_dt=scenario.log_dt, chunk=1000, **OURS[scenario.name])
+def test_ours_compiled_fixed_step(benchmark, scenario):
+    # sdirk3, not the experiments' sdirk3_id: at these large steps with one Newton
+    # iteration the second-order form misses 1e-4 m (BENCHMARKS.md, step cost).
+    opt = SimOptions(method="sdirk3", log_dt=scenario.log_dt, chunk=1000, **OURS[scenario.name])
     cl = compile_loop(scenario.loop, opt)
     run = lambda: simulate(cl, scenario.exp.duration, scenario.s0, scenario.params)  # noqa
     res = benchmark(run)
-    err = scenario.tip_error(res.x[:, 3:])
-    print(f"\n{scenario.name} ours_{method} {OURS[scenario.name]}: tip error {err:.2e} m")
-    _record(benchmark, scenario, f"ours_{method}", err, dt=opt.dt,
-            newton_iters=opt.newton_iters)
+    _record(benchmark, scenario, "ours_sdirk3", scenario.tip_error(res.x[:, 3:]),
+            dt=opt.dt, newton_iters=opt.newton_iters)
 
 
 @pytest.mark.parametrize("jit", [False, True], ids=["vm", "jit"])

@@ -22,7 +22,8 @@ from contirobot_casadi.simulation import SimOptions, compile_loop, simulate
 #: Control rate [Hz] and log interval [s] of the benchmark.
 RATE = 1000.0
 LOG_DT = 0.1
-#: CVODES's tolerance for the reference (1e-10 costs twice as much for the same figures).
+#: CVODES's tolerance for the reference: far below the 1e-4 m asserted; at 1e-10 the
+#: reference of B impedance_force alone took 283 s on this machine.
 REFERENCE_TOL = 1e-9
 
 
@@ -121,7 +122,8 @@ def test_sampled_ours(benchmark, exp, ctrl):
     cl = compile_loop(c.loop, opt)
     res = benchmark.pedantic(simulate, (cl, c.duration, c.s0, c.params), rounds=3,
                              iterations=1)
-    _record(benchmark, c, "ours_" + opt.method, c.tip_error(res.x[:, -3:]), **ours)
+    _record(benchmark, c, "ours_" + opt.method, c.tip_error(res.x[:, -3:]), dt=opt.dt,
+            newton_iters=opt.newton_iters)
 
 
 @pytest.mark.slow

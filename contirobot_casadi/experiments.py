@@ -105,7 +105,10 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
                          "impedance": Impedance(Kd=50.0, Dd=150.0, Md=10.0),
                          "position": PositionControl()},
             force_component=3, force_target=None, phases=(50.0,),
-            options=SimOptions(dt=5e-3, method="sdirk3", newton_iters=2, log_dt=0.05),
+            # SDIRK3 on the inverse-dynamics residual with one Newton iteration per stage:
+            # as accurate here as two on the first-order form, at half the cost
+            # (BENCHMARKS.md, "Where the step's time goes").
+            options=SimOptions(dt=5e-3, method="sdirk3_id", newton_iters=1, log_dt=0.05),
             paper={"compliance": {"note": "lower force, no spike; smaller error before 50 s"},
                    "impedance": {"note": "force spike; smaller error after 50 s"}})
     if name == "B":
@@ -122,7 +125,7 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
                                                   inner=Compliance(Kp=1.0, Kv=8.0)),
                          "position": PositionControl()},
             force_component=3, force_target=0.5,
-            options=SimOptions(dt=5e-4, method="sdirk3", newton_iters=2, log_dt=0.01),
+            options=SimOptions(dt=5e-4, method="sdirk3_id", newton_iters=1, log_dt=0.01),
             paper={"impedance_force": {"overshoot_pct": 0.0, "settling_time_s": 1.1244},
                    "admittance": {"overshoot_pct": 5.3, "settling_time_s": 7.2339}})
     raise ValueError(f"unknown experiment {name!r}; choose 'A' or 'B'")
