@@ -26,10 +26,11 @@ RUNS = {"A": "compliance", "B": "impedance_force"}
 LOG_DT = {"A": 0.1, "B": 0.02}
 #: Sampled-data control at 1 kHz (test_bench_sampled.py): the controllers run, the
 #: simulated time [s], our settings and the CVODES tolerances timed (each must reach
-#: ACCURACY, asserted there).  B only: A's compliance loop has a mode at ~3.6e4 1/s
-#: (docs/MODEL.md), far beyond what a 1 kHz zero-order hold keeps stable (lambda T = 36),
-#: and diverges within its first 0.1 s whatever integrates the plant.
-SAMPLED = {"B": {"controllers": ("impedance_force", "admittance"), "duration": 20.0,
+#: ACCURACY, asserted there).  Only B's impedance_force loop stays stable under a 1 kHz
+#: zero-order hold: A's compliance loop has a mode at ~3.6e4 1/s (docs/MODEL.md; lambda T
+#: = 36 at 1 ms) and diverged within 0.1 s, B's admittance loop diverged within 0.1 s in
+#: ours and CVODES at 1e-3 and 1e-5 ended 3.5 and 5 cm from the 1e-9 reference.
+SAMPLED = {"B": {"controllers": ("impedance_force",), "duration": 20.0,
                  "ours": {"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
                  "cvodes_tol": (1e-3, 1e-5)}}
 
