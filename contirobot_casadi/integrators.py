@@ -26,6 +26,16 @@ Methods
     straight-line code from a Householder QR of ``W`` written out in SX
     (:func:`householder_inverse`; the same algorithm as CasADi's run-time
     ``qr`` solver, without its sparse bookkeeping and per-column solves).
+``sdirk3_id``
+    The same SDIRK3, each stage solved for its acceleration ``a`` and controller
+    state on the second-order (inverse-dynamics) residual
+    ``M(q) a + bias(q, v) - tau`` with ``q, v`` following from ``a`` exactly:
+    an ``(n_q + n_z)``-square Newton matrix ``M + h gamma dF/dv + (h gamma)^2 dF/dq``
+    (plus the controller block) instead of the ``(2 n_q + n_z)``-square
+    ``I - h gamma J`` through ``M^-1``.  Needs the loop's ``implicit`` function.
+    Converged, its stages are sdirk3's; one iteration is ~18 % cheaper and, at the
+    experiments' steps, as accurate as two of sdirk3 (BENCHMARKS.md), but less
+    accurate than sdirk3's one iteration at large steps (``dt`` >= 0.02 s here).
 ``euler``
     Implicit (backward) Euler, order 1, L-stable; the same Newton machinery.
 """
@@ -150,8 +160,9 @@ def _sdirk_second_order(implicit: ca.Function, t: ca.MX, s: ca.MX, u: ca.MX, prm
     ``R(a, z) = [M(q) a + bias(q, v) - tau(q, v, z); z - z_b - h gamma zdot(q, v, z)] = 0``.
     Simplified Newton on ``R`` with ``W = dR/d(a, z)`` once per step, at the first stage's
     predictor (``a = 0``): its dynamics block is ``M + h gamma dF/dv + (h gamma)^2 dF/dq``
-    with ``F = M a + bias - tau`` (forward directional derivatives of the inverse
-    dynamics, never through ``M^-1``).
+    with ``F = M a + bias - tau`` (directional derivatives of the inverse dynamics, never
+    through ``M^-1``; forward or reverse mode, whichever gives the shorter code).  The
+    stage slope is ``(v, a, (z - z_b) / (h gamma))``, consistent with the iterate.
     """
     nq = implicit.size1_in(4)
     ns = s.size1()
