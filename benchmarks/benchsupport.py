@@ -31,7 +31,8 @@ LOG_DT = {"A": 0.1, "B": 0.02}
 #: = 36 at 1 ms) and diverged within 0.1 s, B's admittance loop diverged within 0.1 s in
 #: ours and CVODES at 1e-3 and 1e-5 ended 3.5 and 5 cm from the 1e-9 reference.
 SAMPLED = {"B": {"controllers": ("impedance_force",), "duration": 20.0,
-                 "ours": {"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
+                 "ours": ({"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
+                          {"dt": 1e-3, "method": "sdirk3_id", "newton_iters": 1}),
                  "cvodes_tol": (1e-3, 1e-5)}}
 
 

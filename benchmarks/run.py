@@ -166,7 +166,7 @@ def sampled_table(bench: list) -> list[str]:
     for exp, ctrl in keys:
         mine = [b for b in rows if b["extra_info"]["experiment"] == exp
                 and b["extra_info"]["controller"] == ctrl]
-        ours = next((b for b in mine if b["extra_info"]["method"].startswith("ours")), None)
+        ours = next((b for b in mine if b["extra_info"]["method"] == "ours_sdirk3"), None)
         for b in sorted(mine, key=lambda b: (not b["extra_info"]["method"].startswith("ours"),
                                              b["extra_info"].get("tol", 0))):
             e = b["extra_info"]

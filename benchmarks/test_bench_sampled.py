@@ -114,10 +114,11 @@ RUNS = [(e, c) for e in SAMPLED for c in SAMPLED[e]["controllers"]]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("exp,ctrl", RUNS)
-def test_sampled_ours(benchmark, exp, ctrl):
+@pytest.mark.parametrize("exp,ctrl,ours", [(e, c, o) for e, c in RUNS
+                                           for o in SAMPLED[e]["ours"]],
+                         ids=lambda v: v["method"] if isinstance(v, dict) else str(v))
+def test_sampled_ours(benchmark, exp, ctrl, ours):
     c = case(exp, ctrl)
-    ours = SAMPLED[exp]["ours"]
     opt = SimOptions(control_rate=RATE, log_dt=LOG_DT, chunk=c.n_logs, **ours)
     cl = compile_loop(c.loop, opt)
     res = benchmark.pedantic(simulate, (cl, c.duration, c.s0, c.params), rounds=3,
