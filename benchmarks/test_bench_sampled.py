@@ -1,4 +1,4 @@
-"""5. Sampled-data control at 1 kHz (zero-order hold), at 1e-4 m tip accuracy.
+"""3b. Sampled-data control at 1 kHz (zero-order hold), at 1e-4 m tip accuracy.
 
 The digital controller runs at every 1 ms tick: its torque is held over the tick and its
 own state advanced by forward Euler (SimOptions.control_rate; runtime/loop_run.c).  Ours:
