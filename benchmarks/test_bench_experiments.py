@@ -16,6 +16,8 @@ def _record(benchmark, scenario, method, err, **info):
 
 
 def test_ours_compiled_fixed_step(benchmark, scenario):
+    # sdirk3, not the experiments' sdirk3_id: at these large steps with one Newton
+    # iteration the second-order form misses 1e-4 m (BENCHMARKS.md, step cost).
     opt = SimOptions(method="sdirk3", log_dt=scenario.log_dt, chunk=1000, **OURS[scenario.name])
     cl = compile_loop(scenario.loop, opt)
     run = lambda: simulate(cl, scenario.exp.duration, scenario.s0, scenario.params)  # noqa
