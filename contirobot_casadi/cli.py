@@ -28,7 +28,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from . import __version__, codegen, fmu, study, sweep
+from . import __version__, codegen, experiments, fmu, study, sweep
+from .integrators import METHODS
 from .controllers import CONTROLLERS, Controller
 from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
@@ -49,6 +50,14 @@ EXIT_DIVERGED = 3
 EXIT_INTERRUPTED = 130
 
 # ----------------------------------------------------------------------- helpers
+def _experiment_default(option: str) -> str:
+    """The experiments' default of a SimOptions field, as the help text quotes it."""
+    vals = {name: getattr(experiments.experiment(name).options, option) for name in ("A", "B")}
+    if len(set(vals.values())) == 1:
+        return str(vals["A"])
+    return ", ".join(f"{k} {v}" for k, v in vals.items())
+
+
 #: SimOptions fields and the flags that set them (error messages name the flag).
 _OPTION_FLAGS = {"dt": "--dt", "log_dt": "--log-dt", "newton_iters": "--newton-iters",
                  "control_rate": "--control-rate", "method": "--integrator",
@@ -273,7 +282,7 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
                    "two sections, none otherwise: the experiments need two)")
     p.add_argument("--experiment", "-e", choices=["A", "B"], default="B",
                    help="the closed loop's walls, reference and gains (default: %(default)s)")
-    p.add_argument("--integrator", choices=["sdirk3", "rk4", "euler"],
+    p.add_argument("--integrator", choices=sorted(METHODS),
                    help="the loop's integrator (default: the experiment's)")
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
     p.set_defaults(func=cmd_build)
@@ -705,9 +714,12 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
                    "-g Kd=0.2,0.2,0.2,100,0.2,0.2, -g force=0.8, -g inner.Kv=10 (repeatable; "
                    "'contirobot controllers' lists them)")
     p.add_argument("--dt", type=float, help="integrator step [s] (default: the experiment's, A 5e-3, B 5e-4)")
-    p.add_argument("--integrator", choices=["sdirk3", "rk4", "euler"])
+    p.add_argument("--integrator", choices=sorted(METHODS),
+                   help="the loop's integrator (default: the experiment's, "
+                   f"{_experiment_default('method')})")
     p.add_argument("--newton-iters", dest="newton_iters", type=int,
-                   help="Newton iterations per implicit stage, 1 to 20 (default: 2)")
+                   help="Newton iterations per implicit stage, 1 to 20 (default: the "
+                   f"experiment's, {_experiment_default('newton_iters')})")
     p.add_argument("--duration", type=float,
                    help=f"simulated time t_final [s], at least one --log-dt and at most "
                    f"{MAX_STEPS:.0e} steps of --dt (default: A 100, B 20)")

@@ -334,7 +334,10 @@ def test_help_states_the_experiments_defaults():
     assert (a.options.dt, b.options.dt) == (5e-3, 5e-4)
     assert (a.duration, b.duration) == (100.0, 20.0) and "(default: A 100, B 20)" in text
     assert (a.options.log_dt, b.options.log_dt) == (0.05, 0.01) and "A 0.05, B 0.01" in text
-    assert a.options.newton_iters == b.options.newton_iters == 2 and "(default: 2)" in text
+    assert a.options.newton_iters == b.options.newton_iters == 1 \
+        and "(default: the experiment's, 1)" in text
+    assert a.options.method == b.options.method == "sdirk3_id" \
+        and "(default: the experiment's, sdirk3_id)" in text
 
 
 # ----------------------------------------------------------------------- statics
