@@ -403,7 +403,8 @@ class LazyFunctions(Mapping):
         self._groups = dict(groups)
         self._group_of = {name: g for g, (names, _) in self._groups.items() for name in names}
         self._built: dict[str, ca.Function] = {}
-        self._lock = threading.Lock()
+        # Re-entrant: a group may be built from others (statics reads the kinematics).
+        self._lock = threading.RLock()
 
     def __getitem__(self, name: str) -> ca.Function:
         try:

@@ -1,5 +1,6 @@
-"""Configurations the tests sample: random ones plus the awkward ones."""
+"""Configurations the tests sample (random ones plus the awkward ones), and finite differences."""
 import numpy as np
+from tolerances import FD_STEP
 
 
 def random_configs(rng, n_sections, count=6, with_zero=True):
@@ -15,3 +16,13 @@ def random_configs(rng, n_sections, count=6, with_zero=True):
         mixed[0] = 0.0
         qs += [z, tiny, mixed, np.zeros(nq)]
     return qs
+
+
+def central_diff(f, x, h=FD_STEP):
+    """Central differences of ``f`` at ``x`` (n,): ``df/dx`` with the derivative axis last."""
+    cols = []
+    for k in range(x.size):
+        e = np.zeros(x.size)
+        e[k] = h
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
+    return np.stack(cols, axis=-1)

@@ -3,20 +3,11 @@ import math
 
 import numpy as np
 import pytest
-from sampling import random_configs
+from sampling import central_diff, random_configs
 from tolerances import EXACT, FD, FD_STEP, assert_close
 
 from contirobot_casadi import RobotParams, SectionParams, build_model
 from contirobot_casadi.analytic import single_section_fk
-
-
-def central_diff(f, x, h=FD_STEP):
-    cols = []
-    for k in range(x.size):
-        e = np.zeros(x.size)
-        e[k] = h
-        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
-    return np.stack(cols, axis=-1)
 
 
 def test_single_section_closed_form():

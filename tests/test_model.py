@@ -80,6 +80,20 @@ def test_kinematics_energy_and_statics_do_not_wait_for_the_dynamics():
     assert elapsed < 30.0, elapsed
 
 
+def test_a_group_built_from_other_groups_builds_them_first():
+    """Statics reads the kinematics, tendon and energy groups; asking for it first must not
+    wait on itself (a non-re-entrant lock once deadlocked here)."""
+    import threading
+
+    model = build_model(RobotParams.uniform(1))
+    got = []
+    worker = threading.Thread(target=lambda: got.append(model.functions["statics"]), daemon=True)
+    worker.start()
+    worker.join(timeout=120)
+    assert got and got[0].name() == "statics"
+    assert set(model.functions.built_groups()) == {"kinematics", "tendons", "energy", "statics"}
+
+
 def test_function_groups_build_once_under_threads():
     """Many threads asking for one function at once get the same object, built once."""
     from concurrent.futures import ThreadPoolExecutor

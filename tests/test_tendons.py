@@ -12,20 +12,12 @@ import math
 
 import numpy as np
 import pytest
-from tolerances import EXACT, FD, FD_STEP, assert_close
+from sampling import central_diff
+from tolerances import EXACT, FD, assert_close
 
 from contirobot_casadi import RobotParams, SectionParams, build_model
 from contirobot_casadi.parameters import TendonParams
 from contirobot_casadi.robot_files import load_robot
-
-
-def central_diff(f, x, h=FD_STEP):
-    cols = []
-    for k in range(x.size):
-        e = np.zeros(x.size)
-        e[k] = h
-        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
-    return np.stack(cols, axis=-1)
 
 
 def arc_form(length, r, theta, big_phi, a):
