@@ -66,7 +66,8 @@ def test_kinematics_energy_and_statics_do_not_wait_for_the_dynamics():
     import time
 
     start = time.perf_counter()
-    model = build_model(RobotParams.uniform(20))
+    # No gravity: a metre of the default section finds no equilibrium under its own weight.
+    model = build_model(RobotParams.uniform(20, gravity=(0.0, 0.0, 0.0)))
     q = np.tile([0.1, 0.3], 20)
     x = model.fk(q)
     model.potential_energy(q)
