@@ -484,7 +484,7 @@ def cmd_statics(args: argparse.Namespace) -> int:
         tensions = [0.0] * robot.n_tendons
     force = _vector("--tip-force", args.tip_force, 3)
     moment = _vector("--tip-moment", args.tip_moment, 3)
-    model = build_model(robot, subdivisions=k) if k != 1 else build_model(robot)
+    model = build_model(robot, subdivisions=k)
     q0 = _vector("--q0", args.q0, model.nq)
     try:
         sol = solve_statics(model, tensions, force or (0.0, 0.0, 0.0),

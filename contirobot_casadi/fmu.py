@@ -802,15 +802,12 @@ def _export_me(path: Path, ident: str, exp, loop: ClosedLoop,  # noqa: ANN001
 
 # --------------------------------------------------------------------------- CLI
 def cmd_export_fmu(args: argparse.Namespace) -> int:
-    from .cli import _use_cache  # the command line's --cache, as its other commands have it
+    # the command line's --cache and --robot, as its other commands have them
+    from .cli import _load_robot, _use_cache
 
     _use_cache(args)
-    robot = None
-    if args.robot is not None:
-        from .robot_files import load_robot
-
-        robot = load_robot(args.robot)
-    path = export_fmu(args.out, args.experiment, args.controller, robot=robot, kind=args.kind,
+    path = export_fmu(args.out, args.experiment, args.controller, robot=_load_robot(args),
+                      kind=args.kind,
                       method=args.integrator, step_size=args.step_size, announce=True)
     print(f"wrote {path} (FMI {'2.0 co-simulation' if args.kind == 'cs' else '3.0 model exchange'})")
     return 0

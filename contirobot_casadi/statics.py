@@ -227,29 +227,11 @@ def statics_functions(model) -> dict[str, ca.Function]:  # noqa: ANN001 - Model
     failure: accept ``q`` where ``max |residual| <= RESIDUAL_TOLERANCE * scale``.
     ``statics_residual(q, f_tendon, F_tip, M_tip, p) -> (residual, scale)`` is the
     balance at any ``q``.  Built from the model's ``potential_energy_xi``, ``tendon_lengths_xi``,
-    ``fk_xi``, ``xi_from_q`` and ``q_from_xi`` only (not the dynamics).
+    ``fk_xi``, ``xi_from_q`` and ``q_from_xi`` only (not the dynamics).  The model's
+    ``statics`` function group calls this once; use ``model.functions["statics"]``.
     """
-    st = _for(model)
+    st = _Statics(model)
     return {"statics": st.statics, "statics_residual": st.residual}
-
-
-def _for(model) -> _Statics:  # noqa: ANN001 - Model
-    """The model's statics, built once per model (kept in the instance's __dict__)."""
-    cache = model.__dict__.get("_statics")
-    if cache is None:
-        cache = _Statics(model)
-        object.__setattr__(model, "_statics", cache)
-    return cache
-
-
-def _statics_functions(model) -> tuple[ca.Function, ca.Function]:  # noqa: ANN001 - Model
-    """The model's own ``statics`` and ``statics_residual`` (a compiled model's library has
-    them), else built here."""
-    fns = model.functions
-    if "statics" in fns and "statics_residual" in fns:
-        return fns["statics"], fns["statics_residual"]
-    st = _for(model)
-    return st.statics, st.residual
 
 
 def _converged(norm: float, scale: float) -> bool:
@@ -300,7 +282,7 @@ def solve_statics(model, tensions: Sequence[float],  # noqa: ANN001 - Model
     """
     from .model import as_vector
 
-    fun, residual_at = _statics_functions(model)
+    fun, residual_at = model.functions["statics"], model.functions["statics_residual"]
     nq, nt, n_p = fun.size1_in(3), fun.size1_in(0), fun.size1_in(4)
     f = as_vector("tensions", tensions, nt)
     _check_tensions(model, f)
