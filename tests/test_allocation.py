@@ -10,7 +10,8 @@ import types
 import casadi as ca
 import numpy as np
 import pytest
-from tolerances import EXACT, FD, FD_STEP, assert_close
+from sampling import central_diff
+from tolerances import EXACT, FD, assert_close
 
 from contirobot_casadi import build_model
 from contirobot_casadi.allocation import (DEFAULT_PRETENSION, TensionAllocation, n_tendons,
@@ -22,16 +23,15 @@ from contirobot_casadi.robot_files import load_robot
 
 
 def fd_matrix(model, xi):
-    """``B = -(dL/dxi)^T`` by central differences of the tendon lengths."""
+    """``B = -(dL/dxi)^T`` (nq, nt) by central differences of the tendon lengths."""
     lengths = model.functions["tendon_lengths_xi"]
-    cols = []
-    for k in range(model.nq):
-        e = np.zeros(model.nq)
-        e[k] = FD_STEP
-        up = np.array(lengths(xi + e, model.p)).ravel()
-        down = np.array(lengths(xi - e, model.p)).ravel()
-        cols.append(-(up - down) / (2 * FD_STEP))
-    return np.array(cols)  # row k: -dL/dxi_k, i.e. B (nq, nt)
+    return -central_diff(lambda x: np.array(lengths(x, model.p)).ravel(), xi).T
+
+
+def random_command(model, rng, scale=1.0):
+    """A random pose's ``B`` (by finite differences) and a random command ``tau`` for it."""
+    xi = rng.normal(size=model.nq) * 0.6
+    return fd_matrix(model, xi), rng.normal(size=model.nq) * 0.02 * scale
 
 
 def law_of(model):
@@ -72,9 +72,7 @@ def test_unbounded_is_the_pseudo_inverse(law, rng):
     model = default_model()
     nt = n_tendons(model)
     for _ in range(20):
-        xi = rng.normal(size=model.nq) * 0.6
-        b = fd_matrix(model, xi)
-        tau = rng.normal(size=model.nq) * 0.02
+        b, tau = random_command(model, rng)
         f_alloc, f = law(b, tau, -np.inf * np.ones(nt), np.inf * np.ones(nt))
         assert_close(b @ f, tau, EXACT, "B f = tau")
         assert_close(f, np.linalg.lstsq(b, tau, rcond=None)[0], EXACT, "f = lstsq")
@@ -87,9 +85,7 @@ def test_inactive_bounds_keep_the_minimum_norm_solution(law, rng):
     model = default_model()
     nt = n_tendons(model)
     for _ in range(20):
-        xi = rng.normal(size=model.nq) * 0.6
-        b = fd_matrix(model, xi)
-        tau = rng.normal(size=model.nq) * 0.02
+        b, tau = random_command(model, rng)
         f0 = np.linalg.pinv(b) @ tau
         f_alloc, f = law(b, tau, f0 - 0.5, f0 + 0.5)
         assert_close(f, f0, EXACT, "inactive bounds")
@@ -106,9 +102,7 @@ def test_pretension_is_the_minimum_norm_feasible_solution(robot_law, rng):
     # commands of a size that needs tensions of a few N on this robot
     scale = np.max(np.abs(fd_matrix(model, np.zeros(model.nq)))) / 3e-3
     for _ in range(40):
-        xi = rng.normal(size=model.nq) * 0.6
-        b = fd_matrix(model, xi)
-        tau = rng.normal(size=model.nq) * 0.02 * scale
+        b, tau = random_command(model, rng, scale)
         f_alloc, f = law(b, tau, f_min, np.full(nt, np.inf))
         assert_close(f, f_alloc, EXACT, "unsaturated: clipping only round-off")
         assert_close(b @ f, tau, EXACT, "B f = tau")
