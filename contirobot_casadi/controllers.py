@@ -140,12 +140,15 @@ class Controller:
     """Base class: a control law with diagonal task-space gains.
 
     Subclasses name their gains in ``GAINS`` (task-space diagonal gains) and
-    ``SCALARS`` (scalar parameters), and implement :meth:`law`.
+    ``SCALARS`` (scalar parameters), those scalars that must not be negative in
+    ``NONNEGATIVE`` (a negative feedback gain is positive feedback; a desired
+    force may have either sign), and implement :meth:`law`.
     """
 
     kind: ClassVar[str] = "controller"
     GAINS: ClassVar[tuple[str, ...]] = ()
     SCALARS: ClassVar[tuple[str, ...]] = ()
+    NONNEGATIVE: ClassVar[tuple[str, ...]] = ()
 
     @property
     def n_states(self) -> int:
@@ -164,6 +167,9 @@ class Controller:
             if v.shape != () or not np.isfinite(v):
                 raise ValueError(f"{type(self).__name__}.{s} must be a finite number, "
                                  f"got {getattr(self, s)!r}")
+            if s in self.NONNEGATIVE and v < 0:
+                raise ValueError(f"{type(self).__name__}.{s} must be >= 0, got "
+                                 f"{getattr(self, s)!r}")
             out[s] = v.reshape(1)
         return out
 
@@ -226,6 +232,7 @@ class Impedance(Controller):
     kind: ClassVar[str] = "impedance"
     GAINS: ClassVar[tuple[str, ...]] = ("Kd", "Dd", "Md")
     SCALARS: ClassVar[tuple[str, ...]] = ("pinv_damping",)
+    NONNEGATIVE: ClassVar[tuple[str, ...]] = ("pinv_damping",)
     Kd: float | Sequence[float] = 50.0
     Dd: float | Sequence[float] = 150.0
     Md: float | Sequence[float] = 10.0
@@ -268,6 +275,7 @@ class ImpedanceForce(Impedance):
 
     kind: ClassVar[str] = "impedance_force"
     SCALARS: ClassVar[tuple[str, ...]] = ("pinv_damping", "force")
+    NONNEGATIVE: ClassVar[tuple[str, ...]] = ("pinv_damping",)
     Kd: float | Sequence[float] = (0.2, 0.2, 0.2, 100.0, 0.2, 0.2)
     Dd: float | Sequence[float] = 50.0
     Md: float | Sequence[float] = 0.1
@@ -304,6 +312,7 @@ class PositionControl(Controller):
     kind: ClassVar[str] = "position"
     GAINS: ClassVar[tuple[str, ...]] = ("Kp", "Kv")
     SCALARS: ClassVar[tuple[str, ...]] = ("pinv_damping",)
+    NONNEGATIVE: ClassVar[tuple[str, ...]] = ("pinv_damping",)
     Kp: float | Sequence[float] = 100.0
     Kv: float | Sequence[float] = 20.0
     pinv_damping: float = 1e-6
@@ -344,6 +353,7 @@ class Admittance(Controller):
 
     kind: ClassVar[str] = "admittance"
     SCALARS: ClassVar[tuple[str, ...]] = ("k_ap", "k_ai", "k_ad", "force", "filter_time")
+    NONNEGATIVE: ClassVar[tuple[str, ...]] = ("k_ap", "k_ai", "k_ad")
     k_ap: float = 0.9
     k_ai: float = 0.2
     k_ad: float = 1e-5

@@ -89,6 +89,9 @@ def test_admittance_composes_any_inner_controller():
     (Impedance(Md=0.0), "gain Md must be > 0"),
     (Impedance(Kd=np.ones((6, 6))), "diagonal 6x6"),
     (ImpedanceForce(force=float("nan")), "force must be a finite number"),
+    (Admittance(k_ai=-1.0), "Admittance.k_ai must be >= 0, got -1.0"),
+    (Admittance(k_ap=-0.5), "Admittance.k_ap must be >= 0"),
+    (Impedance(pinv_damping=-1e-6), "Impedance.pinv_damping must be >= 0"),
 ])
 def test_bad_gains(ctrl, msg):
     with pytest.raises(ValueError, match=msg):
