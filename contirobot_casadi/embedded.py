@@ -41,7 +41,7 @@ import numpy as np
 
 from . import codegen
 from .controllers import CONTROLLERS, ControlContext, Controller
-from .integrators import step_function
+from .integrators import ADAPTIVE, ESDIRK3, step_function
 from .loop import ClosedLoop
 
 #: What each closed-loop function computes, for the generated header.
@@ -53,6 +53,9 @@ DESCRIPTIONS = {
                     "zdot",
     "plant_step": "one fixed plant step with tau (of xi) held: (t, [xi; xid]) -> "
                   "(t_next, [xi; xid]_next)",
+    "loop_rhs": "the closed loop's right-hand side: (t, s) -> ds/dt",
+    "loop_jacobian": "the right-hand side and its Jacobian J = d sdot / ds (dense ns x ns, "
+                     "column-major)",
 }
 
 #: The controllers generated as ``controller_<kind>`` (the four force controllers
@@ -60,8 +63,33 @@ DESCRIPTIONS = {
 CONTROLLER_KINDS = tuple(CONTROLLERS)
 
 
-def _runtime_source() -> str:
-    return resources.files(__package__).joinpath("runtime", "loop_run.c").read_text()
+def _runtime_source(file: str = "loop_run.c") -> str:
+    return resources.files(__package__).joinpath("runtime", file).read_text()
+
+
+def _tableau_defines() -> str:
+    """ESDIRK3's numbers for ``esdirk_run.c`` (integrators.ESDIRK3 is their one source)."""
+    t = ESDIRK3
+    vals = {"G": t.gamma, "C3": t.c[2], "A31": t.A[2][0], "A32": t.A[2][1],
+            **{f"B{i + 1}": v for i, v in enumerate(t.b[:3])},
+            **{f"BH{i + 1}": v for i, v in enumerate(t.bhat)}}
+    return "".join(f"#define CR_ESD_{k} ({v!r})\n" for k, v in vals.items())
+
+
+def driver_source(name: str, ns: int, nq: int, nz: int, nx: int, nt: int = 0,
+                  sampled: bool = False, adaptive: bool = False) -> str:
+    """The C driver (``loop_run.c``, or ``esdirk_run.c`` if ``adaptive``) with its defines.
+
+    The adaptive driver calls ``<name>_loop_rhs``, ``<name>_loop_jacobian`` and
+    ``<name>_loop_outputs`` (``y = [x (nx); x_d (nx); f_ext (nx); tau (nq)]``, plus
+    ``f (nt); tau_c (nq)`` if ``nt``); any functions of those signatures will do.
+    """
+    defines = (f"#define CR_PREFIX {name}\n#define CR_NS {ns}\n#define CR_NQ {nq}\n"
+               f"#define CR_NZ {nz}\n#define CR_NX {nx}\n#define CR_NT {nt}\n"
+               f"#define CR_SAMPLED {int(bool(sampled))}\n")
+    if adaptive:
+        return defines + _tableau_defines() + _runtime_source("esdirk_run.c")
+    return defines + _runtime_source()
 
 
 # --------------------------------------------------------------------------- layouts
@@ -215,7 +243,12 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
     ns, nq = loop.ns, loop.model.nq
     t, prm, h = ca.MX.sym("t"), ca.MX.sym("P", fns["rhs"].sparsity_in(3)), ca.MX.sym("h")
     out: dict[str, ca.Function] = {}
-    if sampled:
+    if method in ADAPTIVE:
+        if sampled:
+            raise ValueError(f"method {method!r} runs continuous control only (no "
+                             "control_rate)")
+        out.update(adaptive_functions(loop))
+    elif sampled:
         plant = step_function(fns["plant"], method, newton_iters, "plant_hold",
                               implicit=fns["plant_implicit"])
         # the held input: tau (nq), or the tensions f (nt) of a tendon-actuated loop
@@ -234,6 +267,23 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
                                        ["t", "s", "P", "h"], ["t_next", "s_next"])
     out["loop_outputs"] = fns["outputs"]
     return out
+
+
+def adaptive_functions(loop: ClosedLoop) -> dict[str, ca.Function]:
+    """``loop_rhs(t, s, P) -> sdot`` and ``loop_jacobian(t, s, P) -> (sdot, J)`` (SX).
+
+    The loop's ``rhs`` with its unused input ``u = 0``; ``J = d sdot / ds`` dense, so
+    the C driver reads it as a column-major ``ns x ns`` array.  One function gives
+    both: the Jacobian's code already evaluates the right-hand side's subexpressions.
+    """
+    rhs = loop.functions["rhs"]
+    t, s, prm = ca.SX.sym("t"), ca.SX.sym("s", loop.ns), ca.SX.sym("P", rhs.sparsity_in(3))
+    f = rhs(t, s, 0.0, prm)
+    jac = ca.densify(ca.jacobian(f, s))
+    return {"loop_rhs": ca.Function("loop_rhs", [t, s, prm], [ca.cse(f)], ["t", "s", "P"],
+                                    ["sdot"]),
+            "loop_jacobian": ca.Function("loop_jacobian", [t, s, prm], ca.cse([f, jac]),
+                                         ["t", "s", "P"], ["sdot", "J"])}
 
 
 def _fmt(values: np.ndarray) -> str:
@@ -307,7 +357,9 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
         ]
         lines += [f" *     {off:3d} {size:2d} {pname}" + (f" = {_fmt(val)}" if values else "")
                   for pname, off, size, val in param_layout(loop)]
-        if not sampled:
+        if method in ADAPTIVE:
+            lines += _adaptive_doc(name, ns, ny, nt)
+        elif not sampled:
             lines += [
                 " *",
                 " * Calling sequence (C):",
@@ -325,7 +377,7 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
                 " *     t = t1; memcpy(s, s1, sizeof s);   (or swap two buffers)",
                 " *   }",
             ]
-        lines += [
+        lines += [] if method in ADAPTIVE else [
             " *",
             f" * {name}_loop_run advances many log samples in one call (what the Python",
             " * simulate() runs); h, the counts and the divergence bound are run-time:",
@@ -343,6 +395,35 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
     if text.count("/*") != 1 or text.count("*/") != 1:
         raise RuntimeError("a comment marker inside the header's comment block")
     return text
+
+
+def _adaptive_doc(name: str, ns: int, ny: int, nt: int) -> list[str]:
+    """The header's lines on the adaptive driver and its calling sequence."""
+    return [
+        " *",
+        f" * {name}_loop_run_adaptive: ESDIRK3(2)4L[2]SA with step-size control (what the",
+        " * Python simulate() runs for method esdirk3): many log samples in one call.",
+        f" *   casadi_int n_arg, n_res, n_iw, n_w, stats[7] = {{0}};",
+        f" *   {name}_loop_run_adaptive_work(&n_arg, &n_res, &n_iw, &n_w);  (once)",
+        " *   casadi_real opts[7] = {rtol, atol, h_max, state_bound, kappa, jac_age_max,",
+        " *                          max_iters};   e.g. {1e-4, 1e-6, INFINITY, 1e6, 0.1, 20, 4}",
+        " *   casadi_real h_io[2] = {h_first, 0};",
+        f" *   n = {name}_loop_run_adaptive(ts0, P, log_dt, k0, n_log, opts, breaks, n_breaks,",
+        " *                                h_io, stats, ts_log, y_log, arg, res, iw, w);",
+        f" *   ts0 [1+{ns}] = [t; s]; sample k (0..n_log-1) is at t = (k0 + k + 1) log_dt",
+        f" *   (> ts0[0]); ts_log [(1+{ns}) x n_log], y_log [{ny} x n_log] = [x; x_d; f_ext;"
+        " tau" + ("; f; tau_c]" if nt else "]") + " (column-major).",
+        " *   breaks [n_breaks]: increasing times [s] a step must not cross (the wall",
+        " *   switch times): a step ends on each, and the next restarts (fresh f and J).",
+        " *   h_io[0]: in, the first step [s]; out, the next step: pass it to the next",
+        " *   call, which continues from its last sample; h_io[1]: out, the time reached.",
+        " *   stats: accepted, rejected (error test), Newton failures, rhs calls,",
+        " *   Jacobian calls, LU factorisations (added to), status (set: 0 done,",
+        " *   1 diverged: the last sample written is non-finite or |s_i| > state_bound,",
+        " *   2 step size below 1e-12 (|t| + 1) at t = h_io[1]).",
+        " *   Returns the samples written (< n_log: see status), or < 0 on an error",
+        " *   (-1 a generated function failed, -2 bad arguments).",
+    ]
 
 
 def _macro(*parts: str) -> str:
@@ -374,6 +455,24 @@ int {n}_loop_run(const casadi_real* ts0, const casadi_real* P, casadi_real h,
                  casadi_real state_bound, casadi_real* ts_log, casadi_real* y_log,
                  const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w);
 """
+
+
+_ADAPTIVE_PROTOTYPES = """int {n}_loop_run_adaptive_work(casadi_int* sz_arg, casadi_int* sz_res,
+                                casadi_int* sz_iw, casadi_int* sz_w);
+int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_real log_dt,
+                          casadi_int k0, casadi_int n_log, const casadi_real* opts,
+                          const casadi_real* breaks, casadi_int n_breaks, casadi_real* h_io,
+                          casadi_int* stats, casadi_real* ts_log, casadi_real* y_log,
+                          const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                          casadi_real* w);
+"""
+
+#: The entries of the adaptive driver's ``opts`` array, in order.
+ADAPTIVE_OPTS = ("rtol", "atol", "h_max", "state_bound", "kappa", "jac_age_max", "max_iters")
+#: The entries of its ``stats`` array: 0..5 are added to, ``status`` is set
+#: (0 done, 1 diverged at the last sample written, 2 step size too small).
+ADAPTIVE_STATS = ("accepted", "rejected", "newton_failures", "rhs_calls", "jacobian_calls",
+                  "factorizations", "status")
 
 
 def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
@@ -450,13 +549,12 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
     header = header.replace(guard, doc + guard, 1)
     header = header.replace(tail, _defines(name, loop, ctrl_fns) + tail, 1)
     if loop is not None:
-        header = header.replace(tail, _DRIVER_PROTOTYPES.format(n=name) + tail, 1)
-        nq, nx = loop.model.nq, loop.model.nx
-        defines = (f"#define CR_PREFIX {name}\n#define CR_NS {loop.ns}\n#define CR_NQ {nq}\n"
-                   f"#define CR_NZ {loop.controller.n_states}\n#define CR_NX {nx}\n"
-                   f"#define CR_NT {loop.n_tendons}\n"
-                   f"#define CR_SAMPLED {int(bool(sampled))}\n")
-        sources[f"{name}_loop_run.c"] = defines + _runtime_source()
+        adaptive = method in ADAPTIVE
+        protos = _ADAPTIVE_PROTOTYPES if adaptive else _DRIVER_PROTOTYPES
+        header = header.replace(tail, protos.format(n=name) + tail, 1)
+        src = driver_source(name, loop.ns, loop.model.nq, loop.controller.n_states,
+                            loop.model.nx, loop.n_tendons, sampled, adaptive)
+        sources[f"{name}_loop_run{'_adaptive' if adaptive else ''}.c"] = src
     return dataclasses.replace(code, header=header, sources=sources,
                                digest=codegen.code_digest(header, sources, code.digest))
 
@@ -545,5 +643,80 @@ class LoopRunner:
         return ts_log[:n].T, y_log[:n].T
 
 
-__all__ = ["CONTROLLER_KINDS", "ControllerFunction", "LoopRunner", "controller_function",
-           "default_controllers", "generate", "library_code", "loop_functions", "param_layout"]
+@dataclasses.dataclass(frozen=True)
+class AdaptiveSettings:
+    """What the adaptive driver's ``opts`` carry (:data:`ADAPTIVE_OPTS`).
+
+    ``kappa`` is the Newton stop (the estimated error left, in the weighted norm
+    whose 1 is the error tolerance), ``jac_age_max`` the accepted steps a Jacobian
+    is kept at most, ``max_iters`` the Newton iterations per stage at most.
+    """
+
+    rtol: float = 1e-4
+    atol: float = 1e-6
+    h_max: float = np.inf
+    state_bound: float = np.inf
+    kappa: float = 0.1
+    jac_age_max: int = 20
+    max_iters: int = 4
+
+    def vector(self) -> np.ndarray:
+        return np.array([float(getattr(self, k)) for k in ADAPTIVE_OPTS])
+
+
+class AdaptiveRunner:
+    """The adaptive driver ``<name>_loop_run_adaptive`` of a built library, through ctypes.
+
+    Like :class:`LoopRunner`, every call allocates its own work and output
+    arrays, so one runner may be called from several threads at once.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, name: str, ns: int, ny: int) -> None:
+        self.symbol = f"{name}_loop_run_adaptive"
+        fn = getattr(lib, self.symbol)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _DPTR, _DPTR, _INT, _DPTR,
+                       ctypes.POINTER(_INT), _DPTR, _DPTR, ctypes.POINTER(_DPTR),
+                       ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _DPTR]
+        self._fn = fn
+        sizes = [_INT() for _ in range(4)]
+        getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
+        self._sizes = tuple(max(int(s.value), 1) for s in sizes)
+        self.ns, self.ny = ns, ny
+
+    def __call__(self, ts0: np.ndarray, params: np.ndarray, log_dt: float, k0: int,
+                 n_log: int, h: float, settings: AdaptiveSettings,
+                 breaks: Sequence[float] = ()
+                 ) -> tuple[np.ndarray, np.ndarray, float, float, dict[str, int]]:
+        """Samples ``k0 + 1 .. k0 + n_log`` (times ``k * log_dt``) from ``ts0 = [t; s]``.
+
+        Returns ``(ts_log (1+ns, n), y_log (ny, n), h_next, t_reached, stats)``, ``n <=
+        n_log``; ``stats`` as :data:`ADAPTIVE_STATS` (``status`` 1: the last sample
+        diverged, 2: the step size fell below 1e-12 (|t| + 1) at ``t_reached``).
+        """
+        ts0 = np.ascontiguousarray(ts0, dtype=float)
+        params = np.ascontiguousarray(params, dtype=float)
+        opts = settings.vector()
+        brk = np.ascontiguousarray(np.asarray(breaks, dtype=float).ravel())
+        brk_buf = brk if brk.size else np.zeros(1)
+        h_io = np.array([float(h), 0.0])
+        stats = (_INT * len(ADAPTIVE_STATS))()
+        ts_log = np.empty((n_log, self.ns + 1))
+        y_log = np.empty((n_log, self.ny))
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
+        iw, w = (_INT * n_iw)(), np.empty(n_w)
+        n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(log_dt),
+                     int(k0), int(n_log), opts.ctypes.data_as(_DPTR),
+                     brk_buf.ctypes.data_as(_DPTR), int(brk.size), h_io.ctypes.data_as(_DPTR),
+                     stats, ts_log.ctypes.data_as(_DPTR), y_log.ctypes.data_as(_DPTR), arg,
+                     res, iw, w.ctypes.data_as(_DPTR))
+        if n < 0:
+            raise RuntimeError(f"{self.symbol} returned an error ({n})")
+        info = {k: int(stats[i]) for i, k in enumerate(ADAPTIVE_STATS)}
+        return ts_log[:n].T, y_log[:n].T, float(h_io[0]), float(h_io[1]), info
+
+
+__all__ = ["ADAPTIVE_OPTS", "ADAPTIVE_STATS", "AdaptiveRunner", "AdaptiveSettings",
+           "CONTROLLER_KINDS", "ControllerFunction", "LoopRunner", "controller_function",
+           "adaptive_functions", "default_controllers", "driver_source", "generate", "library_code", "loop_functions", "param_layout"]

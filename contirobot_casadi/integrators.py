@@ -38,11 +38,19 @@ Methods
     accurate than sdirk3's one iteration at large steps (``dt`` >= 0.02 s here).
 ``euler``
     Implicit (backward) Euler, order 1, L-stable; the same Newton machinery.
+``esdirk3``
+    Adaptive: Kennedy & Carpenter's ESDIRK3(2)4L[2]SA (the implicit table of
+    ARK3(2)4L[2]SA), L-stable, stiffly accurate, order 3 with an embedded order-2
+    error estimate, explicit first stage (:data:`ESDIRK3`).  It has no fixed step
+    function here: its step-size control runs in the hand-written C driver
+    ``runtime/esdirk_run.c`` (:mod:`contirobot_casadi.embedded`), on the loop's
+    right-hand side and Jacobian.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import casadi as ca
 
@@ -53,8 +61,46 @@ _SDIRK3_A = ((_G, 0.0, 0.0),
              (-(6 * _G ** 2 - 16 * _G + 1) / 4, (6 * _G ** 2 - 20 * _G + 5) / 4, _G))
 _SDIRK3_C = (_G, (1 + _G) / 2, 1.0)
 
+
+@dataclass(frozen=True)
+class ButcherTableau:
+    """An embedded ESDIRK tableau: ``A`` (lower triangular, explicit first row),
+    ``b``, the embedded ``bhat`` and ``c``; ``order`` / ``embedded_order``."""
+
+    A: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    bhat: tuple[float, ...]
+    c: tuple[float, ...]
+    order: int
+    embedded_order: int
+
+    @property
+    def gamma(self) -> float:
+        """The diagonal of the implicit stages."""
+        return self.A[-1][-1]
+
+
+# Kennedy & Carpenter (2003), ARK3(2)4L[2]SA, its implicit (ESDIRK) table; the rational
+# numbers as published (SUNDIALS ARKODE: ARK324L2SA_DIRK_4_2_3).
+_EG = 1767732205903 / 4055673282236
+#: ESDIRK3(2)4L[2]SA: L-stable, stiffly accurate (b = the last row of A), order 3,
+#: embedded order 2.  The C driver takes its numbers from here.
+ESDIRK3 = ButcherTableau(
+    A=((0.0, 0.0, 0.0, 0.0),
+       (_EG, _EG, 0.0, 0.0),
+       (2746238789719 / 10658868560708, -640167445237 / 6845629431997, _EG, 0.0),
+       (1471266399579 / 7840856788654, -4482444167858 / 7529755066697,
+        11266239266428 / 11593286722821, _EG)),
+    b=(1471266399579 / 7840856788654, -4482444167858 / 7529755066697,
+       11266239266428 / 11593286722821, _EG),
+    bhat=(2756255671327 / 12835298489170, -10771552573575 / 22201958757719,
+          9247589265047 / 10645013368117, 2193209047091 / 5459859503100),
+    c=(0.0, 2 * _EG, 3 / 5, 1.0), order=3, embedded_order=2)
+
 #: Integrators by name, with their order.
-METHODS = {"rk4": 4, "sdirk3": 3, "sdirk3_id": 3, "euler": 1}
+METHODS = {"rk4": 4, "sdirk3": 3, "sdirk3_id": 3, "euler": 1, "esdirk3": 3}
+#: The methods with step-size control (SimOptions.rtol/atol; dt is the first step).
+ADAPTIVE = frozenset({"esdirk3"})
 
 
 def _check(method: str) -> None:
@@ -85,6 +131,9 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
         ``step(ts, u, P, h) -> ts_next`` with ``ts = [t; s]``.
     """
     _check(method)
+    if method in ADAPTIVE:
+        raise ValueError(f"method {method!r} is adaptive: it has no fixed step function (its "
+                         "step-size control runs in the compiled loop's C driver)")
     if isinstance(newton_iters, bool) or not isinstance(newton_iters, int) or newton_iters < 1:
         raise ValueError(f"newton_iters must be an integer >= 1, got {newton_iters!r}")
     ns = rhs.size1_in(1)

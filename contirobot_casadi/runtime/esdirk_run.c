@@ -1,0 +1,379 @@
+/* The adaptive chunk driver of a compiled closed loop: ESDIRK3(2)4L[2]SA with
+ * step-size control, many log samples in one C call.
+ *
+ * Shipped with contirobot_casadi and compiled into the closed-loop libraries of
+ * method "esdirk3".  The generator prepends the defines of loop_run.c
+ * (CR_PREFIX, CR_NS, CR_NQ, CR_NZ, CR_NX, CR_NT) and the tableau (CR_ESD_*,
+ * from contirobot_casadi.integrators, the one source of its numbers); the rest
+ * is plain C99.  It calls three generated functions:
+ *
+ *   loop_rhs(t, s, P) -> sdot
+ *   loop_jacobian(t, s, P) -> (sdot, J)      J = d sdot / ds, dense, column-major
+ *   loop_outputs(t, s, P) -> (x, x_d, f_ext, tau[, f, tau_c])
+ *
+ * Method (Kennedy & Carpenter's L-stable, stiffly accurate ESDIRK, order 3 with
+ * an embedded order 2): the first stage is explicit (the previous step's last
+ * slope, first same as last), stages 2..4 are solved by simplified Newton on
+ * W = I - h gamma J with J kept across steps and W factorised by dense LU with
+ * partial pivoting.  J is re-evaluated when Newton fails with a stale J, after
+ * a breakpoint and every jac_age_max steps; W is refactorised when h changes.
+ * The error estimate is filtered through W^-1 (Hairer's stiff filter) and
+ * measured in the weighted RMS norm, weights atol + rtol max(|y_n|, |y_n+1|).
+ * Steps never cross a breakpoint (wall switch times: the right-hand side
+ * jumps there) nor the chunk's last sample; log samples in between are cubic
+ * Hermite interpolants from the step's end values and slopes.
+ *
+ * Re-entrant: no global or static mutable state, no allocation; every call
+ * works in the arrays its caller passes.
+ */
+#include <math.h>
+
+#ifndef casadi_real
+#define casadi_real double
+#endif
+#ifndef casadi_int
+#define casadi_int long long int
+#endif
+
+#define CR_CAT2(a, b) a##_##b
+#define CR_CAT(a, b) CR_CAT2(a, b)
+#define CR(name) CR_CAT(CR_PREFIX, name)
+
+typedef int (*cr_work)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
+
+#define CR_DECLARE(f) \
+  int CR(f)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem); \
+  int CR_CAT(CR(f), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w);
+
+CR_DECLARE(loop_rhs)
+CR_DECLARE(loop_jacobian)
+CR_DECLARE(loop_outputs)
+
+#ifndef CR_NT
+#define CR_NT 0
+#endif
+#if CR_NT
+#define CR_NY (3 * CR_NX + 2 * CR_NQ + CR_NT)
+#else
+#define CR_NY (3 * CR_NX + CR_NQ)
+#endif
+
+/* Own doubles at the start of w: y, y_new, 4 slopes, z, base, dz, f, e, wt, y_out
+   (13 CR_NS), then J and LU (CR_NS^2 each).  Own integers after CASADI's iw: pivots. */
+#define CR_ADA_W (13 * CR_NS + 2 * CR_NS * CR_NS)
+
+/* opts[] entries */
+#define CR_OPT_RTOL 0
+#define CR_OPT_ATOL 1
+#define CR_OPT_HMAX 2
+#define CR_OPT_BOUND 3
+#define CR_OPT_KAPPA 4
+#define CR_OPT_JAC_AGE 5
+#define CR_OPT_MAXIT 6
+/* stats[] entries (0..5 accumulated, 6 set) */
+#define CR_ST_ACCEPTED 0
+#define CR_ST_REJECTED 1
+#define CR_ST_NEWTON_FAIL 2
+#define CR_ST_RHS 3
+#define CR_ST_JAC 4
+#define CR_ST_LU 5
+#define CR_ST_STATUS 6
+
+static void cr_ada_max(cr_work work, casadi_int* sz) {
+  casadi_int s[4];
+  int i;
+  work(&s[0], &s[1], &s[2], &s[3]);
+  for (i = 0; i < 4; ++i) if (s[i] > sz[i]) sz[i] = s[i];
+}
+
+int CR(loop_run_adaptive_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                               casadi_int* sz_w) {
+  casadi_int sz[4] = {3, 6, 0, 0};
+  cr_ada_max(CR(loop_rhs_work), sz);
+  cr_ada_max(CR(loop_jacobian_work), sz);
+  cr_ada_max(CR(loop_outputs_work), sz);
+  *sz_arg = sz[0];
+  *sz_res = sz[1];
+  *sz_iw = sz[2] + CR_NS;
+  *sz_w = sz[3] + CR_ADA_W;
+  return 0;
+}
+
+/* LU with partial pivoting of the row-major n x n matrix a, in place.  0, or 1 if singular. */
+static int cr_lu(casadi_real* a, casadi_int* piv) {
+  casadi_int i, j, k, p;
+  for (k = 0; k < CR_NS; ++k) {
+    casadi_real big = fabs(a[k * CR_NS + k]);
+    p = k;
+    for (i = k + 1; i < CR_NS; ++i)
+      if (fabs(a[i * CR_NS + k]) > big) { big = fabs(a[i * CR_NS + k]); p = i; }
+    piv[k] = p;
+    if (!(big > 0) || !isfinite(big)) return 1;
+    if (p != k)
+      for (j = 0; j < CR_NS; ++j) {
+        casadi_real t = a[k * CR_NS + j]; a[k * CR_NS + j] = a[p * CR_NS + j]; a[p * CR_NS + j] = t;
+      }
+    for (i = k + 1; i < CR_NS; ++i) {
+      casadi_real m = a[i * CR_NS + k] / a[k * CR_NS + k];
+      a[i * CR_NS + k] = m;
+      if (m != 0)
+        for (j = k + 1; j < CR_NS; ++j) a[i * CR_NS + j] -= m * a[k * CR_NS + j];
+    }
+  }
+  return 0;
+}
+
+/* Solve (LU) x = b in place. */
+static void cr_lu_solve(const casadi_real* a, const casadi_int* piv, casadi_real* b) {
+  casadi_int i, j;
+  for (i = 0; i < CR_NS; ++i) {
+    casadi_real t;
+    if (piv[i] != i) { t = b[i]; b[i] = b[piv[i]]; b[piv[i]] = t; }
+    for (j = 0; j < i; ++j) b[i] -= a[i * CR_NS + j] * b[j];
+  }
+  for (i = CR_NS - 1; i >= 0; --i) {
+    for (j = i + 1; j < CR_NS; ++j) b[i] -= a[i * CR_NS + j] * b[j];
+    b[i] /= a[i * CR_NS + i];
+  }
+}
+
+/* Weighted RMS norm of v with weights wt (non-finite -> inf). */
+static casadi_real cr_wrms(const casadi_real* v, const casadi_real* wt) {
+  casadi_real acc = 0;
+  casadi_int i;
+  for (i = 0; i < CR_NS; ++i) { casadi_real r = v[i] / wt[i]; acc += r * r; }
+  acc = sqrt(acc / CR_NS);
+  return isfinite(acc) ? acc : INFINITY;
+}
+
+static int cr_rhs(casadi_real t, const casadi_real* s, const casadi_real* P, casadi_real* f,
+                  const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w) {
+  arg[0] = &t; arg[1] = s; arg[2] = P;
+  res[0] = f;
+  return CR(loop_rhs)(arg, res, iw, w, 0) != 0;
+}
+
+int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_real log_dt,
+                          casadi_int k0, casadi_int n_log, const casadi_real* opts,
+                          const casadi_real* breaks, casadi_int n_breaks, casadi_real* h_io,
+                          casadi_int* stats, casadi_real* ts_log, casadi_real* y_log,
+                          const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                          casadi_real* w) {
+  /* the tableau: c, the implicit rows, b (= the last row), bhat */
+  const casadi_real g = CR_ESD_G;
+  const casadi_real c[4] = {0.0, 2.0 * CR_ESD_G, CR_ESD_C3, 1.0};
+  const casadi_real a[4][3] = {{0, 0, 0}, {CR_ESD_G, 0, 0}, {CR_ESD_A31, CR_ESD_A32, 0},
+                               {CR_ESD_B1, CR_ESD_B2, CR_ESD_B3}};
+  const casadi_real d[4] = {CR_ESD_B1 - CR_ESD_BH1, CR_ESD_B2 - CR_ESD_BH2,
+                            CR_ESD_B3 - CR_ESD_BH3, CR_ESD_G - CR_ESD_BH4};
+  const casadi_real rtol = opts[CR_OPT_RTOL], atol = opts[CR_OPT_ATOL];
+  const casadi_real h_max = opts[CR_OPT_HMAX], bound = opts[CR_OPT_BOUND];
+  const casadi_real kappa = opts[CR_OPT_KAPPA];
+  const casadi_int jac_age_max = (casadi_int)opts[CR_OPT_JAC_AGE];
+  const casadi_int maxit = (casadi_int)opts[CR_OPT_MAXIT];
+  casadi_real* y = w;
+  casadi_real* y_new = y + CR_NS;
+  casadi_real* k = y_new + CR_NS;          /* 4 slopes, k + i CR_NS */
+  casadi_real* z = k + 4 * CR_NS;
+  casadi_real* base = z + CR_NS;
+  casadi_real* dz = base + CR_NS;
+  casadi_real* fz = dz + CR_NS;
+  casadi_real* e = fz + CR_NS;
+  casadi_real* wt = e + CR_NS;
+  casadi_real* y_out = wt + CR_NS;
+  casadi_real* jac = y_out + CR_NS;
+  casadi_real* lu = jac + CR_NS * CR_NS;
+  casadi_real* sub_w = w + CR_ADA_W;
+  casadi_int sz_arg, sz_res, sz_iw, sz_w;
+  casadi_int* piv;
+  casadi_int i, j, m, n_out = 0, next_break = 0;
+  casadi_real t = ts0[0], h = h_io[0], hg_lu = 0, eta = 1.0;
+  int need_f = 1, need_jac = 1, rejected = 0;
+  casadi_int jac_age = 0;
+  const casadi_real t_end = (casadi_real)(k0 + n_log) * log_dt;
+
+  CR(loop_run_adaptive_work)(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  piv = iw + (sz_iw - CR_NS);
+  stats[CR_ST_STATUS] = 0;
+  if (!(h > 0) || !(log_dt > 0) || n_log < 0 || !(rtol > 0) || !(atol > 0) || !(h_max > 0)
+      || !(kappa > 0) || jac_age_max < 1 || maxit < 1) return -2;
+  for (i = 0; i < CR_NS; ++i) y[i] = ts0[1 + i];
+  while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
+
+  while (n_out < n_log) {
+    casadi_real t_stop, h_step, t_new, h_min, t_lim, err;
+    int landing, on_break, fail = 0;
+    if (need_jac) {
+      arg[0] = &t; arg[1] = y; arg[2] = P;
+      res[0] = k; res[1] = jac;
+      if (CR(loop_jacobian)(arg, res, iw, sub_w, 0)) return -1;
+      stats[CR_ST_JAC]++;
+      need_jac = need_f = 0;  /* its sdot is the first slope */
+      jac_age = 0;
+      hg_lu = 0;
+    } else if (need_f) {
+      if (cr_rhs(t, y, P, k, arg, res, iw, sub_w)) return -1;
+      stats[CR_ST_RHS]++;
+      need_f = 0;
+    }
+    /* where this step must stop: the next breakpoint or the chunk's last sample */
+    t_stop = t_end;
+    on_break = 0;
+    if (next_break < n_breaks && breaks[next_break] < t_end) {
+      t_stop = breaks[next_break];
+      on_break = 1;
+    }
+    h_min = 1e-12 * (fabs(t) + 1.0);
+    if (h > h_max) h = h_max;
+    h_step = h;
+    landing = 0;
+    /* land on the stop; stretch by up to 10 % rather than leave a sliver */
+    if (t + h_step >= t_stop || (t + 1.1 * h_step >= t_stop && t_stop - t <= h_max)) {
+      h_step = t_stop - t;
+      landing = 1;
+    }
+    if (!(h_step >= h_min)) {
+      if (landing && t_stop - t < h_min) { h_step = t_stop - t; }  /* roundoff sliver */
+      else { stats[CR_ST_STATUS] = 2; h_io[0] = h; h_io[1] = t; return (int)n_out; }
+    }
+    /* A step that ends on a breakpoint sees the right-hand side before the jump. */
+    t_lim = (landing && on_break) ? nextafter(t_stop, t) : INFINITY;
+    if (g * h_step != hg_lu) {
+      const casadi_real hg = g * h_step;
+      for (i = 0; i < CR_NS; ++i)
+        for (j = 0; j < CR_NS; ++j)
+          lu[i * CR_NS + j] = (i == j ? 1.0 : 0.0) - hg * jac[i + j * CR_NS];
+      stats[CR_ST_LU]++;
+      if (cr_lu(lu, piv)) fail = 1;
+      hg_lu = fail ? 0 : hg;
+    }
+    for (i = 0; i < CR_NS; ++i) wt[i] = atol + rtol * fabs(y[i]);
+    /* stages 2..4 */
+    for (m = 1; m < 4 && !fail; ++m) {
+      const casadi_real hg = g * h_step;
+      casadi_real tm = t + c[m] * h_step, nrm_prev = 0;
+      casadi_int it;
+      int done = 0;
+      if (tm > t_lim) tm = t_lim;
+      for (i = 0; i < CR_NS; ++i) {
+        casadi_real acc = y[i];
+        for (j = 0; j < m; ++j) acc += h_step * a[m][j] * k[j * CR_NS + i];
+        base[i] = acc;
+        z[i] = acc;  /* predictor: the explicit part */
+      }
+      for (it = 0; it < maxit; ++it) {
+        casadi_real nrm;
+        if (cr_rhs(tm, z, P, fz, arg, res, iw, sub_w)) return -1;
+        stats[CR_ST_RHS]++;
+        for (i = 0; i < CR_NS; ++i) dz[i] = base[i] + hg * fz[i] - z[i];
+        cr_lu_solve(lu, piv, dz);
+        for (i = 0; i < CR_NS; ++i) z[i] += dz[i];
+        nrm = cr_wrms(dz, wt);
+        if (!isfinite(nrm)) break;
+        /* Hairer's test: the error left after this iteration, theta/(1-theta) |dz| */
+        if (it > 0) {
+          const casadi_real theta = nrm / nrm_prev;
+          if (theta > 0.9) break;
+          eta = theta / (1.0 - theta);
+        }
+        if (eta * nrm <= kappa || nrm == 0) { done = 1; break; }
+        nrm_prev = nrm;
+      }
+      if (!done) { fail = 1; break; }
+      for (i = 0; i < CR_NS; ++i) k[m * CR_NS + i] = (z[i] - base[i]) / hg;
+    }
+    if (fail) {
+      stats[CR_ST_NEWTON_FAIL]++;
+      eta = 1.0;
+      if (jac_age > 0) { need_jac = 1; continue; }  /* first try a fresh J */
+      h = 0.25 * h_step;
+      rejected = 1;
+      if (h < h_min) { stats[CR_ST_STATUS] = 2; h_io[0] = h; h_io[1] = t; return (int)n_out; }
+      continue;
+    }
+    /* y_new = z of the last stage (stiffly accurate); the error, filtered by W^-1 */
+    for (i = 0; i < CR_NS; ++i) {
+      casadi_real acc = 0;
+      y_new[i] = z[i];
+      for (j = 0; j < 4; ++j) acc += d[j] * k[j * CR_NS + i];
+      e[i] = h_step * acc;
+      wt[i] = atol + rtol * fmax(fabs(y[i]), fabs(y_new[i]));
+    }
+    cr_lu_solve(lu, piv, e);
+    err = cr_wrms(e, wt);
+    if (!(err <= 1.0)) {
+      casadi_real fac = isfinite(err) ? 0.9 * pow(err, -1.0 / 3.0) : 0.2;
+      stats[CR_ST_REJECTED]++;
+      h = h_step * (fac < 0.2 ? 0.2 : fac);
+      rejected = 1;
+      if (h < h_min) { stats[CR_ST_STATUS] = 2; h_io[0] = h; h_io[1] = t; return (int)n_out; }
+      continue;
+    }
+    /* accepted */
+    stats[CR_ST_ACCEPTED]++;
+    t_new = landing ? t_stop : t + h_step;
+    {
+      const casadi_real* k_end = k + 3 * CR_NS;
+      while (n_out < n_log) {
+        const casadi_real tk = (casadi_real)(k0 + n_out + 1) * log_dt;
+        casadi_real* ts_k = ts_log + n_out * (1 + CR_NS);
+        casadi_real* yk = y_log + n_out * CR_NY;
+        const casadi_real* src = y_new;
+        int bad = 0;
+        if (tk > t_new) break;
+        if (tk < t_new) {  /* cubic Hermite on (y_n, k_1, y_n+1, k_4) */
+          const casadi_real s = (tk - t) / h_step, s1 = 1.0 - s;
+          const casadi_real h00 = (1.0 + 2.0 * s) * s1 * s1, h10 = s * s1 * s1 * h_step;
+          const casadi_real h01 = s * s * (3.0 - 2.0 * s), h11 = -s * s * s1 * h_step;
+          for (i = 0; i < CR_NS; ++i)
+            y_out[i] = h00 * y[i] + h10 * k[i] + h01 * y_new[i] + h11 * k_end[i];
+          src = y_out;
+        }
+        ts_k[0] = tk;
+        for (i = 0; i < CR_NS; ++i) ts_k[1 + i] = src[i];
+        arg[0] = &ts_k[0]; arg[1] = ts_k + 1; arg[2] = P;
+        res[0] = yk; res[1] = yk + CR_NX; res[2] = yk + 2 * CR_NX; res[3] = yk + 3 * CR_NX;
+#if CR_NT
+        res[4] = yk + 3 * CR_NX + CR_NQ; res[5] = yk + 3 * CR_NX + CR_NQ + CR_NT;
+#endif
+        if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
+        ++n_out;
+        for (i = 0; i < CR_NS; ++i)
+          if (!isfinite(src[i]) || fabs(src[i]) > bound) bad = 1;
+        for (i = 0; i < CR_NY; ++i)
+          if (!isfinite(yk[i])) bad = 1;
+        if (bad) { stats[CR_ST_STATUS] = 1; h_io[0] = h; h_io[1] = t_new; return (int)n_out; }
+      }
+    }
+    /* the next step size: 0.9 err^(-1/3) in [0.2, 5], no growth right after a
+       rejection, and no change within [1, 1.2] (which would cost a factorisation) */
+    {
+      casadi_real fac = err > 0 ? 0.9 * pow(err, -1.0 / 3.0) : 5.0;
+      if (fac > 5.0) fac = 5.0;
+      if (fac < 0.2) fac = 0.2;
+      if (rejected && fac > 1.0) fac = 1.0;
+      if (fac < 1.0 || fac > 1.2) {
+        /* a step clipped to land keeps the size it was proposed with when it could grow */
+        const casadi_real h_new = h_step * fac;
+        h = (landing && fac >= 1.0 && h_new < h) ? h : h_new;
+      } else if (!landing) {
+        h = h_step;
+      }
+    }
+    rejected = 0;
+    t = t_new;
+    for (i = 0; i < CR_NS; ++i) { y[i] = y_new[i]; k[i] = k[3 * CR_NS + i]; }  /* FSAL */
+    eta = pow(fmax(eta, 1e-16), 0.8);
+    ++jac_age;
+    if (landing && on_break) {  /* the right-hand side jumps here: restart */
+      need_jac = 1;
+      ++next_break;
+    } else if (jac_age >= jac_age_max) {
+      need_jac = 1;
+    }
+    /* a fresh J also gives a fresh slope; otherwise the FSAL slope is kept */
+  }
+  h_io[0] = h;
+  h_io[1] = t;
+  return (int)n_out;
+}
