@@ -33,7 +33,7 @@ from .integrators import METHODS
 from .controllers import CONTROLLERS, Controller
 from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
-from .simulation import MAX_STEPS, SimulationDiverged  # MAX_STEPS: simulate()'s bound
+from .simulation import MAX_STEPS, SimOptions, SimulationDiverged  # MAX_STEPS: simulate()'s bound
 
 #: Most sections ``contirobot build`` accepts.  The generated C grows as n^1.7
 #: (1.2 MB at 2 sections, 12 MB at 8, 26 MB at 12) and the compile faster: 8
@@ -61,10 +61,11 @@ def _experiment_default(option: str) -> str:
 #: SimOptions fields and the flags that set them (error messages name the flag).
 _OPTION_FLAGS = {"dt": "--dt", "log_dt": "--log-dt", "newton_iters": "--newton-iters",
                  "control_rate": "--control-rate", "method": "--integrator",
-                 "actuation": "--actuation"}
+                 "actuation": "--actuation", "rtol": "--rtol", "atol": "--atol"}
 #: Options that take a number, so that ``--dt -1e-3`` reaches our check (argparse
 #: would read ``-1e-3`` as an option).
 _NUMERIC_FLAGS = {"--dt", "--duration", "--log-dt", "--control-rate", "--newton-iters",
+                  "--rtol", "--atol",
                   "--sections", "--n-quad", "--subdivisions",
                   "--f-min", "--f-max"}
 
@@ -407,7 +408,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     ctrl = _controller(exp, args.controller)
     overrides: dict = _gains(args.gain, ctrl, args.controller,
                              model_override.get("model", default_model()).nx)
-    opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "control_rate", "log_dt")
+    opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "control_rate", "log_dt",
+                                          "rtol", "atol")
             if getattr(args, k) is not None}
     if args.integrator:
         opts["method"] = args.integrator
@@ -437,7 +439,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if duration < options.log_dt:
         raise ValueError(f"--duration {duration:g} s is shorter than one output sample "
                          f"(--log-dt {options.log_dt:g} s)")
-    if duration / options.dt > MAX_STEPS:
+    if not options.adaptive and duration / options.dt > MAX_STEPS:
         raise ValueError(f"--duration {duration:g} s at --dt {options.dt:g} s is more than the "
                          f"{MAX_STEPS:.0e} steps a run may take: at most "
                          f"{MAX_STEPS * options.dt:g} s at this --dt")
@@ -462,7 +464,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return EXIT_DIVERGED
     res.meta["status"] = "complete"
     print(json.dumps(res.metrics, indent=2))
-    print(f"{res.meta['steps']} steps of {res.meta['method']} (dt = {res.meta['dt']:g} s) in "
+    how = (f"rtol = {res.meta['rtol']:g}, atol = {res.meta['atol']:g}, "
+           f"{res.meta['rejected_steps']} rejected" if "rtol" in res.meta
+           else f"dt = {res.meta['dt']:g} s")
+    print(f"{res.meta['steps']} steps of {res.meta['method']} ({how}) in "
           f"{res.meta['wall_time_s']:.2f} s")
     if out is not None:
         _save(res, out, stem, title, "complete")
@@ -720,6 +725,12 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
     p.add_argument("--newton-iters", dest="newton_iters", type=int,
                    help="Newton iterations per implicit stage, 1 to 20 (default: the "
                    f"experiment's, {_experiment_default('newton_iters')})")
+    p.add_argument("--rtol", type=float,
+                   help="with --integrator esdirk3 (adaptive; --dt is its first step): relative "
+                   "error tolerance per step (default: %s)" % SimOptions.rtol)
+    p.add_argument("--atol", type=float,
+                   help="with --integrator esdirk3: absolute error tolerance per step, on "
+                   "every state entry (default: %s)" % SimOptions.atol)
     p.add_argument("--duration", type=float,
                    help=f"simulated time t_final [s], at least one --log-dt and at most "
                    f"{MAX_STEPS:.0e} steps of --dt (default: A 100, B 20)")

@@ -468,7 +468,8 @@ int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_r
 """
 
 #: The entries of the adaptive driver's ``opts`` array, in order.
-ADAPTIVE_OPTS = ("rtol", "atol", "h_max", "state_bound", "kappa", "jac_age_max", "max_iters")
+ADAPTIVE_OPTS = ("rtol", "atol", "h_max", "state_bound", "kappa", "jac_age_max", "max_iters",
+                 "predictor", "early_abort", "max_growth")
 #: The entries of its ``stats`` array: 0..5 are added to, ``status`` is set
 #: (0 done, 1 diverged at the last sample written, 2 step size too small).
 ADAPTIVE_STATS = ("accepted", "rejected", "newton_failures", "rhs_calls", "jacobian_calls",
@@ -659,6 +660,9 @@ class AdaptiveSettings:
     kappa: float = 0.1
     jac_age_max: int = 20
     max_iters: int = 4
+    predictor: int = 0
+    early_abort: int = 0
+    max_growth: float = 5.0
 
     def vector(self) -> np.ndarray:
         return np.array([float(getattr(self, k)) for k in ADAPTIVE_OPTS])
@@ -686,13 +690,14 @@ class AdaptiveRunner:
 
     def __call__(self, ts0: np.ndarray, params: np.ndarray, log_dt: float, k0: int,
                  n_log: int, h: float, settings: AdaptiveSettings,
-                 breaks: Sequence[float] = ()
-                 ) -> tuple[np.ndarray, np.ndarray, float, float, dict[str, int]]:
+                 breaks: Sequence[float] = (), outputs: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray | None, float, float, dict[str, int]]:
         """Samples ``k0 + 1 .. k0 + n_log`` (times ``k * log_dt``) from ``ts0 = [t; s]``.
 
         Returns ``(ts_log (1+ns, n), y_log (ny, n), h_next, t_reached, stats)``, ``n <=
         n_log``; ``stats`` as :data:`ADAPTIVE_STATS` (``status`` 1: the last sample
         diverged, 2: the step size fell below 1e-12 (|t| + 1) at ``t_reached``).
+        ``outputs=False``: states only (``loop_outputs`` is not called; ``y_log`` None).
         """
         ts0 = np.ascontiguousarray(ts0, dtype=float)
         params = np.ascontiguousarray(params, dtype=float)
@@ -702,19 +707,21 @@ class AdaptiveRunner:
         h_io = np.array([float(h), 0.0])
         stats = (_INT * len(ADAPTIVE_STATS))()
         ts_log = np.empty((n_log, self.ns + 1))
-        y_log = np.empty((n_log, self.ny))
+        y_log = np.empty((n_log, self.ny)) if outputs else None
         n_arg, n_res, n_iw, n_w = self._sizes
         arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
         iw, w = (_INT * n_iw)(), np.empty(n_w)
         n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(log_dt),
                      int(k0), int(n_log), opts.ctypes.data_as(_DPTR),
                      brk_buf.ctypes.data_as(_DPTR), int(brk.size), h_io.ctypes.data_as(_DPTR),
-                     stats, ts_log.ctypes.data_as(_DPTR), y_log.ctypes.data_as(_DPTR), arg,
-                     res, iw, w.ctypes.data_as(_DPTR))
+                     stats, ts_log.ctypes.data_as(_DPTR),
+                     y_log.ctypes.data_as(_DPTR) if outputs else None, arg, res, iw,
+                     w.ctypes.data_as(_DPTR))
         if n < 0:
             raise RuntimeError(f"{self.symbol} returned an error ({n})")
         info = {k: int(stats[i]) for i, k in enumerate(ADAPTIVE_STATS)}
-        return ts_log[:n].T, y_log[:n].T, float(h_io[0]), float(h_io[1]), info
+        return (ts_log[:n].T, y_log[:n].T if outputs else None, float(h_io[0]), float(h_io[1]),
+                info)
 
 
 __all__ = ["ADAPTIVE_OPTS", "ADAPTIVE_STATS", "AdaptiveRunner", "AdaptiveSettings",

@@ -323,13 +323,15 @@ def setup(name: str, controller: str | Controller, **overrides: object
             continue  # SimOptions names what it expects
         ok = (isinstance(v, str) if k == "method" else
               isinstance(v, (int, np.integer)) if k in ("newton_iters", "chunk") else
-              v is None or isinstance(v, (int, float, np.number)) if k == "control_rate"
+              v is None or isinstance(v, (int, float, np.number)) if k in ("control_rate",
+                                                                          "h_max")
               else isinstance(v, (int, float, np.number)))
         if not ok or isinstance(v, bool):
             raise ValueError(f"option {k} = {v!r}: expected "
                              + {"method": "a method name", "newton_iters": "an integer",
-                                "chunk": "an integer", "control_rate": "a rate [Hz] or None"
-                                }.get(k, "a number [s]"))
+                                "chunk": "an integer", "control_rate": "a rate [Hz] or None",
+                                "h_max": "a step [s] or None", "rtol": "a number",
+                                "atol": "a number"}.get(k, "a number [s]"))
     options = dataclasses.replace(exp.options, **opts)
     if robot_changes:
         robot = _robot_with(base.robot, robot_changes)
@@ -361,7 +363,8 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     **overrides
         Controller gains (``Kp=...``, ``force=...``, ``inner.Kp=...``, ``inner=Compliance()``),
         integration options (``dt``, ``method``/``integrator``, ``newton_iters``,
-        ``log_dt``, ``control_rate``; ``actuation="tendons"`` with the tension bounds
+        ``log_dt``, ``control_rate``, and for ``integrator="esdirk3"`` ``rtol``, ``atol``,
+        ``h_max``; ``actuation="tendons"`` with the tension bounds
         ``f_min``, ``f_max`` [N], one number or one per tendon, or
         ``allocation=TensionAllocation(...)``), run settings (``duration`` [s],
         ``q0`` [rad], ``compiled``, ``progress``), walls (``wall.stiffness`` [N/m]

@@ -29,9 +29,9 @@ import numpy as np
 from . import codegen, embedded
 from .allocation import ACTUATIONS, TensionAllocation
 from .compiled import load_build
-from .embedded import LoopRunner
+from .embedded import AdaptiveRunner, AdaptiveSettings, LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
-from .integrators import METHODS, multistep, step_function
+from .integrators import ADAPTIVE, METHODS, multistep, step_function
 from .loop import ClosedLoop, Reference, build_loop
 from .model import as_vector
 from .results import SimResult, SimulationDiverged, result_from_log
@@ -48,16 +48,19 @@ class SimOptions:
     Parameters
     ----------
     dt : float
-        Integrator step [s].
+        Integrator step [s]; with an adaptive method, its first step.
     method : str
         ``"sdirk3"`` (default, L-stable), ``"sdirk3_id"`` (the same method solved in
-        the second-order, inverse-dynamics form: integrators.step_function), ``"rk4"``
-        or ``"euler"``.
+        the second-order, inverse-dynamics form: integrators.step_function), ``"rk4"``,
+        ``"euler"``, or ``"esdirk3"``: adaptive, L-stable, order 3 with step-size
+        control to ``rtol``/``atol`` in the compiled C driver, ending a step on every
+        wall switch time (continuous control and a compiled loop only).
     newton_iters : int
         Newton iterations per implicit stage.
     log_dt : float
         Sampling interval of the result [s], a multiple of ``dt`` (and of the
-        control period in sampled mode).
+        control period in sampled mode); any interval with an adaptive method, whose
+        samples between two steps are cubic Hermite interpolants.
     control_rate : float or None
         None: continuous-time control.  A rate [Hz]: the controller is evaluated
         at ``1/control_rate`` ticks (a multiple of ``dt``) and its torque held in
@@ -75,6 +78,13 @@ class SimOptions:
         rebuild); None: :class:`TensionAllocation` defaults (a pretension of
         :data:`~contirobot_casadi.allocation.DEFAULT_PRETENSION` on pull-only
         tendons, rods unbounded, no ``f_max``).
+    rtol, atol : float
+        Adaptive methods only: relative and absolute error tolerance per step, on
+        every state entry (radians, rad/s and the controller's states alike): the
+        weighted RMS norm of the local error estimate with weights
+        ``atol + rtol |s_i|`` is kept <= 1.
+    h_max : float or None
+        Adaptive methods only: the largest step [s] (None: no limit).
     """
 
     dt: float = 1e-3
@@ -85,6 +95,9 @@ class SimOptions:
     chunk: int = 250
     actuation: str = "torque"
     allocation: TensionAllocation | None = None
+    rtol: float = 1e-4
+    atol: float = 1e-6
+    h_max: float | None = None
 
     def __post_init__(self) -> None:
         # Messages name the field as ``SimOptions.<field>``; the command line
@@ -123,6 +136,10 @@ class SimOptions:
 
         real("dt")
         real("log_dt")
+        real("rtol")
+        real("atol")
+        if self.h_max is not None:
+            real("h_max")
         if self.control_rate is not None:
             real("control_rate")
         # The compiled step unrolls the Newton iterations: code and compile time grow
@@ -141,7 +158,13 @@ class SimOptions:
         if self.method not in METHODS:
             raise ValueError(f"SimOptions.method: unknown integrator {self.method!r}; "
                              f"choose one of {sorted(METHODS)}")
-        if self.control_rate is None:
+        if self.method in ADAPTIVE:
+            if self.control_rate is not None:
+                raise ValueError(f"SimOptions.control_rate: sampled-data control needs a "
+                                 f"fixed-step method, not the adaptive {self.method!r}")
+            if self.rtol >= 1:
+                raise ValueError(f"SimOptions.rtol must be < 1, got {self.rtol!r}")
+        elif self.control_rate is None:
             whole("SimOptions.log_dt", self.log_dt, "SimOptions.dt", self.dt)
         else:
             period = "the control period 1/SimOptions.control_rate"
@@ -156,6 +179,11 @@ class SimOptions:
         if self.actuation == "torque":
             return None
         return TensionAllocation() if self.allocation is None else self.allocation
+
+    @property
+    def adaptive(self) -> bool:
+        """Whether the method controls its own step size (:data:`~.integrators.ADAPTIVE`)."""
+        return self.method in ADAPTIVE
 
     @property
     def tick(self) -> float:
@@ -186,12 +214,15 @@ class CompiledLoop:
     ``chunk(ts0, P, h, n_log=None, state_bound=inf) -> (ts_log, y_log)``
     advances ``n_log`` log samples (default ``options.chunk``) from
     ``ts0 = [t; s]``; compiled, it stops after the first diverged sample.
+    With an adaptive method ``chunk`` is None and ``adaptive`` the driver
+    (:class:`~contirobot_casadi.embedded.AdaptiveRunner`).
     """
 
     loop: ClosedLoop
     options: SimOptions
-    chunk: Callable[..., list[np.ndarray]]
+    chunk: Callable[..., list[np.ndarray]] | None
     build: codegen.BuildResult | None
+    adaptive: AdaptiveRunner | None = None
 
 
 def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
@@ -297,6 +328,9 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
     returned ``CompiledLoop.loop`` is the one whose ``P`` :func:`simulate` takes.
     """
     loop = actuated(loop, options)
+    if options.adaptive and not compiled:
+        raise ValueError(f"SimOptions.method {options.method!r} runs only in the compiled "
+                         "loop's C driver: compiled=False is not available with it")
     if compiled:
         key = library_key(loop, options) + (None if build_dir is None else str(build_dir),)
         with _LIBRARIES_LOCK:
@@ -307,12 +341,17 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
                 try:
                     entry = _build_library(loop, options, build_dir, announce)
                 except codegen.CompilerNotFound as exc:
+                    if options.adaptive:
+                        raise ValueError(f"SimOptions.method {options.method!r} needs a C "
+                                         f"compiler: {exc}") from None
                     warnings.warn(f"{exc}; simulating on CasADi's virtual machine",
                                   RuntimeWarning, stacklevel=2)
                 else:
                     _LIBRARIES[key] = entry
         if entry is not None:
             runner, res = entry
+            if isinstance(runner, AdaptiveRunner):
+                return CompiledLoop(loop, options, None, res, runner)
             return CompiledLoop(loop, options, _driver_chunk(runner, options), res)
     fn = chunk_function(loop, options)
 
@@ -337,7 +376,8 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
     what = (f"the closed loop for {label} ({options.method}"
             f"{', sampled-data' if sampled else ''})")
     res = build_announced(code, out, what, announce=bool(announce))
-    runner = LoopRunner(load_build(res)[1], LIBRARY_NAME, loop.ns, loop.n_outputs)
+    kind = AdaptiveRunner if options.adaptive else LoopRunner
+    runner = kind(load_build(res)[1], LIBRARY_NAME, loop.ns, loop.n_outputs)
     return runner, res
 
 
@@ -394,7 +434,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     """
     if not (isinstance(t_final, (int, float)) and np.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be > 0, got {t_final!r}")
-    if t_final / cl.options.dt > MAX_STEPS:
+    if not cl.options.adaptive and t_final / cl.options.dt > MAX_STEPS:
         raise ValueError(f"t_final = {t_final!r} s is more than the {MAX_STEPS:.0e} steps a run "
                          f"may take: at most {MAX_STEPS * cl.options.dt:g} s at dt = "
                          f"{cl.options.dt:g} s")
@@ -415,9 +455,31 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     label = progress if isinstance(progress, str) else "simulating"
     t_start = time.perf_counter()
     failure = None
+    too_small = None  # adaptive: the time the step size fell below its floor
+    stats: dict[str, int] = {}
+    if opt.adaptive:
+        settings = AdaptiveSettings(rtol=opt.rtol, atol=opt.atol,
+                                    h_max=np.inf if opt.h_max is None else opt.h_max,
+                                    state_bound=state_bound)
+        # The right-hand side jumps at the wall switch times: a step ends on each.
+        breaks = sorted({ts_ for w in loop.environment.walls for ts_ in w.switch_times
+                         if 0 < ts_ < n_logs * opt.log_dt})
+        h = opt.dt
     for k in range(n_chunks):
         n_k = min(opt.chunk, n_logs - k * opt.chunk)
-        ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound)
+        if opt.adaptive:
+            ts_log, y_log, h, t_reached, st = cl.adaptive(ts, prm, opt.log_dt, k * opt.chunk,
+                                                          n_k, h, settings, breaks)
+            for key, v in st.items():
+                stats[key] = stats.get(key, 0) + v
+            if st["status"] == 2:
+                too_small = t_reached
+                ts_rows.append(ts_log.T)
+                y_rows.append(y_log.T)
+                failure = ts_log.shape[1]
+                break
+        else:
+            ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound)
         ts_log, y_log = np.asarray(ts_log).T, np.asarray(y_log).T
         bad = ~np.isfinite(ts_log).all(axis=1) | (np.abs(ts_log[:, 1:]).max(axis=1) > state_bound) \
             | ~np.isfinite(y_log).all(axis=1)
@@ -442,6 +504,15 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                         "wall_time_s": wall, "compiled": cl.build is not None,
                         "steps": int(round(result.t[-1] / opt.dt)),
                         "actuation": loop.actuation})
+    if opt.adaptive:
+        # dt is only the first step: the counts are the driver's own
+        result.meta.update({"steps": stats.get("accepted", 0), "rtol": opt.rtol,
+                            "atol": opt.atol, "h_max": opt.h_max,
+                            "rejected_steps": stats.get("rejected", 0),
+                            "newton_failures": stats.get("newton_failures", 0),
+                            "rhs_calls": stats.get("rhs_calls", 0),
+                            "jacobian_calls": stats.get("jacobian_calls", 0),
+                            "factorizations": stats.get("factorizations", 0)})
     if loop.allocation is not None:
         nt = loop.n_tendons
         bounds = prm[prm.size - 2 * nt:]
@@ -453,12 +524,21 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             sys.stderr.write("\n")
         # The loop integrates xi; say the state in the paper's (theta, phi), as documented.
         q_last, qd_last = result.q[-1], result.qd[-1]
+        if too_small is not None:
+            raise SimulationDiverged(
+                f"simulation stopped: step size too small at t = {too_small:.6g} s "
+                f"({loop.controller.kind}, {opt.method}, rtol = {opt.rtol:g}, atol = "
+                f"{opt.atol:g}); last sample at t = {result.t[-1]:.6g} s, q = "
+                f"{np.array2string(q_last, precision=4)}; try looser rtol/atol",
+                float(result.t[-1]), np.concatenate([q_last, qd_last, result.z[-1]]), result)
         raise SimulationDiverged(
             f"simulation diverged after t = {result.t[-1]:.6g} s ({loop.controller.kind}, "
-            f"{opt.method}, dt = {opt.dt:g} s): last finite state q = "
+            + (f"{opt.method}, rtol = {opt.rtol:g}): " if opt.adaptive else
+               f"{opt.method}, dt = {opt.dt:g} s): ") + "last finite state q = "
             f"{np.array2string(q_last, precision=4)}, qd = "
             f"{np.array2string(qd_last, precision=4)}; "
             + ("try a smaller dt or the sdirk3 integrator" if opt.method == "rk4"
+               else "try a tighter rtol" if opt.adaptive
                else "try a smaller dt or more newton_iters"), float(result.t[-1]),
             np.concatenate([q_last, qd_last, result.z[-1]]), result)
     return result

@@ -107,7 +107,23 @@ def test_header_documents_reentrancy_layout_and_calling_sequence(library):
 
 
 def test_generated_code_has_no_mutable_globals(library):
-    code, _ = library
+    _assert_no_mutable_globals(library[0])
+
+
+def test_adaptive_library_has_no_mutable_globals_and_documents_its_driver():
+    """The esdirk3 library: its hand-written driver scanned like the rest; no fixed step."""
+    _, loop, _, _ = setup("A", "compliance")
+    code = embedded.generate("contirobot", loop=loop, method="esdirk3")
+    assert "contirobot_loop_run_adaptive.c" in code.sources
+    assert not any("loop_step" in f or f.endswith("loop_run.c") for f in code.sources)
+    _assert_no_mutable_globals(code)
+    header = code.header
+    assert "int contirobot_loop_run_adaptive(const casadi_real* ts0" in header
+    assert "contirobot_loop_run_adaptive_work(&n_arg, &n_res, &n_iw, &n_w)" in header
+    assert "contirobot_loop_jacobian" in header and "contirobot_loop_rhs" in header
+
+
+def _assert_no_mutable_globals(code):
     for fname, src in code.sources.items():
         # File-scope variables: anything declared static that is not const or a function.
         for m in re.finditer(r"^static (?!const\b|inline\b)[^;(]*[;=]", src, re.M):

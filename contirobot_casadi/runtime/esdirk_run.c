@@ -70,6 +70,9 @@ CR_DECLARE(loop_outputs)
 #define CR_OPT_KAPPA 4
 #define CR_OPT_JAC_AGE 5
 #define CR_OPT_MAXIT 6
+#define CR_OPT_PREDICT 7
+#define CR_OPT_ABORT 8
+#define CR_OPT_GROW 9
 /* stats[] entries (0..5 accumulated, 6 set) */
 #define CR_ST_ACCEPTED 0
 #define CR_ST_REJECTED 1
@@ -171,6 +174,9 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   const casadi_real kappa = opts[CR_OPT_KAPPA];
   const casadi_int jac_age_max = (casadi_int)opts[CR_OPT_JAC_AGE];
   const casadi_int maxit = (casadi_int)opts[CR_OPT_MAXIT];
+  const int predict = (int)opts[CR_OPT_PREDICT];
+  const int early_abort = (int)opts[CR_OPT_ABORT];
+  const casadi_real grow = opts[CR_OPT_GROW];
   casadi_real* y = w;
   casadi_real* y_new = y + CR_NS;
   casadi_real* k = y_new + CR_NS;          /* 4 slopes, k + i CR_NS */
@@ -196,7 +202,7 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   piv = iw + (sz_iw - CR_NS);
   stats[CR_ST_STATUS] = 0;
   if (!(h > 0) || !(log_dt > 0) || n_log < 0 || !(rtol > 0) || !(atol > 0) || !(h_max > 0)
-      || !(kappa > 0) || jac_age_max < 1 || maxit < 1) return -2;
+      || !(kappa > 0) || jac_age_max < 1 || maxit < 1 || !(grow >= 1.2)) return -2;
   for (i = 0; i < CR_NS; ++i) y[i] = ts0[1 + i];
   while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
 
@@ -259,7 +265,14 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
         casadi_real acc = y[i];
         for (j = 0; j < m; ++j) acc += h_step * a[m][j] * k[j * CR_NS + i];
         base[i] = acc;
-        z[i] = acc;  /* predictor: the explicit part */
+        /* predictor: the explicit part (0), the previous stage's slope held (1), or
+           the slopes of the last two stages extrapolated linearly in c (2) */
+        if (predict == 0) z[i] = acc;
+        else if (predict == 1 || m < 2) z[i] = acc + hg * k[(m - 1) * CR_NS + i];
+        else {
+          const casadi_real k1 = k[(m - 1) * CR_NS + i], k0 = k[(m - 2) * CR_NS + i];
+          z[i] = acc + hg * (k1 + (k1 - k0) * (c[m] - c[m - 1]) / (c[m - 1] - c[m - 2]));
+        }
       }
       for (it = 0; it < maxit; ++it) {
         casadi_real nrm;
@@ -275,6 +288,9 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
           const casadi_real theta = nrm / nrm_prev;
           if (theta > 0.9) break;
           eta = theta / (1.0 - theta);
+          /* Hairer's early exit: the iterations left will not get there at this rate */
+          if (early_abort && it + 1 < maxit
+              && pow(theta, (double)(maxit - 1 - it)) * eta * nrm > kappa) break;
         }
         if (eta * nrm <= kappa || nrm == 0) { done = 1; break; }
         nrm_prev = nrm;
@@ -317,7 +333,7 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
       while (n_out < n_log) {
         const casadi_real tk = (casadi_real)(k0 + n_out + 1) * log_dt;
         casadi_real* ts_k = ts_log + n_out * (1 + CR_NS);
-        casadi_real* yk = y_log + n_out * CR_NY;
+        casadi_real* yk = y_log ? y_log + n_out * CR_NY : 0;
         const casadi_real* src = y_new;
         int bad = 0;
         if (tk > t_new) break;
@@ -331,25 +347,27 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
         }
         ts_k[0] = tk;
         for (i = 0; i < CR_NS; ++i) ts_k[1 + i] = src[i];
-        arg[0] = &ts_k[0]; arg[1] = ts_k + 1; arg[2] = P;
-        res[0] = yk; res[1] = yk + CR_NX; res[2] = yk + 2 * CR_NX; res[3] = yk + 3 * CR_NX;
+        if (yk) {  /* y_log NULL: states only */
+          arg[0] = &ts_k[0]; arg[1] = ts_k + 1; arg[2] = P;
+          res[0] = yk; res[1] = yk + CR_NX; res[2] = yk + 2 * CR_NX; res[3] = yk + 3 * CR_NX;
 #if CR_NT
-        res[4] = yk + 3 * CR_NX + CR_NQ; res[5] = yk + 3 * CR_NX + CR_NQ + CR_NT;
+          res[4] = yk + 3 * CR_NX + CR_NQ; res[5] = yk + 3 * CR_NX + CR_NQ + CR_NT;
 #endif
-        if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
+          if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
+          for (i = 0; i < CR_NY; ++i)
+            if (!isfinite(yk[i])) bad = 1;
+        }
         ++n_out;
         for (i = 0; i < CR_NS; ++i)
           if (!isfinite(src[i]) || fabs(src[i]) > bound) bad = 1;
-        for (i = 0; i < CR_NY; ++i)
-          if (!isfinite(yk[i])) bad = 1;
         if (bad) { stats[CR_ST_STATUS] = 1; h_io[0] = h; h_io[1] = t_new; return (int)n_out; }
       }
     }
     /* the next step size: 0.9 err^(-1/3) in [0.2, 5], no growth right after a
        rejection, and no change within [1, 1.2] (which would cost a factorisation) */
     {
-      casadi_real fac = err > 0 ? 0.9 * pow(err, -1.0 / 3.0) : 5.0;
-      if (fac > 5.0) fac = 5.0;
+      casadi_real fac = err > 0 ? 0.9 * pow(err, -1.0 / 3.0) : grow;
+      if (fac > grow) fac = grow;
       if (fac < 0.2) fac = 0.2;
       if (rejected && fac > 1.0) fac = 1.0;
       if (fac < 1.0 || fac > 1.2) {
