@@ -4,7 +4,8 @@ compiled right-hand side, and a Python loop over compiled step calls."""
 import numpy as np
 import pytest
 
-from benchsupport import ACCURACY, CVODES_TOL, OURS, SOLVE_IVP_TOL
+from benchsupport import ACCURACY, CVODES_TOL, OURS, OURS_ADAPTIVE, SOLVE_IVP_TOL
+from contirobot_casadi.embedded import AdaptiveSettings
 from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,
                                           run_integrators, simulate, switch_segments)
 
@@ -24,6 +25,34 @@ def test_ours_compiled_fixed_step(benchmark, scenario):
     res = benchmark(run)
     _record(benchmark, scenario, "ours_sdirk3", scenario.tip_error(res.x[:, 3:]),
             dt=opt.dt, newton_iters=opt.newton_iters)
+
+
+@pytest.mark.parametrize("outputs", [True, False], ids=["result", "states"])
+def test_ours_adaptive(benchmark, scenario, outputs):
+    """esdirk3: step-size control in the compiled loop.  ``result``: simulate(), the whole
+    SimResult with loop_outputs at every log sample, as the fixed-step benchmark;
+    ``states``: the C driver's states only, what test_cvodes times."""
+    opt = SimOptions(method="esdirk3", dt=scenario.options.dt, log_dt=scenario.log_dt,
+                     chunk=100000, **OURS_ADAPTIVE[scenario.name])
+    cl = compile_loop(scenario.loop, opt)
+    if outputs:
+        res = benchmark(simulate, cl, scenario.exp.duration, scenario.s0, scenario.params)
+        tips, meta = res.x[:, 3:], res.meta
+        stats = {k: meta[k] for k in ("steps", "rejected_steps", "newton_failures", "rhs_calls",
+                                      "jacobian_calls", "factorizations")}
+    else:
+        n_log = int(round(scenario.exp.duration / scenario.log_dt))
+        breaks = sorted({t for w in scenario.loop.environment.walls for t in w.switch_times
+                         if 0 < t < scenario.exp.duration})
+        settings = AdaptiveSettings(rtol=opt.rtol, atol=opt.atol)
+        ts0 = np.concatenate([[0.0], scenario.s0])
+        out = benchmark(cl.adaptive, ts0, scenario.params, scenario.log_dt, 0, n_log, opt.dt,
+                        settings, breaks, False)
+        assert out[4]["status"] == 0 and out[0].shape[1] == n_log
+        tips = scenario.tips(np.vstack([scenario.s0, out[0][1:].T]))
+        stats = dict(out[4])
+    _record(benchmark, scenario, "ours_esdirk3" + ("" if outputs else "_states"),
+            scenario.tip_error(tips), rtol=opt.rtol, atol=opt.atol, **stats)
 
 
 @pytest.mark.parametrize("jit", [False, True], ids=["vm", "jit"])

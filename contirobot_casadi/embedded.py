@@ -648,21 +648,27 @@ class LoopRunner:
 class AdaptiveSettings:
     """What the adaptive driver's ``opts`` carry (:data:`ADAPTIVE_OPTS`).
 
-    ``kappa`` is the Newton stop (the estimated error left, in the weighted norm
-    whose 1 is the error tolerance), ``jac_age_max`` the accepted steps a Jacobian
-    is kept at most, ``max_iters`` the Newton iterations per stage at most.
+    ``kappa`` is the Newton stop (the estimated error left after an iteration, in
+    the weighted norm whose 1 is the error tolerance), ``jac_age_max`` the accepted
+    steps a Jacobian is kept at most, ``max_iters`` the Newton iterations per stage
+    at most, ``predictor`` a stage's first iterate (0: the explicit part, 1: the
+    previous stage's slope held, 2: the last two stages' slopes extrapolated in
+    ``c``), ``early_abort`` 1 gives up a Newton solve as soon as its rate says it will
+    not converge in ``max_iters``, ``max_growth`` bounds the step's growth factor.
+    The defaults are the measured best on the paper's four loops (BENCHMARKS.md,
+    "Adaptive ESDIRK").
     """
 
-    rtol: float = 1e-4
-    atol: float = 1e-6
+    rtol: float = 1e-3
+    atol: float = 1e-5
     h_max: float = np.inf
     state_bound: float = np.inf
     kappa: float = 0.1
     jac_age_max: int = 20
-    max_iters: int = 4
-    predictor: int = 0
+    max_iters: int = 5
+    predictor: int = 2
     early_abort: int = 0
-    max_growth: float = 5.0
+    max_growth: float = 3.0
 
     def vector(self) -> np.ndarray:
         return np.array([float(getattr(self, k)) for k in ADAPTIVE_OPTS])

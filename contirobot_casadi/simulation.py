@@ -82,7 +82,10 @@ class SimOptions:
         Adaptive methods only: relative and absolute error tolerance per step, on
         every state entry (radians, rad/s and the controller's states alike): the
         weighted RMS norm of the local error estimate with weights
-        ``atol + rtol |s_i|`` is kept <= 1.
+        ``atol + rtol |s_i|`` is kept <= 1.  The defaults reach 1e-4 m tip accuracy
+        (against CVODES at 1e-10) in all four of the paper's loops with a margin of 4
+        or more (BENCHMARKS.md, "Adaptive ESDIRK"); the error is not proportional to
+        them beyond that (contacts make and break inside steps).
     h_max : float or None
         Adaptive methods only: the largest step [s] (None: no limit).
     """
@@ -95,8 +98,8 @@ class SimOptions:
     chunk: int = 250
     actuation: str = "torque"
     allocation: TensionAllocation | None = None
-    rtol: float = 1e-4
-    atol: float = 1e-6
+    rtol: float = 1e-3
+    atol: float = 1e-5
     h_max: float | None = None
 
     def __post_init__(self) -> None:

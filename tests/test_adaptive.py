@@ -199,3 +199,76 @@ def test_step_size_too_small_is_reported(runner):
     ts_log, _, _, t_reached, st = runner(np.concatenate([[0.0], S0]), _params(m), 0.1, 0, 10,
                                          1e-3, settings)
     assert st["status"] in (1, 2)
+
+
+# --------------------------------------------------------------------------- the paper's loops
+#: The rtol each paper loop is run at here, atol = rtol / 100 (benchmarks/benchsupport.py
+#: OURS_ADAPTIVE: per experiment, the loosest decade reaching 1e-4 m in both its loops).
+PAPER_RTOL = {"A": 1e-3, "B": 1e-2}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("exp_name, ctrl", [("A", "compliance"), ("A", "impedance"),
+                                            ("B", "impedance_force"), ("B", "admittance")])
+def test_paper_loops_reach_the_accuracy_with_few_steps(exp_name, ctrl):
+    from contirobot_casadi.experiments import setup
+    from contirobot_casadi.simulation import SimOptions, compile_loop, reference_solution, simulate
+
+    e, loop, opt, _ = setup(exp_name, ctrl)
+    log_dt = {"A": 0.1, "B": 0.02}[exp_name]
+    s0 = loop.initial_state(e.q0)
+    rtol = PAPER_RTOL[exp_name]
+    ada = SimOptions(method="esdirk3", dt=opt.dt, log_dt=log_dt, rtol=rtol, atol=rtol / 100)
+    res = simulate(compile_loop(loop, ada), e.duration, s0)
+    ref = reference_solution(loop, e.duration, s0, log_dt, tol=1e-10)
+    assert np.array_equal(res.t, ref.t)
+    err = np.abs(res.x[:, 3:] - ref.x[:, 3:]).max()
+    assert err <= SIM_POSITION, f"{exp_name}/{ctrl}: tip error {err:.2e} m"
+    m = res.meta
+    # the fixed-step benchmark settings reaching the same accuracy: 2000 (A) and 1000 (B)
+    fixed_steps = e.duration / {"A": 0.05, "B": 0.02}[exp_name]
+    assert 0 < m["steps"] < fixed_steps / 4, m
+    assert m["rejected_steps"] < m["steps"] and m["newton_failures"] < m["steps"], m
+    assert m["jacobian_calls"] <= m["factorizations"] < m["rhs_calls"], m
+
+
+def test_adaptive_options_are_checked():
+    from contirobot_casadi.simulation import SimOptions
+
+    for kw, name in ((dict(rtol=0.0), "rtol"), (dict(rtol=-1e-3), "rtol"),
+                     (dict(rtol=float("nan")), "rtol"), (dict(atol=0.0), "atol"),
+                     (dict(atol=float("inf")), "atol"), (dict(rtol=1.0), "rtol"),
+                     (dict(h_max=0.0), "h_max"), (dict(control_rate=100.0), "control_rate")):
+        with pytest.raises(ValueError, match=rf"SimOptions\.{name}") as exc:
+            SimOptions(method="esdirk3", **kw)
+        assert "\n" not in str(exc.value)
+    # the log_dt multiple-of-dt rule is the fixed step's
+    assert SimOptions(method="esdirk3", dt=3e-3, log_dt=0.01).log_dt == 0.01
+    with pytest.raises(ValueError, match="multiple"):
+        SimOptions(method="sdirk3", dt=3e-3, log_dt=0.01)
+
+
+def test_adaptive_needs_the_compiled_loop_and_no_fixed_step():
+    from contirobot_casadi.experiments import run_experiment
+    from contirobot_casadi.integrators import step_function
+
+    with pytest.raises(ValueError, match="compiled=False"):
+        run_experiment("B", "impedance_force", integrator="esdirk3", compiled=False)
+    rhs = ca.Function("f", [ca.SX.sym("t"), ca.SX.sym("s", 2), ca.SX.sym("u"), ca.SX.sym("P")],
+                      [ca.SX.zeros(2)])
+    with pytest.raises(ValueError, match="adaptive"):
+        step_function(rhs, "esdirk3")
+
+
+def test_cli_adaptive_flags(capsys):
+    from contirobot_casadi.cli import main
+
+    for argv, msg in ((["--rtol", "0"], "--rtol must be > 0"), (["--atol", "nan"], "--atol"),
+                      (["--integrator", "esdirk3", "--control-rate", "100"], "--control-rate")):
+        try:
+            code = main(["simulate", "-e", "B", "--duration", "0.1", *argv])
+        except SystemExit as exc:  # argparse's own errors exit
+            code = exc.code
+        assert code == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and len(err.splitlines()) == 1, err

@@ -1,0 +1,143 @@
+"""The adaptive compiled loop (esdirk3) against CVODES with jit, end to end, on the paper's four loops.
+
+    python benchmarks/adaptive_sweep.py [--rounds N] [--loops A/compliance,...]
+
+Per loop: the tip error against CVODES at 1e-10 of esdirk3 at rtol 1e-1 ... 1e-4 (atol =
+rtol / 100) and of CVODES with jit at tol 1e-2 ... 1e-5; each one's loosest decade that
+reaches ACCURACY (1e-4 m); then, alternating in one process, N rounds of
+
+* ``ours``: simulate() with esdirk3 at its decade (the whole SimResult: loop_outputs at
+  every log sample, as the fixed-step benchmark),
+* ``ours states``: the C driver alone, states only (what the CVODES timing covers),
+* ``cvodes``: run_integrators at its decade (states only, the benchmark's test_cvodes),
+* ``fixed``: simulate() with the fixed-step sdirk3 benchmark settings (benchsupport.OURS),
+
+and prints medians, ratios (CVODES time / ours) and our step statistics as a markdown table.
+A machine shared with other jobs makes single times noisy; the ratios are taken within
+one round and their median reported.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE.parent), str(HERE)]  # this checkout's package, not an installed one
+
+import numpy as np  # noqa: E402
+
+from benchsupport import ACCURACY, LOG_DT, OURS  # noqa: E402
+from contirobot_casadi.embedded import AdaptiveSettings  # noqa: E402
+from contirobot_casadi.experiments import setup  # noqa: E402
+from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,  # noqa: E402
+                                          reference_solution, run_integrators, simulate)
+
+RTOLS = (1e-1, 1e-2, 1e-3, 1e-4)
+CVODES_TOLS = (1e-2, 1e-3, 1e-4, 1e-5)
+
+
+class Loop:
+    def __init__(self, exp_name: str, ctrl: str) -> None:
+        self.name = f"{exp_name}/{ctrl}"
+        self.exp, self.loop, self.options, _ = setup(exp_name, ctrl)
+        self.s0 = self.loop.initial_state(self.exp.q0)
+        self.params = self.loop.param_vector()
+        self.log_dt = LOG_DT[exp_name]
+        self.n_log = int(round(self.exp.duration / self.log_dt))
+        self.breaks = sorted({t for w in self.loop.environment.walls for t in w.switch_times
+                              if 0 < t < self.exp.duration})
+        self.ref = reference_solution(self.loop, self.exp.duration, self.s0, self.log_dt,
+                                      tol=1e-10).x[:, 3:]
+        self.fixed = OURS[exp_name]
+
+    def tip_error_states(self, states: np.ndarray) -> float:
+        fk, nq, p = self.loop.model.functions["fk_xi"], self.loop.model.nq, self.loop.model.p
+        fkm = fk.map(states.shape[0])
+        tips = np.array(fkm(states[:, :nq].T, p)).T[:, 3:]
+        return float(np.abs(tips - self.ref).max())
+
+    def ours(self, rtol: float) -> tuple:
+        opt = SimOptions(method="esdirk3", dt=self.options.dt, log_dt=self.log_dt, chunk=100000,
+                         rtol=rtol, atol=rtol / 100)
+        return opt, compile_loop(self.loop, opt)
+
+    def run_states(self, cl, opt) -> tuple:  # noqa: ANN001
+        ts0 = np.concatenate([[0.0], self.s0])
+        return cl.adaptive(ts0, self.params, self.log_dt, 0, self.n_log, opt.dt,
+                           AdaptiveSettings(rtol=opt.rtol, atol=opt.atol), self.breaks, False)
+
+
+def _timed(fn) -> float:  # noqa: ANN001
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--loops", default="A/compliance,A/impedance,B/impedance_force,B/admittance")
+    args = ap.parse_args()
+    rows = []
+    for spec in args.loops.split(","):
+        lp = Loop(*spec.split("/"))
+        ours = None
+        for rtol in RTOLS:
+            opt, cl = lp.ours(rtol)
+            res = simulate(cl, lp.exp.duration, lp.s0, lp.params)
+            err = float(np.abs(res.x[:, 3:] - lp.ref).max())
+            print(f"{lp.name}: esdirk3 rtol {rtol:.0e}: {err:.2e} m, {res.meta['steps']} steps",
+                  flush=True)
+            if err <= ACCURACY:
+                ours = (rtol, opt, cl, err, res.meta)
+                break
+        cv = None
+        for tol in CVODES_TOLS:
+            _, integ = cvodes_integrators(lp.loop, lp.exp.duration, lp.log_dt, tol, jit=True)
+            err = lp.tip_error_states(run_integrators(integ, lp.s0, lp.params))
+            print(f"{lp.name}: cvodes jit tol {tol:.0e}: {err:.2e} m", flush=True)
+            if err <= ACCURACY:
+                cv = (tol, integ, err)
+                break
+        fixed_opt = SimOptions(method="sdirk3", log_dt=lp.log_dt, chunk=100000, **lp.fixed)
+        fixed_cl = compile_loop(lp.loop, fixed_opt)
+        fixed_res = simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)
+        fixed_err = float(np.abs(fixed_res.x[:, 3:] - lp.ref).max())
+        if ours is None or cv is None:
+            print(f"{lp.name}: no decade reached {ACCURACY:g} m", flush=True)
+            continue
+        rtol, opt, cl, err, meta = ours
+        out = lp.run_states(cl, opt)
+        err_states = lp.tip_error_states(np.vstack([lp.s0, out[0][1:].T]))
+        assert err_states <= ACCURACY, err_states
+        fns = {"ours": lambda: simulate(cl, lp.exp.duration, lp.s0, lp.params),
+               "states": lambda: lp.run_states(cl, opt),
+               "cvodes": lambda: run_integrators(cv[1], lp.s0, lp.params),
+               "fixed": lambda: simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)}
+        times: dict[str, list[float]] = {k: [] for k in fns}
+        for _ in range(args.rounds):
+            for k, fn in fns.items():
+                times[k].append(_timed(fn))
+        t = {k: np.array(v) for k, v in times.items()}
+        med = {k: float(np.median(v)) for k, v in t.items()}
+        rows.append((lp.name, rtol, err, cv[0], cv[2], med, float(np.median(t["cvodes"] / t["ours"])),
+                     float(np.median(t["cvodes"] / t["states"])), meta, fixed_err,
+                     float(np.median(t["fixed"] / t["ours"]))))
+        print(rows[-1], flush=True)
+    print()
+    print("| loop | esdirk3 rtol (tip error) | CVODES jit tol (tip error) | ours, result | "
+          "ours, states | CVODES jit | CVODES / ours (result, states) | fixed sdirk3 / ours | "
+          "steps (rejected, Newton failures) | rhs, Jacobian, LU |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for (name, rtol, err, tol, cerr, med, r_res, r_st, m, ferr, r_fix) in rows:
+        print(f"| {name} | {rtol:.0e} ({err:.1e} m) | {tol:.0e} ({cerr:.1e} m) | "
+              f"{med['ours'] * 1e3:.2f} ms | {med['states'] * 1e3:.2f} ms | "
+              f"{med['cvodes'] * 1e3:.2f} ms | {r_res:.2f}×, {r_st:.2f}× | {r_fix:.1f}× "
+              f"({ferr:.1e} m) | {m['steps']} ({m['rejected_steps']}, {m['newton_failures']}) | "
+              f"{m['rhs_calls']}, {m['jacobian_calls']}, {m['factorizations']} |")
+
+
+if __name__ == "__main__":
+    main()
