@@ -397,22 +397,31 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
     return text
 
 
+def _c_num(v: float) -> str:
+    return "INFINITY" if np.isinf(v) else f"{v:g}"
+
+
 def _adaptive_doc(name: str, ns: int, ny: int, nt: int) -> list[str]:
     """The header's lines on the adaptive driver and its calling sequence."""
     return [
         " *",
         f" * {name}_loop_run_adaptive: ESDIRK3(2)4L[2]SA with step-size control (what the",
         " * Python simulate() runs for method esdirk3): many log samples in one call.",
-        f" *   casadi_int n_arg, n_res, n_iw, n_w, stats[7] = {{0}};",
+        f" *   casadi_int n_arg, n_res, n_iw, n_w, stats[{len(ADAPTIVE_STATS)}] = {{0}};",
         f" *   {name}_loop_run_adaptive_work(&n_arg, &n_res, &n_iw, &n_w);  (once)",
-        " *   casadi_real opts[7] = {rtol, atol, h_max, state_bound, kappa, jac_age_max,",
-        " *                          max_iters};   e.g. {1e-4, 1e-6, INFINITY, 1e6, 0.1, 20, 4}",
+        f" *   casadi_real opts[{len(ADAPTIVE_OPTS)}] = {{{', '.join(ADAPTIVE_OPTS[:4])},",
+        f" *       {', '.join(ADAPTIVE_OPTS[4:8])},",
+        f" *       {', '.join(ADAPTIVE_OPTS[8:])}}};  e.g. the Python defaults",
+        f" *       {{{', '.join(_c_num(v) for v in AdaptiveSettings().vector()[:6])},",
+        f" *        {', '.join(_c_num(v) for v in AdaptiveSettings().vector()[6:])}}}",
+        " *   (contirobot_casadi.embedded.AdaptiveSettings documents each entry);",
         " *   casadi_real h_io[2] = {h_first, 0};",
         f" *   n = {name}_loop_run_adaptive(ts0, P, log_dt, k0, n_log, opts, breaks, n_breaks,",
         " *                                h_io, stats, ts_log, y_log, arg, res, iw, w);",
         f" *   ts0 [1+{ns}] = [t; s]; sample k (0..n_log-1) is at t = (k0 + k + 1) log_dt",
         f" *   (> ts0[0]); ts_log [(1+{ns}) x n_log], y_log [{ny} x n_log] = [x; x_d; f_ext;"
-        " tau" + ("; f; tau_c]" if nt else "]") + " (column-major).",
+        " tau" + ("; f; tau_c]" if nt else "]") + " (column-major;",
+        " *   y_log NULL: states only, loop_outputs not called).",
         " *   breaks [n_breaks]: increasing times [s] a step must not cross (the wall",
         " *   switch times): a step ends on each, and the next restarts (fresh f and J).",
         " *   h_io[0]: in, the first step [s]; out, the next step: pass it to the next",
@@ -469,7 +478,7 @@ int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_r
 
 #: The entries of the adaptive driver's ``opts`` array, in order.
 ADAPTIVE_OPTS = ("rtol", "atol", "h_max", "state_bound", "kappa", "jac_age_max", "max_iters",
-                 "predictor", "early_abort", "max_growth")
+                 "predictor", "early_abort", "max_growth", "hold", "log_stops")
 #: The entries of its ``stats`` array: 0..5 are added to, ``status`` is set
 #: (0 done, 1 diverged at the last sample written, 2 step size too small).
 ADAPTIVE_STATS = ("accepted", "rejected", "newton_failures", "rhs_calls", "jacobian_calls",
@@ -654,7 +663,9 @@ class AdaptiveSettings:
     at most, ``predictor`` a stage's first iterate (0: the explicit part, 1: the
     previous stage's slope held, 2: the last two stages' slopes extrapolated in
     ``c``), ``early_abort`` 1 gives up a Newton solve as soon as its rate says it will
-    not converge in ``max_iters``, ``max_growth`` bounds the step's growth factor.
+    not converge in ``max_iters``, ``max_growth`` bounds the step's growth factor, a
+    factor within ``[1, hold]`` keeps the step (and its factorisation), and
+    ``log_stops`` 1 ends a step on every log sample instead of interpolating.
     The defaults are the measured best on the paper's four loops (BENCHMARKS.md,
     "Adaptive ESDIRK").
     """
@@ -669,6 +680,8 @@ class AdaptiveSettings:
     predictor: int = 2
     early_abort: int = 0
     max_growth: float = 3.0
+    hold: float = 1.2
+    log_stops: int = 0
 
     def vector(self) -> np.ndarray:
         return np.array([float(getattr(self, k)) for k in ADAPTIVE_OPTS])

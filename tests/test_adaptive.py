@@ -135,6 +135,21 @@ def test_error_within_a_small_multiple_of_tol_and_proportional(runner, m):
     assert steps[0] < steps[-1]
 
 
+def test_fixed_steps_converge_at_order_three(runner):
+    """Steps forced to h (h_max = h, a tolerance that accepts every step): the C driver's
+    global error falls as h^3, the tableau's order, on the oscillator."""
+    errs = []
+    for n in (10, 20, 40):
+        h = 1.0 / n
+        settings = AdaptiveSettings(rtol=0.5, atol=1e6, h_max=h, max_growth=5.0)
+        ts_log, _, _, _, st = runner(np.concatenate([[0.0], S0]), _params(OSC), h, 0, n, h,
+                                     settings)
+        assert st["accepted"] == n and st["rejected"] == 0
+        errs.append(np.abs(ts_log[1:, -1] - _closed_form(OSC, S0, [1.0])[0]).max())
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(np.abs(orders - ESDIRK3.order) < 0.3), (orders, errs)
+
+
 def test_stiff_system_takes_steps_far_beyond_explicit_stability(runner):
     _, _, st = _run(runner, STIFF, S0, 4.0, 0.05, 1e-4)
     # an explicit method needs h < 2.8e-4 s here: > 14 000 steps
@@ -147,9 +162,13 @@ def test_breakpoint_is_hit_exactly(runner):
     step before it sees the right-hand side before the jump."""
     g, t_s = np.array([2.0, -1.0, 0.5]), 1.2345678
     zero = np.zeros((NS, NS))
+    # between samples, on a sample (1.25 = 25 log_dt), with every sample a step's end too
+    for when, log_stops in ((t_s, 0), (1.25, 0), (t_s, 1), (1.25, 1)):
+        t, states, st = _run(runner, zero, S0, 3.0, 0.05, 1e-6, g=g, t_s=when, breaks=[when],
+                             log_stops=log_stops)
+        exact = S0 + np.maximum(t - when, 0)[:, None] * g
+        assert np.abs(states - exact).max() < 1e-13, (when, log_stops)
     t, states, st = _run(runner, zero, S0, 3.0, 0.05, 1e-6, g=g, t_s=t_s, breaks=[t_s])
-    exact = S0 + np.maximum(t - t_s, 0)[:, None] * g
-    assert np.abs(states - exact).max() < 1e-13
     # without the breakpoint a step crosses the jump: an error of the tolerance's size
     t2, states2, st2 = _run(runner, zero, S0, 3.0, 0.05, 1e-6, g=g, t_s=t_s)
     assert np.abs(states2 - exact).max() > 1e-9

@@ -2,7 +2,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from contirobot_casadi.integrators import (METHODS, householder_inverse, multistep,
+from contirobot_casadi.integrators import (ADAPTIVE, METHODS, householder_inverse, multistep,
                                           stability_limit_rk4, step_function)
 
 
@@ -18,7 +18,8 @@ def _run(step, s0, h, n):
     return ts
 
 
-@pytest.mark.parametrize("method", sorted(set(METHODS) - {"sdirk3_id"}))  # needs `implicit`
+# sdirk3_id needs `implicit`; the adaptive methods have no fixed step (test_adaptive.py)
+@pytest.mark.parametrize("method", sorted(set(METHODS) - {"sdirk3_id"} - ADAPTIVE))
 def test_order_of_accuracy(method):
     # s' = lam (s - cos t) - sin t has the solution s = cos t for s(0) = 1.
     step = step_function(_scalar_rhs(-2.0), method, newton_iters=1)  # linear: Newton is exact

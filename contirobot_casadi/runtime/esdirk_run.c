@@ -73,6 +73,8 @@ CR_DECLARE(loop_outputs)
 #define CR_OPT_PREDICT 7
 #define CR_OPT_ABORT 8
 #define CR_OPT_GROW 9
+#define CR_OPT_HOLD 10
+#define CR_OPT_LOG_STOPS 11
 /* stats[] entries (0..5 accumulated, 6 set) */
 #define CR_ST_ACCEPTED 0
 #define CR_ST_REJECTED 1
@@ -177,6 +179,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   const int predict = (int)opts[CR_OPT_PREDICT];
   const int early_abort = (int)opts[CR_OPT_ABORT];
   const casadi_real grow = opts[CR_OPT_GROW];
+  const casadi_real hold = opts[CR_OPT_HOLD];
+  const int log_stops = (int)opts[CR_OPT_LOG_STOPS];
   casadi_real* y = w;
   casadi_real* y_new = y + CR_NS;
   casadi_real* k = y_new + CR_NS;          /* 4 slopes, k + i CR_NS */
@@ -202,7 +206,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   piv = iw + (sz_iw - CR_NS);
   stats[CR_ST_STATUS] = 0;
   if (!(h > 0) || !(log_dt > 0) || n_log < 0 || !(rtol > 0) || !(atol > 0) || !(h_max > 0)
-      || !(kappa > 0) || jac_age_max < 1 || maxit < 1 || !(grow >= 1.2)) return -2;
+      || !(kappa > 0) || jac_age_max < 1 || maxit < 1 || !(grow >= 1.2) || !(hold >= 1))
+    return -2;
   for (i = 0; i < CR_NS; ++i) y[i] = ts0[1 + i];
   while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
 
@@ -222,10 +227,11 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
       stats[CR_ST_RHS]++;
       need_f = 0;
     }
-    /* where this step must stop: the next breakpoint or the chunk's last sample */
-    t_stop = t_end;
+    /* where this step must stop: the next breakpoint or the chunk's last sample (or,
+       with log_stops, the next sample: no interpolation) */
+    t_stop = log_stops ? (casadi_real)(k0 + n_out + 1) * log_dt : t_end;
     on_break = 0;
-    if (next_break < n_breaks && breaks[next_break] < t_end) {
+    if (next_break < n_breaks && breaks[next_break] <= t_stop) {  /* a break on a stop too */
       t_stop = breaks[next_break];
       on_break = 1;
     }
@@ -233,8 +239,10 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
     if (h > h_max) h = h_max;
     h_step = h;
     landing = 0;
-    /* land on the stop; stretch by up to 10 % rather than leave a sliver */
-    if (t + h_step >= t_stop || (t + 1.1 * h_step >= t_stop && t_stop - t <= h_max)) {
+    /* land on the stop; stretch by up to 10 % rather than leave a sliver (h_max allows
+       round-off: a grid of h_max steps lands on its stops) */
+    if (t + h_step >= t_stop
+        || (t + 1.1 * h_step >= t_stop && t_stop - t <= h_max * (1.0 + 1e-9))) {
       h_step = t_stop - t;
       landing = 1;
     }
@@ -364,13 +372,13 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
       }
     }
     /* the next step size: 0.9 err^(-1/3) in [0.2, 5], no growth right after a
-       rejection, and no change within [1, 1.2] (which would cost a factorisation) */
+       rejection, and no change within [1, hold] (which would cost a factorisation) */
     {
       casadi_real fac = err > 0 ? 0.9 * pow(err, -1.0 / 3.0) : grow;
       if (fac > grow) fac = grow;
       if (fac < 0.2) fac = 0.2;
       if (rejected && fac > 1.0) fac = 1.0;
-      if (fac < 1.0 || fac > 1.2) {
+      if (fac < 1.0 || fac > hold) {
         /* a step clipped to land keeps the size it was proposed with when it could grow */
         const casadi_real h_new = h_step * fac;
         h = (landing && fac >= 1.0 && h_new < h) ? h : h_new;
@@ -385,7 +393,7 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
     ++jac_age;
     if (landing && on_break) {  /* the right-hand side jumps here: restart */
       need_jac = 1;
-      ++next_break;
+      while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
     } else if (jac_age >= jac_age_max) {
       need_jac = 1;
     }
