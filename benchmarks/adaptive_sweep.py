@@ -9,6 +9,7 @@ reaches ACCURACY (1e-4 m); then, alternating in one process, N rounds of
 * ``ours``: simulate() with esdirk3 at its decade (the whole SimResult: loop_outputs at
   every log sample, as the fixed-step benchmark),
 * ``ours states``: the C driver alone, states only (what the CVODES timing covers),
+* ``driver``: the C driver with loop_outputs at every sample (``ours`` less Python),
 * ``cvodes``: run_integrators at its decade (states only, the benchmark's test_cvodes),
 * ``fixed``: simulate() with the fixed-step sdirk3 benchmark settings (benchsupport.OURS),
 
@@ -63,10 +64,10 @@ class Loop:
                          rtol=rtol, atol=rtol / 100)
         return opt, compile_loop(self.loop, opt)
 
-    def run_states(self, cl, opt) -> tuple:  # noqa: ANN001
+    def run_states(self, cl, opt, outputs: bool = False) -> tuple:  # noqa: ANN001
         ts0 = np.concatenate([[0.0], self.s0])
         return cl.adaptive(ts0, self.params, self.log_dt, 0, self.n_log, opt.dt,
-                           AdaptiveSettings(rtol=opt.rtol, atol=opt.atol), self.breaks, False)
+                           AdaptiveSettings(rtol=opt.rtol, atol=opt.atol), self.breaks, outputs)
 
 
 def _timed(fn) -> float:  # noqa: ANN001
@@ -114,6 +115,7 @@ def main() -> None:
         assert err_states <= ACCURACY, err_states
         fns = {"ours": lambda: simulate(cl, lp.exp.duration, lp.s0, lp.params),
                "states": lambda: lp.run_states(cl, opt),
+               "driver": lambda: lp.run_states(cl, opt, True),
                "cvodes": lambda: run_integrators(cv[1], lp.s0, lp.params),
                "fixed": lambda: simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)}
         times: dict[str, list[float]] = {k: [] for k in fns}
@@ -128,12 +130,13 @@ def main() -> None:
         print(rows[-1], flush=True)
     print()
     print("| loop | esdirk3 rtol (tip error) | CVODES jit tol (tip error) | ours, result | "
-          "ours, states | CVODES jit | CVODES / ours (result, states) | fixed sdirk3 / ours | "
-          "steps (rejected, Newton failures) | rhs, Jacobian, LU |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "C driver with outputs | ours, states | CVODES jit | CVODES / ours (result, states) | "
+          "fixed sdirk3 / ours | steps (rejected, Newton failures) | rhs, Jacobian, LU |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for (name, rtol, err, tol, cerr, med, r_res, r_st, m, ferr, r_fix) in rows:
         print(f"| {name} | {rtol:.0e} ({err:.1e} m) | {tol:.0e} ({cerr:.1e} m) | "
-              f"{med['ours'] * 1e3:.2f} ms | {med['states'] * 1e3:.2f} ms | "
+              f"{med['ours'] * 1e3:.2f} ms | {med['driver'] * 1e3:.2f} ms | "
+              f"{med['states'] * 1e3:.2f} ms | "
               f"{med['cvodes'] * 1e3:.2f} ms | {r_res:.2f}×, {r_st:.2f}× | {r_fix:.1f}× "
               f"({ferr:.1e} m) | {m['steps']} ({m['rejected_steps']}, {m['newton_failures']}) | "
               f"{m['rhs_calls']}, {m['jacobian_calls']}, {m['factorizations']} |")

@@ -478,7 +478,8 @@ int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_r
 
 #: The entries of the adaptive driver's ``opts`` array, in order.
 ADAPTIVE_OPTS = ("rtol", "atol", "h_max", "state_bound", "kappa", "jac_age_max", "max_iters",
-                 "predictor", "early_abort", "max_growth", "hold", "log_stops")
+                 "predictor", "early_abort", "max_growth", "hold", "log_stops",
+                 "newton_shrink")
 #: The entries of its ``stats`` array: 0..5 are added to, ``status`` is set
 #: (0 done, 1 diverged at the last sample written, 2 step size too small).
 ADAPTIVE_STATS = ("accepted", "rejected", "newton_failures", "rhs_calls", "jacobian_calls",
@@ -665,7 +666,8 @@ class AdaptiveSettings:
     ``c``), ``early_abort`` 1 gives up a Newton solve as soon as its rate says it will
     not converge in ``max_iters``, ``max_growth`` bounds the step's growth factor, a
     factor within ``[1, hold]`` keeps the step (and its factorisation), and
-    ``log_stops`` 1 ends a step on every log sample instead of interpolating.
+    ``log_stops`` 1 ends a step on every log sample instead of interpolating, and a
+    Newton failure with a fresh Jacobian multiplies the step by ``newton_shrink``.
     The defaults are the measured best on the paper's four loops (BENCHMARKS.md,
     "Adaptive ESDIRK").
     """
@@ -682,6 +684,7 @@ class AdaptiveSettings:
     max_growth: float = 3.0
     hold: float = 1.2
     log_stops: int = 0
+    newton_shrink: float = 0.25
 
     def vector(self) -> np.ndarray:
         return np.array([float(getattr(self, k)) for k in ADAPTIVE_OPTS])

@@ -75,6 +75,7 @@ CR_DECLARE(loop_outputs)
 #define CR_OPT_GROW 9
 #define CR_OPT_HOLD 10
 #define CR_OPT_LOG_STOPS 11
+#define CR_OPT_SHRINK 12
 /* stats[] entries (0..5 accumulated, 6 set) */
 #define CR_ST_ACCEPTED 0
 #define CR_ST_REJECTED 1
@@ -181,6 +182,7 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   const casadi_real grow = opts[CR_OPT_GROW];
   const casadi_real hold = opts[CR_OPT_HOLD];
   const int log_stops = (int)opts[CR_OPT_LOG_STOPS];
+  const casadi_real shrink = opts[CR_OPT_SHRINK];
   casadi_real* y = w;
   casadi_real* y_new = y + CR_NS;
   casadi_real* k = y_new + CR_NS;          /* 4 slopes, k + i CR_NS */
@@ -206,7 +208,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   piv = iw + (sz_iw - CR_NS);
   stats[CR_ST_STATUS] = 0;
   if (!(h > 0) || !(log_dt > 0) || n_log < 0 || !(rtol > 0) || !(atol > 0) || !(h_max > 0)
-      || !(kappa > 0) || jac_age_max < 1 || maxit < 1 || !(grow >= 1.2) || !(hold >= 1))
+      || !(kappa > 0) || jac_age_max < 1 || maxit < 1 || !(grow >= 1.2) || !(hold >= 1)
+      || !(shrink > 0 && shrink < 1))
     return -2;
   for (i = 0; i < CR_NS; ++i) y[i] = ts0[1 + i];
   while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
@@ -310,7 +313,7 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
       stats[CR_ST_NEWTON_FAIL]++;
       eta = 1.0;
       if (jac_age > 0) { need_jac = 1; continue; }  /* first try a fresh J */
-      h = 0.25 * h_step;
+      h = shrink * h_step;
       rejected = 1;
       if (h < h_min) { stats[CR_ST_STATUS] = 2; h_io[0] = h; h_io[1] = t; return (int)n_out; }
       continue;
