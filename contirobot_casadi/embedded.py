@@ -429,7 +429,8 @@ def _adaptive_doc(name: str, ns: int, ny: int, nt: int) -> list[str]:
         " *   stats: accepted, rejected (error test), Newton failures, rhs calls,",
         " *   Jacobian calls, LU factorisations (added to), status (set: 0 done,",
         " *   1 diverged: the last sample written is non-finite or |s_i| > state_bound,",
-        " *   2 step size below 1e-12 (|t| + 1) at t = h_io[1]).",
+        " *   2 step size below 1e-12 (|t| + 1) at t = h_io[1], 3 more than max_steps",
+        " *   step attempts in this call).",
         " *   Returns the samples written (< n_log: see status), or < 0 on an error",
         " *   (-1 a generated function failed, -2 bad arguments).",
     ]
@@ -479,9 +480,9 @@ int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_r
 #: The entries of the adaptive driver's ``opts`` array, in order.
 ADAPTIVE_OPTS = ("rtol", "atol", "h_max", "state_bound", "kappa", "jac_age_max", "max_iters",
                  "predictor", "early_abort", "max_growth", "hold", "log_stops",
-                 "newton_shrink")
+                 "newton_shrink", "max_steps")
 #: The entries of its ``stats`` array: 0..5 are added to, ``status`` is set
-#: (0 done, 1 diverged at the last sample written, 2 step size too small).
+#: (0 done, 1 diverged at the last sample written, 2 step size too small, 3 too many steps).
 ADAPTIVE_STATS = ("accepted", "rejected", "newton_failures", "rhs_calls", "jacobian_calls",
                   "factorizations", "status")
 
@@ -667,7 +668,8 @@ class AdaptiveSettings:
     not converge in ``max_iters``, ``max_growth`` bounds the step's growth factor, a
     factor within ``[1, hold]`` keeps the step (and its factorisation), and
     ``log_stops`` 1 ends a step on every log sample instead of interpolating, and a
-    Newton failure with a fresh Jacobian multiplies the step by ``newton_shrink``.
+    Newton failure with a fresh Jacobian multiplies the step by ``newton_shrink``;
+    ``max_steps`` bounds the step attempts of one call (then ``status`` 3).
     The defaults are the measured best on the paper's four loops (BENCHMARKS.md,
     "Adaptive ESDIRK").
     """
@@ -685,6 +687,7 @@ class AdaptiveSettings:
     hold: float = 1.2
     log_stops: int = 0
     newton_shrink: float = 0.25
+    max_steps: float = 1e8
 
     def vector(self) -> np.ndarray:
         return np.array([float(getattr(self, k)) for k in ADAPTIVE_OPTS])
@@ -719,6 +722,7 @@ class AdaptiveRunner:
         Returns ``(ts_log (1+ns, n), y_log (ny, n), h_next, t_reached, stats)``, ``n <=
         n_log``; ``stats`` as :data:`ADAPTIVE_STATS` (``status`` 1: the last sample
         diverged, 2: the step size fell below 1e-12 (|t| + 1) at ``t_reached``).
+        3: more than ``settings.max_steps`` step attempts.
         ``outputs=False``: states only (``loop_outputs`` is not called; ``y_log`` None).
         """
         ts0 = np.ascontiguousarray(ts0, dtype=float)

@@ -458,7 +458,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     label = progress if isinstance(progress, str) else "simulating"
     t_start = time.perf_counter()
     failure = None
-    too_small = None  # adaptive: the time the step size fell below its floor
+    too_small = None  # adaptive: (the time it stopped, why) when not diverged
     stats: dict[str, int] = {}
     if opt.adaptive:
         settings = AdaptiveSettings(rtol=opt.rtol, atol=opt.atol,
@@ -471,12 +471,17 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     for k in range(n_chunks):
         n_k = min(opt.chunk, n_logs - k * opt.chunk)
         if opt.adaptive:
-            ts_log, y_log, h, t_reached, st = cl.adaptive(ts, prm, opt.log_dt, k * opt.chunk,
-                                                          n_k, h, settings, breaks)
+            # the step attempts left of the run's MAX_STEPS
+            left = MAX_STEPS - sum(stats.get(k, 0) for k in ("accepted", "rejected",
+                                                             "newton_failures"))
+            ts_log, y_log, h, t_reached, st = cl.adaptive(
+                ts, prm, opt.log_dt, k * opt.chunk, n_k, h,
+                dataclasses.replace(settings, max_steps=float(max(left, 1))), breaks)
             for key, v in st.items():
                 stats[key] = stats.get(key, 0) + v
-            if st["status"] == 2:
-                too_small = t_reached
+            if st["status"] in (2, 3):
+                too_small = (t_reached, "step size too small" if st["status"] == 2 else
+                             f"more than the {MAX_STEPS:.0e} steps a run may take")
                 ts_rows.append(ts_log.T)
                 y_rows.append(y_log.T)
                 failure = ts_log.shape[1]
@@ -529,7 +534,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
         q_last, qd_last = result.q[-1], result.qd[-1]
         if too_small is not None:
             raise SimulationDiverged(
-                f"simulation stopped: step size too small at t = {too_small:.6g} s "
+                f"simulation stopped: {too_small[1]} at t = {too_small[0]:.6g} s "
                 f"({loop.controller.kind}, {opt.method}, rtol = {opt.rtol:g}, atol = "
                 f"{opt.atol:g}); last sample at t = {result.t[-1]:.6g} s, q = "
                 f"{np.array2string(q_last, precision=4)}; try looser rtol/atol",

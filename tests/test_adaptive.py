@@ -211,6 +211,14 @@ def test_hermite_output_is_exact_for_a_cubic(tmp_path_factory):
     assert np.abs(ts_log[1:] - exact).max() < 1e-12 * np.abs(exact).max()
 
 
+def test_step_attempts_are_bounded(runner):
+    settings = AdaptiveSettings(rtol=1e-6, atol=1e-8, max_steps=5)
+    ts_log, _, _, t_reached, st = runner(np.concatenate([[0.0], S0]), _params(OSC), 1.0, 0, 4,
+                                         1e-3, settings)
+    assert st["status"] == 3 and st["accepted"] + st["rejected"] <= 5
+    assert 0 < t_reached < 1 and ts_log.shape[1] == 0
+
+
 def test_step_size_too_small_is_reported(runner):
     # a finite escape: s0' = s0^2 is not linear, so make M blow up instead: eigenvalue +1e6
     m = np.diag([1e6, -1.0, -1.0])
@@ -249,6 +257,26 @@ def test_paper_loops_reach_the_accuracy_with_few_steps(exp_name, ctrl):
     assert 0 < m["steps"] < fixed_steps / 4, m
     assert m["rejected_steps"] < m["steps"] and m["newton_failures"] < m["steps"], m
     assert m["jacobian_calls"] <= m["factorizations"] < m["rhs_calls"], m
+    if exp_name == "B":
+        # chunks of 7 samples: each call restarts f and J but continues with the step
+        # size handed back; the same trajectory within the accuracy
+        cl7 = compile_loop(loop, dataclasses.replace(ada, chunk=7))
+        res7 = simulate(cl7, e.duration, s0)
+        assert np.array_equal(res7.t, res.t)
+        assert np.abs(res7.x[:, 3:] - ref.x[:, 3:]).max() <= SIM_POSITION
+        assert res7.meta["jacobian_calls"] > m["jacobian_calls"]  # the restarts
+        # a run that would take more than MAX_STEPS stops with its partial result
+        from contirobot_casadi import simulation
+        from contirobot_casadi.results import SimulationDiverged
+
+        old = simulation.MAX_STEPS
+        simulation.MAX_STEPS = m["steps"] // 2
+        try:
+            with pytest.raises(SimulationDiverged, match="more than the") as exc:
+                simulate(cl7, e.duration, s0)
+        finally:
+            simulation.MAX_STEPS = old
+        assert 0 < exc.value.partial.t[-1] < e.duration
 
 
 def test_adaptive_options_are_checked():

@@ -76,6 +76,7 @@ CR_DECLARE(loop_outputs)
 #define CR_OPT_HOLD 10
 #define CR_OPT_LOG_STOPS 11
 #define CR_OPT_SHRINK 12
+#define CR_OPT_MAX_STEPS 13
 /* stats[] entries (0..5 accumulated, 6 set) */
 #define CR_ST_ACCEPTED 0
 #define CR_ST_REJECTED 1
@@ -183,6 +184,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   const casadi_real hold = opts[CR_OPT_HOLD];
   const int log_stops = (int)opts[CR_OPT_LOG_STOPS];
   const casadi_real shrink = opts[CR_OPT_SHRINK];
+  const casadi_real max_steps = opts[CR_OPT_MAX_STEPS];  /* step attempts per call */
+  casadi_real attempts = 0;
   casadi_real* y = w;
   casadi_real* y_new = y + CR_NS;
   casadi_real* k = y_new + CR_NS;          /* 4 slopes, k + i CR_NS */
@@ -209,7 +212,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   stats[CR_ST_STATUS] = 0;
   if (!(h > 0) || !(log_dt > 0) || n_log < 0 || !(rtol > 0) || !(atol > 0) || !(h_max > 0)
       || !(kappa > 0) || jac_age_max < 1 || maxit < 1 || !(grow >= 1.2) || !(hold >= 1)
-      || !(shrink > 0 && shrink < 1))
+      || !(shrink > 0 && shrink < 1)
+      || !(max_steps >= 1))
     return -2;
   for (i = 0; i < CR_NS; ++i) y[i] = ts0[1 + i];
   while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
@@ -217,6 +221,9 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   while (n_out < n_log) {
     casadi_real t_stop, h_step, t_new, h_min, t_lim, err;
     int landing, on_break, fail = 0;
+    if (++attempts > max_steps) {
+      stats[CR_ST_STATUS] = 3; h_io[0] = h; h_io[1] = t; return (int)n_out;
+    }
     if (need_jac) {
       arg[0] = &t; arg[1] = y; arg[2] = P;
       res[0] = k; res[1] = jac;
