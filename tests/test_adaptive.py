@@ -219,6 +219,16 @@ def test_step_attempts_are_bounded(runner):
     assert 0 < t_reached < 1 and ts_log.shape[1] == 0
 
 
+def test_bad_driver_arguments_are_refused(runner):
+    ts0 = np.concatenate([[0.0], S0])
+    for settings, k0, h in ((AdaptiveSettings(rtol=0.0), 0, 1e-3),
+                            (AdaptiveSettings(predictor=3), 0, 1e-3),
+                            (AdaptiveSettings(), 0, 0.0),
+                            (AdaptiveSettings(), -1, 1e-3)):  # first sample not after t0
+        with pytest.raises(RuntimeError, match=r"returned an error \(-2\)"):
+            runner(ts0, _params(OSC), 0.1, k0, 3, h, settings)
+
+
 def test_step_size_too_small_is_reported(runner):
     # a finite escape: s0' = s0^2 is not linear, so make M blow up instead: eigenvalue +1e6
     m = np.diag([1e6, -1.0, -1.0])

@@ -213,7 +213,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   if (!(h > 0) || !(log_dt > 0) || n_log < 0 || !(rtol > 0) || !(atol > 0) || !(h_max > 0)
       || !(kappa > 0) || jac_age_max < 1 || maxit < 1 || !(grow >= 1.2) || !(hold >= 1)
       || !(shrink > 0 && shrink < 1)
-      || !(max_steps >= 1))
+      || !(max_steps >= 1) || predict < 0 || predict > 2
+      || !((casadi_real)(k0 + 1) * log_dt > ts0[0]))  /* the first sample is ahead */
     return -2;
   for (i = 0; i < CR_NS; ++i) y[i] = ts0[1 + i];
   while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
