@@ -1,4 +1,4 @@
-"""The adaptive compiled loop (esdirk3) against CVODES with jit, end to end, on the paper's four loops.
+"""esdirk3, the adaptive compiled loop, against CVODES with jit end to end on the paper's loops.
 
     python benchmarks/adaptive_sweep.py [--rounds N] [--loops A/compliance,...]
 
@@ -79,7 +79,8 @@ def _timed(fn) -> float:  # noqa: ANN001
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=15)
-    ap.add_argument("--loops", default="A/compliance,A/impedance,B/impedance_force,B/admittance")
+    ap.add_argument("--loops",
+                    default="A/compliance,A/impedance,B/impedance_force,B/admittance")
     args = ap.parse_args()
     rows = []
     for spec in args.loops.split(","):
@@ -124,7 +125,8 @@ def main() -> None:
                 times[k].append(_timed(fn))
         t = {k: np.array(v) for k, v in times.items()}
         med = {k: float(np.median(v)) for k, v in t.items()}
-        rows.append((lp.name, rtol, err, cv[0], cv[2], med, float(np.median(t["cvodes"] / t["ours"])),
+        rows.append((lp.name, rtol, err, cv[0], cv[2], med,
+                     float(np.median(t["cvodes"] / t["ours"])),
                      float(np.median(t["cvodes"] / t["states"])), meta, fixed_err,
                      float(np.median(t["fixed"] / t["ours"]))))
         print(rows[-1], flush=True)

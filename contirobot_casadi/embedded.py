@@ -752,4 +752,5 @@ class AdaptiveRunner:
 
 __all__ = ["ADAPTIVE_OPTS", "ADAPTIVE_STATS", "AdaptiveRunner", "AdaptiveSettings",
            "CONTROLLER_KINDS", "ControllerFunction", "LoopRunner", "controller_function",
-           "adaptive_functions", "default_controllers", "driver_source", "generate", "library_code", "loop_functions", "param_layout"]
+           "adaptive_functions", "default_controllers", "driver_source", "generate",
+           "library_code", "loop_functions", "param_layout"]

@@ -42,8 +42,10 @@
 typedef int (*cr_work)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
 
 #define CR_DECLARE(f) \
-  int CR(f)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem); \
-  int CR_CAT(CR(f), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w);
+  int CR(f)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, \
+            int mem); \
+  int CR_CAT(CR(f), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, \
+                          casadi_int* sz_w);
 
 CR_DECLARE(loop_rhs)
 CR_DECLARE(loop_jacobian)
