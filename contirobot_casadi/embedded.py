@@ -712,6 +712,39 @@ class AdaptiveRunner:
         getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
         self._sizes = tuple(max(int(s.value), 1) for s in sizes)
         self.ns, self.ny = ns, ny
+        out = getattr(lib, f"{name}_loop_outputs")
+        out.restype = ctypes.c_int
+        out.argtypes = [ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR), ctypes.POINTER(_INT),
+                        _DPTR, ctypes.c_int]
+        self._outputs = out
+        n_out = getattr(lib, f"{name}_loop_outputs_n_out")
+        n_out.restype = _INT
+        sp = getattr(lib, f"{name}_loop_outputs_sparsity_out")
+        sp.restype, sp.argtypes = ctypes.POINTER(_INT), [_INT]
+        # each output is a dense column (its sparsity starts nrow, ncol): consecutive in y
+        self._blocks = [int(sp(j)[0]) * int(sp(j)[1]) for j in range(int(n_out()))]
+        if sum(self._blocks) != ny:
+            raise RuntimeError(f"loop_outputs has {sum(self._blocks)} entries, expected {ny}")
+
+    def outputs(self, t: float, s: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """``loop_outputs(t, s, P)`` stacked (ny,), compiled (the first sample of a run)."""
+        tt = np.array([float(t)])
+        s = np.ascontiguousarray(s, dtype=float)
+        params = np.ascontiguousarray(params, dtype=float)
+        y = np.empty(self.ny)
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
+        iw, w = (_INT * n_iw)(), np.empty(n_w)
+        for i, a in enumerate((tt, s, params)):
+            arg[i] = a.ctypes.data_as(_DPTR)
+        # the outputs are consecutive blocks of y, in order (x, x_d, f_ext, tau[, f, tau_c])
+        off = 0
+        for j, n in enumerate(self._blocks):
+            res[j] = ctypes.cast(y.ctypes.data + 8 * off, _DPTR)
+            off += n
+        if self._outputs(arg, res, iw, w.ctypes.data_as(_DPTR), 0):
+            raise RuntimeError("loop_outputs returned an error")
+        return y
 
     def __call__(self, ts0: np.ndarray, params: np.ndarray, log_dt: float, k0: int,
                  n_log: int, h: float, settings: AdaptiveSettings,

@@ -452,8 +452,11 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     n_logs = int(np.ceil(t_final / opt.log_dt - 1e-9))
     n_chunks = int(np.ceil(n_logs / opt.chunk))
     ts = np.concatenate([[0.0], s0])
-    y0 = np.concatenate([np.array(o).ravel() for o in
-                         loop.functions["outputs"](0.0, s0, prm)])
+    if cl.adaptive is not None:  # compiled: ~1 % of the virtual machine's call
+        y0 = cl.adaptive.outputs(0.0, s0, prm)
+    else:
+        y0 = np.concatenate([np.array(o).ravel() for o in
+                             loop.functions["outputs"](0.0, s0, prm)])
     ts_rows, y_rows = [ts[None, :]], [y0[None, :]]
     label = progress if isinstance(progress, str) else "simulating"
     t_start = time.perf_counter()

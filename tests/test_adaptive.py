@@ -256,8 +256,14 @@ def test_paper_loops_reach_the_accuracy_with_few_steps(exp_name, ctrl):
     s0 = loop.initial_state(e.q0)
     rtol = PAPER_RTOL[exp_name]
     ada = SimOptions(method="esdirk3", dt=opt.dt, log_dt=log_dt, rtol=rtol, atol=rtol / 100)
-    res = simulate(compile_loop(loop, ada), e.duration, s0)
+    cl = compile_loop(loop, ada)
+    res = simulate(cl, e.duration, s0)
     ref = reference_solution(loop, e.duration, s0, log_dt, tol=1e-10)
+    # the compiled outputs (simulate's first sample) are the loop's
+    s_mid, t_mid, prm = np.linspace(-0.3, 0.4, loop.ns), 0.37 * e.duration, loop.param_vector()
+    want = np.concatenate([np.array(o).ravel() for o in
+                           loop.functions["outputs"](t_mid, s_mid, prm)])
+    assert np.allclose(cl.adaptive.outputs(t_mid, s_mid, prm), want, rtol=EXACT, atol=EXACT)
     assert np.array_equal(res.t, ref.t)
     err = np.abs(res.x[:, 3:] - ref.x[:, 3:]).max()
     assert err <= SIM_POSITION, f"{exp_name}/{ctrl}: tip error {err:.2e} m"
