@@ -29,7 +29,7 @@ import numpy as np
 from . import codegen, embedded
 from .allocation import ACTUATIONS, TensionAllocation
 from .compiled import load_build
-from .embedded import AdaptiveRunner, AdaptiveSettings, LoopRunner
+from .drivers import AdaptiveRunner, AdaptiveSettings, LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
 from .integrators import ADAPTIVE, METHODS, multistep, step_function
 from .loop import ClosedLoop, Reference, build_loop
@@ -218,7 +218,7 @@ class CompiledLoop:
     advances ``n_log`` log samples (default ``options.chunk``) from
     ``ts0 = [t; s]``; compiled, it stops after the first diverged sample.
     With an adaptive method ``chunk`` is None and ``adaptive`` the driver
-    (:class:`~contirobot_casadi.embedded.AdaptiveRunner`).
+    (:class:`~contirobot_casadi.drivers.AdaptiveRunner`).
     """
 
     loop: ClosedLoop

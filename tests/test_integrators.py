@@ -18,7 +18,7 @@ def _run(step, s0, h, n):
     return ts
 
 
-# sdirk3_id needs `implicit`; the adaptive methods have no fixed step (test_adaptive.py)
+# sdirk3_id needs `implicit`; the adaptive methods have no fixed step (test_drivers.py)
 @pytest.mark.parametrize("method", sorted(set(METHODS) - {"sdirk3_id"} - ADAPTIVE))
 def test_order_of_accuracy(method):
     # s' = lam (s - cos t) - sin t has the solution s = cos t for s(0) = 1.

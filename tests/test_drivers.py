@@ -9,7 +9,8 @@ from tolerances import EXACT, SIM_POSITION
 
 from contirobot_casadi import codegen
 from contirobot_casadi.compiled import load_build
-from contirobot_casadi.embedded import AdaptiveRunner, AdaptiveSettings, driver_source
+from contirobot_casadi.drivers import AdaptiveRunner, AdaptiveSettings
+from contirobot_casadi.embedded import driver_source
 from contirobot_casadi.integrators import ESDIRK3, METHODS
 
 scipy_linalg = pytest.importorskip("scipy.linalg")

@@ -1,0 +1,209 @@
+"""Calling a built closed-loop library's C drivers from Python (ctypes).
+
+:mod:`contirobot_casadi.embedded` generates the drivers (``<name>_loop_run``, the fixed-step
+chunk driver, and ``<name>_loop_run_adaptive``, the adaptive ESDIRK one); this module calls
+them: :class:`LoopRunner`, :class:`AdaptiveRunner` and the adaptive driver's options,
+:class:`AdaptiveSettings`.  Every call allocates its own work arrays, so a runner may be
+shared between threads.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+#: The entries of the adaptive driver's ``opts`` array, in order.
+ADAPTIVE_OPTS = ("rtol", "atol", "h_max", "state_bound", "kappa", "jac_age_max", "max_iters",
+                 "predictor", "early_abort", "max_growth", "hold", "log_stops",
+                 "newton_shrink", "max_steps")
+#: The entries of its ``stats`` array: 0..5 are added to, ``status`` is set
+#: (0 done, 1 diverged at the last sample written, 2 step size too small, 3 too many steps).
+ADAPTIVE_STATS = ("accepted", "rejected", "newton_failures", "rhs_calls", "jacobian_calls",
+                  "factorizations", "status")
+
+
+_DPTR = ctypes.POINTER(ctypes.c_double)
+_INT = ctypes.c_longlong
+
+
+class LoopRunner:
+    """The driver ``<name>_loop_run`` of a built library, called through ctypes.
+
+    Every call allocates its own work and output arrays (a few kB, once per
+    chunk of thousands of steps), so one runner may be called from several
+    threads at once.
+
+    Parameters
+    ----------
+    lib : ctypes.CDLL
+    name : str
+        The library's symbol prefix.
+    ns, ny : int
+        State and output sizes.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, name: str, ns: int, ny: int) -> None:
+        self.symbol = f"{name}_loop_run"
+        fn = getattr(lib, self.symbol)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _INT, ctypes.c_double,
+                       _DPTR, _DPTR, ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR),
+                       ctypes.POINTER(_INT), _DPTR]
+        self._fn = fn
+        sizes = [_INT() for _ in range(4)]
+        getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
+        self._sizes = tuple(max(int(s.value), 1) for s in sizes)
+        self.ns, self.ny = ns, ny
+
+    def __call__(self, ts0: np.ndarray, params: np.ndarray, h: float, substeps: int,
+                 ticks_per_log: int, n_log: int, state_bound: float = np.inf
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """``(ts_log (1+ns, n), y_log (ny, n))``, ``n <= n_log`` (fewer: the last diverged)."""
+        ts0 = np.ascontiguousarray(ts0, dtype=float)
+        params = np.ascontiguousarray(params, dtype=float)
+        ts_log = np.empty((n_log, self.ns + 1))
+        y_log = np.empty((n_log, self.ny))
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
+        iw, w = (_INT * n_iw)(), np.empty(n_w)
+        n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(h),
+                     int(substeps), int(ticks_per_log), int(n_log), float(state_bound),
+                     ts_log.ctypes.data_as(_DPTR), y_log.ctypes.data_as(_DPTR), arg, res, iw,
+                     w.ctypes.data_as(_DPTR))
+        if n < 0:
+            raise RuntimeError(f"{self.symbol} returned an error ({n})")
+        return ts_log[:n].T, y_log[:n].T
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptiveSettings:
+    """What the adaptive driver's ``opts`` carry (:data:`ADAPTIVE_OPTS`).
+
+    ``kappa`` is the Newton stop (the estimated error left after an iteration, in
+    the weighted norm whose 1 is the error tolerance), ``jac_age_max`` the accepted
+    steps a Jacobian is kept at most, ``max_iters`` the Newton iterations per stage
+    at most, ``predictor`` a stage's first iterate (0: the explicit part, 1: the
+    previous stage's slope held, 2: the last two stages' slopes extrapolated in
+    ``c``), ``early_abort`` 1 gives up a Newton solve as soon as its rate says it will
+    not converge in ``max_iters``, ``max_growth`` bounds the step's growth factor, a
+    factor within ``[1, hold]`` keeps the step (and its factorisation), and
+    ``log_stops`` 1 ends a step on every log sample instead of interpolating, and a
+    Newton failure with a fresh Jacobian multiplies the step by ``newton_shrink``;
+    ``max_steps`` bounds the step attempts of one call (then ``status`` 3).
+    The defaults are the measured best on the paper's four loops (BENCHMARKS.md,
+    "Adaptive ESDIRK").
+    """
+
+    rtol: float = 1e-3
+    atol: float = 1e-5
+    h_max: float = np.inf
+    state_bound: float = np.inf
+    kappa: float = 0.1
+    jac_age_max: int = 20
+    max_iters: int = 5
+    predictor: int = 2
+    early_abort: int = 0
+    max_growth: float = 3.0
+    hold: float = 1.2
+    log_stops: int = 0
+    newton_shrink: float = 0.25
+    max_steps: float = 1e8
+
+    def vector(self) -> np.ndarray:
+        return np.array([float(getattr(self, k)) for k in ADAPTIVE_OPTS])
+
+
+class AdaptiveRunner:
+    """The adaptive driver ``<name>_loop_run_adaptive`` of a built library, through ctypes.
+
+    Like :class:`LoopRunner`, every call allocates its own work and output
+    arrays, so one runner may be called from several threads at once.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, name: str, ns: int, ny: int) -> None:
+        self.symbol = f"{name}_loop_run_adaptive"
+        fn = getattr(lib, self.symbol)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _DPTR, _DPTR, _INT, _DPTR,
+                       ctypes.POINTER(_INT), _DPTR, _DPTR, ctypes.POINTER(_DPTR),
+                       ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _DPTR]
+        self._fn = fn
+        sizes = [_INT() for _ in range(4)]
+        getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
+        self._sizes = tuple(max(int(s.value), 1) for s in sizes)
+        self.ns, self.ny = ns, ny
+        out = getattr(lib, f"{name}_loop_outputs")
+        out.restype = ctypes.c_int
+        out.argtypes = [ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR), ctypes.POINTER(_INT),
+                        _DPTR, ctypes.c_int]
+        self._outputs = out
+        n_out = getattr(lib, f"{name}_loop_outputs_n_out")
+        n_out.restype = _INT
+        sp = getattr(lib, f"{name}_loop_outputs_sparsity_out")
+        sp.restype, sp.argtypes = ctypes.POINTER(_INT), [_INT]
+        # each output is a dense column (its sparsity starts nrow, ncol): consecutive in y
+        self._blocks = [int(sp(j)[0]) * int(sp(j)[1]) for j in range(int(n_out()))]
+        if sum(self._blocks) != ny:
+            raise RuntimeError(f"loop_outputs has {sum(self._blocks)} entries, expected {ny}")
+
+    def outputs(self, t: float, s: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """``loop_outputs(t, s, P)`` stacked (ny,), compiled (the first sample of a run)."""
+        tt = np.array([float(t)])
+        s = np.ascontiguousarray(s, dtype=float)
+        params = np.ascontiguousarray(params, dtype=float)
+        y = np.empty(self.ny)
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
+        iw, w = (_INT * n_iw)(), np.empty(n_w)
+        for i, a in enumerate((tt, s, params)):
+            arg[i] = a.ctypes.data_as(_DPTR)
+        # the outputs are consecutive blocks of y, in order (x, x_d, f_ext, tau[, f, tau_c])
+        off = 0
+        for j, n in enumerate(self._blocks):
+            res[j] = ctypes.cast(y.ctypes.data + 8 * off, _DPTR)
+            off += n
+        if self._outputs(arg, res, iw, w.ctypes.data_as(_DPTR), 0):
+            raise RuntimeError("loop_outputs returned an error")
+        return y
+
+    def __call__(self, ts0: np.ndarray, params: np.ndarray, log_dt: float, k0: int,
+                 n_log: int, h: float, settings: AdaptiveSettings,
+                 breaks: Sequence[float] = (), outputs: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray | None, float, float, dict[str, int]]:
+        """Samples ``k0 + 1 .. k0 + n_log`` (times ``k * log_dt``) from ``ts0 = [t; s]``.
+
+        Returns ``(ts_log (1+ns, n), y_log (ny, n), h_next, t_reached, stats)``, ``n <=
+        n_log``; ``stats`` as :data:`ADAPTIVE_STATS` (``status`` 1: the last sample
+        diverged, 2: the step size fell below 1e-12 (|t| + 1) at ``t_reached``).
+        3: more than ``settings.max_steps`` step attempts.
+        ``outputs=False``: states only (``loop_outputs`` is not called; ``y_log`` None).
+        """
+        ts0 = np.ascontiguousarray(ts0, dtype=float)
+        params = np.ascontiguousarray(params, dtype=float)
+        opts = settings.vector()
+        brk = np.ascontiguousarray(np.asarray(breaks, dtype=float).ravel())
+        brk_buf = brk if brk.size else np.zeros(1)
+        h_io = np.array([float(h), 0.0])
+        stats = (_INT * len(ADAPTIVE_STATS))()
+        ts_log = np.empty((n_log, self.ns + 1))
+        y_log = np.empty((n_log, self.ny)) if outputs else None
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
+        iw, w = (_INT * n_iw)(), np.empty(n_w)
+        n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(log_dt),
+                     int(k0), int(n_log), opts.ctypes.data_as(_DPTR),
+                     brk_buf.ctypes.data_as(_DPTR), int(brk.size), h_io.ctypes.data_as(_DPTR),
+                     stats, ts_log.ctypes.data_as(_DPTR),
+                     y_log.ctypes.data_as(_DPTR) if outputs else None, arg, res, iw,
+                     w.ctypes.data_as(_DPTR))
+        if n < 0:
+            raise RuntimeError(f"{self.symbol} returned an error ({n})")
+        info = {k: int(stats[i]) for i, k in enumerate(ADAPTIVE_STATS)}
+        return (ts_log[:n].T, y_log[:n].T if outputs else None, float(h_io[0]), float(h_io[1]),
+                info)
+
+
+__all__ = ["ADAPTIVE_OPTS", "ADAPTIVE_STATS", "AdaptiveRunner", "AdaptiveSettings", "LoopRunner"]
