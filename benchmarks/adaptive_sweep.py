@@ -11,6 +11,9 @@ reaches ACCURACY (1e-4 m); then, alternating in one process, N rounds of
 * ``ours states``: the C driver alone, states only (what the CVODES timing covers),
 * ``driver``: the C driver with loop_outputs at every sample (``ours`` less Python),
 * ``cvodes``: run_integrators at its decade (states only, the benchmark's test_cvodes),
+* ``cvodes result``: the same, then the SimResult ours returns: ``loop_outputs`` at every
+  sample through a jit-compiled CasADi map (the compiler flags of CVODES's jit) and
+  ``result_from_log`` (what a CVODES user does to get forces and torques),
 * ``fixed``: simulate() with the fixed-step sdirk3 benchmark settings (benchsupport.OURS),
 
 and prints medians, ratios (CVODES time / ours) and our step statistics as a markdown table.
@@ -27,11 +30,13 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE.parent), str(HERE)]  # this checkout's package, not an installed one
 
+import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchsupport import ACCURACY, LOG_DT, OURS  # noqa: E402
-from contirobot_casadi.embedded import AdaptiveSettings  # noqa: E402
+from contirobot_casadi.drivers import AdaptiveSettings  # noqa: E402
 from contirobot_casadi.experiments import setup  # noqa: E402
+from contirobot_casadi.results import result_from_log  # noqa: E402
 from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,  # noqa: E402
                                           reference_solution, run_integrators, simulate)
 
@@ -68,6 +73,23 @@ class Loop:
         ts0 = np.concatenate([[0.0], self.s0])
         return cl.adaptive(ts0, self.params, self.log_dt, 0, self.n_log, opt.dt,
                            AdaptiveSettings(rtol=opt.rtol, atol=opt.atol), self.breaks, outputs)
+
+
+    def cvodes_result(self, integrators: list) -> "callable":  # noqa: F821
+        """CVODES's states, then the outputs and SimResult ours returns (a compiled map)."""
+        outs = self.loop.functions["outputs"]
+        n = self.n_log + 1
+        t, s, p = (ca.MX.sym(outs.name_in(i), outs.sparsity_in(i).size1(), n) for i in range(3))
+        omap = ca.Function("outputs_map", [t, s, p], [ca.vertcat(*outs.map(n)(t, s, p))],
+                           {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"]}})
+        grid = np.arange(n) * self.log_dt
+        p_rep = np.tile(self.params[:, None], (1, n))
+
+        def run():  # noqa: ANN202
+            sa = run_integrators(integrators, self.s0, self.params)
+            y = np.array(omap(grid[None, :], sa.T, p_rep)).T
+            return result_from_log(self.loop, np.hstack([grid[:, None], sa]), y)
+        return run
 
 
 def _timed(fn) -> float:  # noqa: ANN001
@@ -114,10 +136,14 @@ def main() -> None:
         out = lp.run_states(cl, opt)
         err_states = lp.tip_error_states(np.vstack([lp.s0, out[0][1:].T]))
         assert err_states <= ACCURACY, err_states
+        cv_result = lp.cvodes_result(cv[1])
+        cres = cv_result()
+        assert float(np.abs(cres.x[:, 3:] - lp.ref).max()) <= ACCURACY
         fns = {"ours": lambda: simulate(cl, lp.exp.duration, lp.s0, lp.params),
                "states": lambda: lp.run_states(cl, opt),
                "driver": lambda: lp.run_states(cl, opt, True),
                "cvodes": lambda: run_integrators(cv[1], lp.s0, lp.params),
+               "cvodes_result": cv_result,
                "fixed": lambda: simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)}
         times: dict[str, list[float]] = {k: [] for k in fns}
         for _ in range(args.rounds):
@@ -127,19 +153,22 @@ def main() -> None:
         med = {k: float(np.median(v)) for k, v in t.items()}
         rows.append((lp.name, rtol, err, cv[0], cv[2], med,
                      float(np.median(t["cvodes"] / t["ours"])),
-                     float(np.median(t["cvodes"] / t["states"])), meta, fixed_err,
+                     float(np.median(t["cvodes"] / t["states"])),
+                     float(np.median(t["cvodes_result"] / t["ours"])), meta, fixed_err,
                      float(np.median(t["fixed"] / t["ours"]))))
         print(rows[-1], flush=True)
     print()
     print("| loop | esdirk3 rtol (tip error) | CVODES jit tol (tip error) | ours, result | "
-          "C driver with outputs | ours, states | CVODES jit | CVODES / ours (result, states) | "
+          "C driver with outputs | ours, states | CVODES jit | CVODES jit, result | "
+          "CVODES states / ours (result, states) | CVODES result / ours result | "
           "fixed sdirk3 / ours | steps (rejected, Newton failures) | rhs, Jacobian, LU |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for (name, rtol, err, tol, cerr, med, r_res, r_st, m, ferr, r_fix) in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (name, rtol, err, tol, cerr, med, r_res, r_st, r_eq, m, ferr, r_fix) in rows:
         print(f"| {name} | {rtol:.0e} ({err:.1e} m) | {tol:.0e} ({cerr:.1e} m) | "
               f"{med['ours'] * 1e3:.2f} ms | {med['driver'] * 1e3:.2f} ms | "
               f"{med['states'] * 1e3:.2f} ms | "
-              f"{med['cvodes'] * 1e3:.2f} ms | {r_res:.2f}×, {r_st:.2f}× | {r_fix:.1f}× "
+              f"{med['cvodes'] * 1e3:.2f} ms | {med['cvodes_result'] * 1e3:.2f} ms | "
+              f"{r_res:.2f}×, {r_st:.2f}× | {r_eq:.2f}× | {r_fix:.1f}× "
               f"({ferr:.1e} m) | {m['steps']} ({m['rejected_steps']}, {m['newton_failures']}) | "
               f"{m['rhs_calls']}, {m['jacobian_calls']}, {m['factorizations']} |")
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from benchsupport import ACCURACY, CVODES_TOL, OURS, OURS_ADAPTIVE, SOLVE_IVP_TOL
-from contirobot_casadi.embedded import AdaptiveSettings
+from contirobot_casadi.drivers import AdaptiveSettings
 from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,
                                           run_integrators, simulate, switch_segments)
 
