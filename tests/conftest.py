@@ -4,6 +4,26 @@ import pytest
 from contirobot_casadi import RobotParams, SectionParams, build_model
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """Run the suite on every core (pytest-xdist), unless told otherwise.
+
+    Here rather than ``-n`` in addopts, so that ``-p no:xdist`` and an install
+    without xdist run serially instead of failing on an unknown option; ``-n 0``
+    is serial too, and ``--pdb`` is never distributed.  Without ``--dist`` the
+    tests are balanced one by one (``loadgroup``), except modules marked
+    ``xdist_group``, whose costly module fixtures are then built on one worker
+    only.  This runs before xdist's own hook (a conftest registers later).
+    """
+    opt = config.option
+    if hasattr(config, "workerinput") or not hasattr(opt, "numprocesses"):
+        return  # an xdist worker, or xdist not loaded
+    if opt.numprocesses is None and not opt.usepdb:
+        opt.numprocesses = "logical"  # every core the system gives (auto counts physical ones)
+    if opt.numprocesses and opt.dist == "no":
+        opt.dist = "loadgroup"
+
+
 @pytest.fixture(scope="session")
 def model2():
     """The default two-section robot (the paper's)."""
