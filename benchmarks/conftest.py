@@ -7,13 +7,14 @@ import pytest
 from benchsupport import Scenario
 from c_examples import build_examples
 
-from contirobot_casadi import RobotParams, build_model
 from contirobot_casadi.compiled import compile_model
+from contirobot_casadi.experiments import default_model
 
 
 @pytest.fixture(scope="session")
 def model2():
-    return build_model(RobotParams.paper())
+    """The paper's robot: the model ``run_experiment`` uses (its functions derived once)."""
+    return default_model()
 
 
 @pytest.fixture(scope="session")

@@ -9,7 +9,8 @@ from contirobot_casadi import RobotParams, build_model, codegen
 SECTIONS = [1, 2, 4, 8]
 
 
-@pytest.mark.parametrize("n", SECTIONS)
+@pytest.mark.parametrize("n", [pytest.param(n, marks=pytest.mark.slow) if n >= 4 else n
+                               for n in SECTIONS])  # 4 and 8 sections: minutes to derive and compile
 def test_scaling(benchmark, c_bench, tmp_path, n):
     info = {}
 

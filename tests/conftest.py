@@ -24,10 +24,29 @@ def pytest_cmdline_main(config):
         opt.dist = "loadgroup"
 
 
+def pytest_collection_modifyitems(config, items):
+    """Slow tests first, then the benchmarks, then the rest (each in collection order).
+
+    Spread over workers, a long test dispatched last runs alone while the other
+    workers idle; started first, the many short tests fill in around it.
+    """
+    def key(item):
+        return (item.get_closest_marker("slow") is None,
+                item.path.parent.name != "benchmarks")
+
+    items.sort(key=key)  # stable: the same order in every worker
+
+
 @pytest.fixture(scope="session")
 def model2():
-    """The default two-section robot (the paper's)."""
-    return build_model(RobotParams.paper())
+    """The default two-section robot (the paper's).
+
+    The very model ``run_experiment`` uses (``default_model()``), so that the
+    symbolic functions of this robot are derived once per process, not twice.
+    """
+    from contirobot_casadi.experiments import default_model
+
+    return default_model()
 
 
 @pytest.fixture(scope="session", params=[1, 2, 3], ids=lambda n: f"n{n}")

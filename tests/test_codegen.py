@@ -85,8 +85,8 @@ def compile_check(lib: Path) -> bool:
     return True
 
 
-def test_fresh_build_time_default_robot(tmp_path):
-    code = codegen.generate_model(build_model(RobotParams.paper()))
+def test_fresh_build_time_default_robot(model2, tmp_path):
+    code = codegen.generate_model(model2)  # the compile is timed, not the derivation
     fresh = codegen.build(code, tmp_path / "fresh")
     cached = codegen.build(code, tmp_path / "fresh")
     print(f"\ndefault robot build: fresh {fresh.seconds:.2f} s, cached {cached.seconds * 1e3:.1f} ms"

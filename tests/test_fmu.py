@@ -19,7 +19,8 @@ from fmpy.validation import validate_fmu  # noqa: E402
 
 needs_cc = pytest.mark.skipif(not any(shutil.which(c) for c in ("cc", "gcc", "clang")),
                               reason="needs a C compiler")
-pytestmark = needs_cc
+# one worker builds the session's FMUs and runs every test on them (pytest-xdist)
+pytestmark = [needs_cc, pytest.mark.xdist_group("fmu")]
 
 DURATION = 2.0
 COMM = 0.01  # communication step [s]: run_experiment's log_dt for B

@@ -13,6 +13,8 @@ from contirobot_casadi.sweep import (Range, SweepTable, grid_points, parse_param
                                      run_sweep)
 
 pytest.importorskip("distributed")
+#: One worker starts the module's Dask cluster and runs every test on it (pytest-xdist).
+pytestmark = pytest.mark.xdist_group("dask_cluster")
 
 #: Experiment B, short runs (the first second of the force build-up).
 FIXED = {"duration": 1.0}
