@@ -19,7 +19,10 @@ def test_scaling(benchmark, c_bench, tmp_path, n):
         model = build_model(RobotParams.uniform(n))
         t1 = time.perf_counter()
         code = codegen.generate_model(model)
-        res = codegen.build(code, tmp_path / f"n{n}", force=True)
+        # A timed run compiles afresh (build_s is a figure); with --benchmark-disable (the
+        # test suite) the compile cache serves, so a run after the first compiles nothing.
+        fresh = not benchmark.disabled
+        res = codegen.build(code, tmp_path / f"n{n}" if fresh else None, force=fresh)
         info.update(symbolic_s=t1 - t0, build_s=res.seconds,
                     code_bytes=sum(len(s) for s in code.sources.values()),
                     fd_instructions=model.functions["forward_dynamics"].n_instructions(),
