@@ -24,6 +24,7 @@ import re
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Sequence
@@ -375,10 +376,34 @@ def _controller(exp, name: str) -> Controller:  # noqa: ANN001 - Experiment
                      f"{', '.join(CONTROLLERS)}")
 
 
+# ----------------------------------------------------------------------- Ctrl-C
+#: Set when a Ctrl-C was raised where Python cannot propagate it.
+_LOST_INTERRUPT = threading.Event()
+
+
+def _note_lost_interrupt(unraisable) -> None:  # noqa: ANN001 - sys.UnraisableHookArgs
+    """``sys.unraisablehook`` during a command: a KeyboardInterrupt raised inside a
+    finalizer (CasADi's objects have many, and a long run creates and drops millions) is
+    "ignored" by Python, which prints a traceback and runs on; note it instead, so that the
+    command still stops before it writes anything (:func:`_stop_if_interrupted`)."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt):
+        _LOST_INTERRUPT.set()
+    else:
+        sys.__unraisablehook__(unraisable)
+
+
+def _stop_if_interrupted() -> None:
+    """Raise the KeyboardInterrupt a finalizer swallowed, if one did."""
+    if _LOST_INTERRUPT.is_set():
+        raise KeyboardInterrupt
+
+
 # ----------------------------------------------------------------------- simulate
 def _save(res, out: Path, stem: str, title: str, status: str, **info: object) -> None:  # noqa: ANN001
     """The run's files, each atomic, then ``<stem>_manifest.json`` (last)."""
     import matplotlib.pyplot as plt
+
+    _stop_if_interrupted()  # a Ctrl-C during the run: write nothing
 
     from .results import OutputFolder
 
@@ -802,8 +827,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(_numbers_as_values(sys.argv[1:] if argv is None else argv))
     cache_env = os.environ.get("CONTIROBOT_CACHE")
+    hook = sys.unraisablehook
+    _LOST_INTERRUPT.clear()
+    sys.unraisablehook = _note_lost_interrupt
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        _stop_if_interrupted()
+        return rc
     except (ValueError, codegen.CompilerNotFound) as exc:
         print(f"contirobot: error: {exc}", file=sys.stderr)
         return 2
@@ -822,6 +852,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{start}contirobot: interrupted (no half-written files left)", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:  # --cache applies to this command only, also when main() is called in-process
+        sys.unraisablehook = hook
         if cache_env is None:
             os.environ.pop("CONTIROBOT_CACHE", None)
         else:

@@ -198,6 +198,30 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
     assert not list(tmp_path.iterdir())  # nothing was half-written
 
 
+def test_ctrl_c_swallowed_by_a_finalizer_still_stops_before_writing(tmp_path, monkeypatch,
+                                                                     capsys):
+    # Python "ignores" an exception raised in __del__ (it prints it and runs on); a Ctrl-C
+    # landing in one of the many finalizers a run executes was lost: the run went on and
+    # wrote its files with exit 0.
+    real = experiments.run_experiment
+
+    class Finalizer:
+        def __del__(self):
+            raise KeyboardInterrupt
+
+    def run(*args, **kwargs):
+        Finalizer()  # dropped at once: the interrupt goes to sys.unraisablehook
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(experiments, "run_experiment", run)
+    hook = sys.unraisablehook
+    assert main(["simulate", "-e", "B", "--duration", "0.05", "--out", str(tmp_path)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == \
+        "contirobot: interrupted (no half-written files left)"
+    assert not list(tmp_path.iterdir())
+    assert sys.unraisablehook is hook  # the command's own hook is gone
+
+
 def test_version_is_the_package_version(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--version"])
