@@ -49,23 +49,34 @@ def test_tableau_order_conditions_from_the_published_numbers():
 
 
 # --------------------------------------------------------------------------- harness
-def _linear_library(tmp_path_factory):
-    """The C driver on ``ds/dt = M s + g [t >= t_s]``, ``P = [M (column-major); g; t_s]``."""
-    t, s, p = ca.SX.sym("t"), ca.SX.sym("s", NS), ca.SX.sym("P", NS * NS + NS + 1)
-    m = ca.reshape(p[:NS * NS], NS, NS)
-    g = p[NS * NS:NS * NS + NS]
-    f = ca.mtimes(m, s) + ca.if_else(t >= p[-1], 1.0, 0.0) * g
+def _symbols():
+    """``t``, ``s`` (NS) and ``P`` (NS^2 + NS + 1) of the hand-made systems."""
+    return ca.SX.sym("t"), ca.SX.sym("s", NS), ca.SX.sym("P", NS * NS + NS + 1)
+
+
+def _driver_library(name, t, s, p, f, tmp_path_factory):
+    """The adaptive C driver compiled with ``loop_rhs = f(t, s, P)``, its Jacobian and
+    ``loop_outputs = (s0, s1, s2, t)``, as a runner."""
     fns = {"loop_rhs": ca.Function("loop_rhs", [t, s, p], [f]),
            "loop_jacobian": ca.Function("loop_jacobian", [t, s, p],
                                         [f, ca.densify(ca.jacobian(f, s))]),
            "loop_outputs": ca.Function("loop_outputs", [t, s, p], [s[0], s[1], s[2], t])}
-    code = codegen.generate(fns, "ada")
+    code = codegen.generate(fns, name)
     sources = dict(code.sources)
-    sources["ada_loop_run_adaptive.c"] = driver_source("ada", NS, 1, 1, 1, adaptive=True)
+    sources[f"{name}_loop_run_adaptive.c"] = driver_source(name, NS, 1, 1, 1, adaptive=True)
     code = dataclasses.replace(code, sources=sources,
                                digest=codegen.code_digest(code.header, sources, code.digest))
-    res = codegen.build(code, tmp_path_factory.mktemp("ada"))
-    return AdaptiveRunner(load_build(res)[1], "ada", NS, 4)
+    res = codegen.build(code, tmp_path_factory.mktemp(name))
+    return AdaptiveRunner(load_build(res)[1], name, NS, 4)
+
+
+def _linear_library(tmp_path_factory):
+    """The C driver on ``ds/dt = M s + g [t >= t_s]``, ``P = [M (column-major); g; t_s]``."""
+    t, s, p = _symbols()
+    m = ca.reshape(p[:NS * NS], NS, NS)
+    g = p[NS * NS:NS * NS + NS]
+    f = ca.mtimes(m, s) + ca.if_else(t >= p[-1], 1.0, 0.0) * g
+    return _driver_library("ada", t, s, p, f, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -191,19 +202,9 @@ def test_chunks_continue_the_same_trajectory(runner):
 def test_hermite_output_is_exact_for_a_cubic(tmp_path_factory):
     """s = (t^3, 3 t^2, 6 t) solves s' = (s1, s2, 6): a cubic, which order-3 steps and the
     cubic Hermite samples between them reproduce to round-off, however long the steps."""
-    t, s, p = ca.SX.sym("t"), ca.SX.sym("s", NS), ca.SX.sym("P", NS * NS + NS + 1)
+    t, s, p = _symbols()
     f = ca.vertcat(s[1], s[2], 6.0 + 0 * p[0])
-    fns = {"loop_rhs": ca.Function("loop_rhs", [t, s, p], [f]),
-           "loop_jacobian": ca.Function("loop_jacobian", [t, s, p],
-                                        [f, ca.densify(ca.jacobian(f, s))]),
-           "loop_outputs": ca.Function("loop_outputs", [t, s, p], [s[0], s[1], s[2], t])}
-    code = codegen.generate(fns, "cub")
-    sources = dict(code.sources)
-    sources["cub_loop_run_adaptive.c"] = driver_source("cub", NS, 1, 1, 1, adaptive=True)
-    code = dataclasses.replace(code, sources=sources,
-                               digest=codegen.code_digest(code.header, sources, code.digest))
-    run = AdaptiveRunner(load_build(codegen.build(code, tmp_path_factory.mktemp("cub")))[1],
-                         "cub", NS, 4)
+    run = _driver_library("cub", t, s, p, f, tmp_path_factory)
     ts_log, _, _, _, st = run(np.zeros(1 + NS), np.zeros(NS * NS + NS + 1), 0.01, 0, 200, 0.3,
                               AdaptiveSettings(rtol=1e-3, atol=1e-3))
     tt = ts_log[0]
