@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 from sampling import central_diff
-from tolerances import EXACT, FD, assert_close
+from tolerances import EXACT, FD, SIM_POSITION, assert_close
 
 from contirobot_casadi import build_model
 from contirobot_casadi.allocation import (DEFAULT_PRETENSION, TensionAllocation, n_tendons,
@@ -194,6 +194,21 @@ def test_rods_reproduce_torque_actuation(runs_b):
         tau_xi = fd_matrix(model, xi) @ tendons.tensions[k]
         tau_q = np.array(a_of(q, model.p)).T @ tau_xi
         assert_close(tendons.tau[k], tau_q, FD, f"tau = A^T B f at sample {k}")
+
+
+@pytest.mark.slow
+def test_rods_under_the_adaptive_method(runs_b):
+    # The adaptive driver integrates the tension-actuated loop like the torque one: the
+    # paper's rods (constant B) give the torque run's path, and the fixed-step run's
+    # within the adaptive method's accuracy (tests/test_drivers.py runs B at rtol 1e-2).
+    kw = {"duration": 2.0, "integrator": "esdirk3", "rtol": 1e-2, "atol": 1e-4}
+    torque = run_experiment("B", "impedance_force", **kw)
+    tendons = run_experiment("B", "impedance_force", actuation="tendons", **kw)
+    assert tendons.meta["method"] == "esdirk3" and tendons.meta["steps"] > 0
+    assert np.max(np.abs(tendons.x - torque.x)) < 1e-9, "tip path, rods vs torque"
+    assert np.max(np.abs(tendons.x - runs_b[1].x)) < SIM_POSITION, "vs the fixed step"
+    assert_close(tendons.tau, tendons.tau_command, 1e-12, "unsaturated: tau = tau_c")
+    assert tendons.metrics["peak_tension_N"] == np.max(tendons.tensions)
 
 
 @pytest.mark.slow
