@@ -157,47 +157,75 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
         k4 = f(t + h, s + h * k3)
         s_next = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     else:
-        a_tab, c_tab = ((_SDIRK3_A, _SDIRK3_C) if method == "sdirk3" else (((1.0,),), (1.0,)))
-        gamma = a_tab[0][0]
-        t_s, s_s, u_s, p_s = (ca.SX.sym("t"), ca.SX.sym("s", ns),
-                              ca.SX.sym("u", rhs.sparsity_in(2)),
-                              ca.SX.sym("P", rhs.sparsity_in(3)))
-        hg_s = ca.SX.sym("hg")
-        f_s = rhs(t_s, s_s, u_s, p_s)
-        w_s = ca.SX.eye(ns) - hg_s * ca.jacobian(f_s, s_s)
-        # f and W^-1 in one function: the Jacobian's code already evaluates f's
-        # subexpressions (8 extra SX instructions instead of a right-hand side
-        # call), and the written-out QR of the 8x8 W costs ~1.7k machine
-        # instructions where CasADi's run-time sparse QR and ns column solves
-        # cost ~19k (BENCHMARKS.md, "Where the step's time goes").  Not
-        # ca.solve on SX: its QR is far less accurate at cond(W) > 1e3.
-        newton = ca.Function("rhs_newton", [t_s, s_s, u_s, p_s, hg_s],
-                             ca.cse([f_s, householder_inverse(w_s)]),
-                             ["t", "s", "u", "P", "hg"], ["f", "w_inv"])
-        f_first, w_inv = newton(t + c_tab[0] * h, s, u, prm, h * gamma)
-        ks: list[ca.MX] = []
-        for i, row in enumerate(a_tab):
-            base = s
-            for j in range(i):
-                base = base + h * row[j] * ks[j]
-            ti = t + c_tab[i] * h
-            # Predictor: the explicit part alone.  Extrapolating a stiff slope
-            # (h * f with |f| ~ 1e4) throws Newton far off at large steps.
-            y = base
-            for it in range(newton_iters):
-                # The first stage's first residual is at the Jacobian's point.
-                fy = f_first if (i == 0 and it == 0) else f(ti, y)
-                y = y - ca.mtimes(w_inv, y - base - h * gamma * fy)
-            k_i = (y - base) / (h * gamma)  # the stage slope consistent with y
-            ks.append(k_i)
-        s_next = s
-        for bj, kj in zip(a_tab[-1], ks):  # stiffly accurate: b = last row of A
-            s_next = s_next + h * bj * kj
-    # The next time is re-quantised to the step grid, so that thousands of steps do
-    # not drift off it (a wall that moves at t = 50 s moves at step 50 000 exactly).
-    t_next = (ca.floor(t / h + 0.5) + 1) * h
-    return ca.Function(name, [ts, u, prm, h], [ca.vertcat(t_next, s_next)],
+        a_tab, c_tab = _tableau(method)
+        newton = _first_order_newton(rhs)
+        f_first, w_inv = newton(t + c_tab[0] * h, s, u, prm, h * a_tab[0][0])
+        s_next = _first_order_stages(f, a_tab, c_tab, t, s, h, w_inv, newton_iters, f_first)
+    return ca.Function(name, [ts, u, prm, h], [ca.vertcat(_next_time(t, h), s_next)],
                        ["ts", "u", "P", "h"], ["ts_next"])
+
+
+def _next_time(t: ca.MX, h: ca.MX) -> ca.MX:
+    """``t + h`` re-quantised to the step grid, so that thousands of steps do not drift
+    off it (a wall that moves at t = 50 s moves at step 50 000 exactly)."""
+    return (ca.floor(t / h + 0.5) + 1) * h
+
+
+def _tableau(method: str) -> tuple[tuple[tuple[float, ...], ...], tuple[float, ...]]:
+    """``(A, c)`` of the singly diagonally implicit methods (sdirk3, sdirk3_id, euler)."""
+    return (_SDIRK3_A, _SDIRK3_C) if method in ("sdirk3", "sdirk3_id") else (((1.0,),), (1.0,))
+
+
+def _first_order_newton(rhs: ca.Function) -> ca.Function:
+    """``rhs_newton(t, s, u, P, hg) -> (f, W^-1)``, ``W = I - hg dF/ds`` (one SX function).
+
+    f and W^-1 in one function: the Jacobian's code already evaluates f's
+    subexpressions (8 extra SX instructions instead of a right-hand side
+    call), and the written-out QR of the 8x8 W costs ~1.7k machine
+    instructions where CasADi's run-time sparse QR and ns column solves
+    cost ~19k (BENCHMARKS.md, "Where the step's time goes").  Not
+    ca.solve on SX: its QR is far less accurate at cond(W) > 1e3.
+    """
+    ns = rhs.size1_in(1)
+    t_s, s_s, u_s, p_s = (ca.SX.sym("t"), ca.SX.sym("s", ns),
+                          ca.SX.sym("u", rhs.sparsity_in(2)),
+                          ca.SX.sym("P", rhs.sparsity_in(3)))
+    hg_s = ca.SX.sym("hg")
+    f_s = rhs(t_s, s_s, u_s, p_s)
+    w_s = ca.SX.eye(ns) - hg_s * ca.jacobian(f_s, s_s)
+    return ca.Function("rhs_newton", [t_s, s_s, u_s, p_s, hg_s],
+                       ca.cse([f_s, householder_inverse(w_s)]),
+                       ["t", "s", "u", "P", "hg"], ["f", "w_inv"])
+
+
+def _first_order_stages(f, a_tab, c_tab, t, s, h, w_inv, newton_iters,  # noqa: ANN001
+                        f_first=None) -> ca.MX:  # noqa: ANN001
+    """The stages of an SDIRK step on ``y = base + h gamma f(y)`` with a given ``W^-1``.
+
+    ``f(ti, y)`` is the right-hand side; ``f_first``, if given, is its value at the
+    first stage's predictor (the one-function step shares it with ``W``); otherwise
+    every residual is evaluated.  Returns ``s_next``.
+    """
+    gamma = a_tab[0][0]
+    ks: list[ca.MX] = []
+    for i, row in enumerate(a_tab):
+        base = s
+        for j in range(i):
+            base = base + h * row[j] * ks[j]
+        ti = t + c_tab[i] * h
+        # Predictor: the explicit part alone.  Extrapolating a stiff slope
+        # (h * f with |f| ~ 1e4) throws Newton far off at large steps.
+        y = base
+        for it in range(newton_iters):
+            # The first stage's first residual is at the Jacobian's point.
+            fy = f_first if (i == 0 and it == 0 and f_first is not None) else f(ti, y)
+            y = y - ca.mtimes(w_inv, y - base - h * gamma * fy)
+        k_i = (y - base) / (h * gamma)  # the stage slope consistent with y
+        ks.append(k_i)
+    s_next = s
+    for bj, kj in zip(a_tab[-1], ks):  # stiffly accurate: b = last row of A
+        s_next = s_next + h * bj * kj
+    return s_next
 
 
 def _sdirk_second_order(implicit: ca.Function, t: ca.MX, s: ca.MX, u: ca.MX, prm: ca.MX,
@@ -213,28 +241,46 @@ def _sdirk_second_order(implicit: ca.Function, t: ca.MX, s: ca.MX, u: ca.MX, prm
     through ``M^-1``; forward or reverse mode, whichever gives the shorter code).  The
     stage slope is ``(v, a, (z - z_b) / (h gamma))``, consistent with the iterate.
     """
+    newton = _id_newton(implicit, s.size1())
+    hg = h * _G
+    r_first, w_inv = newton(t + _SDIRK3_C[0] * h, s, u, prm, hg)
+    return _id_stages(implicit, t, s, u, prm, h, hg, w_inv, newton_iters, r_first)
+
+
+def _id_residual(implicit, nq, ti, base, a, z, hg, ui, pi):  # noqa: ANN001, ANN202
+    """``R(a, z)`` of a stage from ``base`` (SX or MX alike): see _sdirk_second_order."""
+    bq, bv, bz = base[:nq], base[nq:2 * nq], base[2 * nq:]
+    v = bv + hg * a
+    out = implicit(ti, ca.vertcat(bq + hg * v, v, z), ui, pi, a)
+    return ca.vertcat(out[:nq], z - bz - hg * out[nq:])
+
+
+def _id_newton(implicit: ca.Function, ns: int) -> ca.Function:
+    """``rhs_newton_id(t, s, u, P, hg) -> (r, W^-1)``: the residual ``R`` at the first
+    stage's predictor (``a = 0``, ``z`` of ``s``) and the inverse of ``W = dR/d(a, z)``
+    there, one SX function (forward or reverse mode, the shorter code)."""
     nq = implicit.size1_in(4)
-    ns = s.size1()
     nz = ns - 2 * nq
-    gamma = _G
     t_s, s_s = ca.SX.sym("t"), ca.SX.sym("s", ns)
     u_s, p_s = ca.SX.sym("u", implicit.sparsity_in(2)), ca.SX.sym("P", implicit.sparsity_in(3))
     hg_s, a_s, z_s = ca.SX.sym("hg"), ca.SX.sym("a", nq), ca.SX.sym("z", nz)
-
-    def residual(ti, base, a, z, hg, ui, pi):  # noqa: ANN001, ANN202 - SX or MX alike
-        bq, bv, bz = base[:nq], base[nq:2 * nq], base[2 * nq:]
-        v = bv + hg * a
-        out = implicit(ti, ca.vertcat(bq + hg * v, v, z), ui, pi, a)
-        return ca.vertcat(out[:nq], z - bz - hg * out[nq:])
-
     x_s = ca.vertcat(a_s, z_s)
-    r_s = residual(t_s, s_s, a_s, z_s, hg_s, u_s, p_s)
+    r_s = _id_residual(implicit, nq, t_s, s_s, a_s, z_s, hg_s, u_s, p_s)
     ins = [t_s, s_s, u_s, p_s, hg_s]
-    newton = _cheaper([ca.Function("rhs_newton_id", ins, ca.cse(ca.substitute(
+    return _cheaper([ca.Function("rhs_newton_id", ins, ca.cse(ca.substitute(
         [r_s, householder_inverse(w_s)], [a_s, z_s], [ca.DM.zeros(nq), s_s[2 * nq:]])),
         ["t", "s", "u", "P", "hg"], ["r", "w_inv"]) for w_s in _jacobians(r_s, x_s)])
-    hg = h * gamma
-    r_first, w_inv = newton(t + _SDIRK3_C[0] * h, s, u, prm, hg)
+
+
+def _id_stages(implicit, t, s, u, prm, h, hg, w_inv, newton_iters,  # noqa: ANN001
+               r_first=None) -> ca.MX:  # noqa: ANN001
+    """The three SDIRK3 stages in the second-order form with a given ``W^-1``.
+
+    ``hg = h gamma``; ``r_first``, if given, is the residual at the first stage's predictor (the
+    one-function step shares it with ``W``); otherwise every residual is evaluated.
+    Returns ``s_next``.
+    """
+    nq = implicit.size1_in(4)
     ks: list[ca.MX] = []
     for i, row in enumerate(_SDIRK3_A):
         base = s
@@ -246,7 +292,8 @@ def _sdirk_second_order(implicit: ca.Function, t: ca.MX, s: ca.MX, u: ca.MX, prm
         # previous stage's acceleration was tried: worse after one iteration in A.
         a, z = ca.MX.zeros(nq), bz
         for it in range(newton_iters):
-            r = r_first if (i == 0 and it == 0) else residual(ti, base, a, z, hg, u, prm)
+            r = r_first if (i == 0 and it == 0 and r_first is not None) else \
+                _id_residual(implicit, nq, ti, base, a, z, hg, u, prm)
             dx = ca.mtimes(w_inv, r)
             a, z = a - dx[:nq], z - dx[nq:]
         v = bv + hg * a
