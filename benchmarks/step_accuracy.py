@@ -2,6 +2,7 @@
 
     python benchmarks/step_accuracy.py runs [only=A|B] [KEY=VALUE ...]   e.g. newton_iters=1
                                                                           method=sdirk3_id
+    python benchmarks/step_accuracy.py runs newton_reuse=1,2,4,8 [KEY=VALUE ...]
     python benchmarks/step_accuracy.py inverse
 
 ``runs``: every paper run (experiments.PAPER_RUNS; ``only=A``: experiment A's) with
@@ -29,20 +30,26 @@ def runs(overrides: dict, only: str | None = None) -> None:
     from contirobot_casadi.experiments import PAPER_RUNS, run_experiment, setup
     from contirobot_casadi.simulation import SimulationDiverged, reference_solution
 
+    reuses = overrides.pop("newton_reuse", [None])
     for exp, ctrls in PAPER_RUNS.items():
         if only is not None and exp != only:
             continue
         for ctrl in ctrls:
-            try:
-                res = run_experiment(exp, ctrl, **overrides)
-            except SimulationDiverged as err:
-                print(f"{exp} {ctrl} {overrides}: {err}", flush=True)
-                continue
-            e, loop, opt, _ = setup(exp, ctrl, **overrides)
-            ref = reference_solution(loop, e.duration, loop.initial_state(e.q0), opt.log_dt,
-                                     tol=1e-10)
-            print(f"{exp} {ctrl} {overrides}: max |dx| = {np.abs(ref.x - res.x).max():.2e} m, "
-                  f"max |dF| = {np.abs(ref.f_ext - res.f_ext).max():.2e} N", flush=True)
+            ref = None
+            for k in reuses:
+                kw = dict(overrides, **({} if k is None else {"newton_reuse": k}))
+                try:
+                    res = run_experiment(exp, ctrl, **kw)
+                except SimulationDiverged as err:
+                    print(f"{exp} {ctrl} {kw}: {err}", flush=True)
+                    continue
+                if ref is None:
+                    e, loop, opt, _ = setup(exp, ctrl, **kw)
+                    ref = reference_solution(loop, e.duration, loop.initial_state(e.q0),
+                                             opt.log_dt, tol=1e-10)
+                print(f"{exp} {ctrl} {kw}: max |dx| = {np.abs(ref.x - res.x).max():.2e} m, "
+                      f"max |dF| = {np.abs(ref.f_ext - res.f_ext).max():.2e} N, "
+                      f"{res.meta['wall_time_s']:.2f} s", flush=True)
 
 
 def inverse() -> None:
@@ -93,6 +100,7 @@ if __name__ == "__main__":
         kw: dict = {}
         for arg in sys.argv[2:]:
             k, v = arg.split("=", 1)
-            kw[k] = v if k in ("only", "method") else int(v) if v.isdigit() else float(v)
+            kw[k] = (v if k in ("only", "method") else [int(x) for x in v.split(",")]
+                     if k == "newton_reuse" else int(v) if v.isdigit() else float(v))
         only = kw.pop("only", None)
         runs(kw, only)

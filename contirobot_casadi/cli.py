@@ -61,11 +61,13 @@ def _experiment_default(option: str) -> str:
 
 #: SimOptions fields and the flags that set them (error messages name the flag).
 _OPTION_FLAGS = {"dt": "--dt", "log_dt": "--log-dt", "newton_iters": "--newton-iters",
+                 "newton_reuse": "--newton-reuse",
                  "control_rate": "--control-rate", "method": "--integrator",
                  "actuation": "--actuation", "rtol": "--rtol", "atol": "--atol"}
 #: Options that take a number, so that ``--dt -1e-3`` reaches our check (argparse
 #: would read ``-1e-3`` as an option).
 _NUMERIC_FLAGS = {"--dt", "--duration", "--log-dt", "--control-rate", "--newton-iters",
+                  "--newton-reuse",
                   "--rtol", "--atol",
                   "--sections", "--n-quad", "--subdivisions",
                   "--f-min", "--f-max"}
@@ -433,8 +435,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     ctrl = _controller(exp, args.controller)
     overrides: dict = _gains(args.gain, ctrl, args.controller,
                              model_override.get("model", default_model()).nx)
-    opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "control_rate", "log_dt",
-                                          "rtol", "atol")
+    opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "newton_reuse",
+                                          "control_rate", "log_dt", "rtol", "atol")
             if getattr(args, k) is not None}
     if args.integrator:
         opts["method"] = args.integrator
@@ -750,6 +752,10 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
     p.add_argument("--newton-iters", dest="newton_iters", type=int,
                    help="Newton iterations per implicit stage, 1 to 20 (default: the "
                    f"experiment's, {_experiment_default('newton_iters')})")
+    p.add_argument("--newton-reuse", dest="newton_reuse", type=int,
+                   help="steps one Newton matrix serves, >= 1, with sdirk3, sdirk3_id or "
+                   "euler (a run-time input of the split build; default: the experiment's, "
+                   f"{_experiment_default('newton_reuse')})")
     p.add_argument("--rtol", type=float,
                    help="with --integrator esdirk3 (adaptive; --dt is its first step): relative "
                    "error tolerance per step (default: %s)" % SimOptions.rtol)

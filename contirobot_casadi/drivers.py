@@ -43,15 +43,21 @@ class LoopRunner:
         The library's symbol prefix.
     ns, ny : int
         State and output sizes.
+    split : bool
+        The library has the split step and ``<name>_loop_run_reuse``
+        (``SimOptions.newton_reuse > 1``), which the runner then calls.
     """
 
-    def __init__(self, lib: ctypes.CDLL, name: str, ns: int, ny: int) -> None:
-        self.symbol = f"{name}_loop_run"
+    def __init__(self, lib: ctypes.CDLL, name: str, ns: int, ny: int,
+                 split: bool = False) -> None:
+        self.symbol = f"{name}_loop_run" + ("_reuse" if split else "")
+        self.split = split
         fn = getattr(lib, self.symbol)
         fn.restype = ctypes.c_int
-        fn.argtypes = [_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _INT, ctypes.c_double,
-                       _DPTR, _DPTR, ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR),
-                       ctypes.POINTER(_INT), _DPTR]
+        fn.argtypes = ([_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _INT, ctypes.c_double]
+                       + ([_INT] if split else [])
+                       + [_DPTR, _DPTR, ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR),
+                          ctypes.POINTER(_INT), _DPTR])
         self._fn = fn
         sizes = [_INT() for _ in range(4)]
         getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
@@ -59,9 +65,19 @@ class LoopRunner:
         self.ns, self.ny = ns, ny
 
     def __call__(self, ts0: np.ndarray, params: np.ndarray, h: float, substeps: int,
-                 ticks_per_log: int, n_log: int, state_bound: float = np.inf
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """``(ts_log (1+ns, n), y_log (ny, n))``, ``n <= n_log`` (fewer: the last diverged)."""
+                 ticks_per_log: int, n_log: int, state_bound: float = np.inf,
+                 newton_reuse: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """``(ts_log (1+ns, n), y_log (ny, n))``, ``n <= n_log`` (fewer: the last diverged).
+
+        ``newton_reuse``: the steps (plant sub-steps) one Newton matrix serves, counted
+        from this call's first step; > 1 needs a split library.
+        """
+        if isinstance(newton_reuse, bool) or not isinstance(newton_reuse, (int, np.integer)) \
+                or newton_reuse < 1:
+            raise ValueError(f"newton_reuse must be an integer >= 1, got {newton_reuse!r}")
+        if newton_reuse > 1 and not self.split:
+            raise ValueError(f"newton_reuse = {newton_reuse} needs a library built with the "
+                             "split step (SimOptions.newton_reuse > 1)")
         ts0 = np.ascontiguousarray(ts0, dtype=float)
         params = np.ascontiguousarray(params, dtype=float)
         ts_log = np.empty((n_log, self.ns + 1))
@@ -71,6 +87,7 @@ class LoopRunner:
         iw, w = (_INT * n_iw)(), np.empty(n_w)
         n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(h),
                      int(substeps), int(ticks_per_log), int(n_log), float(state_bound),
+                     *([int(newton_reuse)] if self.split else []),
                      ts_log.ctypes.data_as(_DPTR), y_log.ctypes.data_as(_DPTR), arg, res, iw,
                      w.ctypes.data_as(_DPTR))
         if n < 0:

@@ -42,12 +42,20 @@ import numpy as np
 from . import codegen
 from .controllers import CONTROLLERS, ControlContext, Controller
 from .drivers import ADAPTIVE_OPTS, ADAPTIVE_STATS, AdaptiveSettings
-from .integrators import ADAPTIVE, ESDIRK3, step_function
+from .integrators import ADAPTIVE, ESDIRK3, split_step_functions, step_function
 from .loop import ClosedLoop
 
 #: What each closed-loop function computes, for the generated header.
 DESCRIPTIONS = {
     "loop_step": "one fixed step of the closed loop: (t, s) -> (t_next, s_next) for step h [s]",
+    "loop_newton": "the inverse Newton matrix of one fixed step from (t, s) (dense, "
+                   "column-major): kept over steps by loop_run_reuse",
+    "loop_stages": "one fixed step's stages with a given inverse Newton matrix w_inv: "
+                   "(t, s) -> (t_next, s_next)",
+    "plant_newton": "the inverse Newton matrix of one plant step from (t, [xi; xid]) with tau "
+                    "held (dense, column-major): kept over sub-steps by loop_run_reuse",
+    "plant_stages": "one plant step's stages with tau held and a given inverse Newton matrix "
+                    "w_inv: (t, [xi; xid]) -> (t_next, [xi; xid]_next)",
     "loop_outputs": "x: section end points [m] (tip = last 3), x_d: reference [m], "
                     "f_ext: force on the environment [N], tau: generalised force of xi [N m]",
     "loop_control": "the controller of the loop, held between ticks: tau (of xi) [N m] and "
@@ -78,10 +86,14 @@ def _tableau_defines() -> str:
 
 
 def driver_source(name: str, ns: int, nq: int, nz: int, nx: int, nt: int = 0,
-                  sampled: bool = False, adaptive: bool = False) -> str:
+                  sampled: bool = False, adaptive: bool = False, newton_size: int = 0) -> str:
     """The C driver (``loop_run.c``, or ``esdirk_run.c`` if ``adaptive``) with its defines.
 
-    The adaptive driver calls ``<name>_loop_rhs``, ``<name>_loop_jacobian`` and
+    ``newton_size`` > 0: the library has the split step (``loop_newton`` /
+    ``loop_stages``, or ``plant_*``) with a Newton matrix of that many entries, and
+    ``loop_reuse.c`` follows ``loop_run.c``: ``loop_step`` (``plant_step``) from the pair
+    and ``loop_run_reuse``, the driver keeping the matrix over steps.  The adaptive
+    driver calls ``<name>_loop_rhs``, ``<name>_loop_jacobian`` and
     ``<name>_loop_outputs`` (``y = [x (nx); x_d (nx); f_ext (nx); tau (nq)]``, plus
     ``f (nt); tau_c (nq)`` if ``nt``); any functions of those signatures will do.
     """
@@ -90,6 +102,9 @@ def driver_source(name: str, ns: int, nq: int, nz: int, nx: int, nt: int = 0,
                f"#define CR_SAMPLED {int(bool(sampled))}\n")
     if adaptive:
         return defines + _tableau_defines() + _runtime_source("esdirk_run.c")
+    if newton_size:
+        return (defines + f"#define CR_NW {int(newton_size)}\n" + _runtime_source()
+                + _runtime_source("loop_reuse.c"))
     return defines + _runtime_source()
 
 
@@ -236,9 +251,15 @@ def default_controllers(model) -> list[Controller]:  # noqa: ANN001
 
 # --------------------------------------------------------------------------- the loop
 def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int = 2,
-                   sampled: bool = False) -> dict[str, ca.Function]:
+                   sampled: bool = False, split: bool = False) -> dict[str, ca.Function]:
     """The loop's C functions: ``loop_step`` (or ``loop_control`` and ``plant_step``) and
     ``loop_outputs``, built from ``loop.functions``.
+
+    ``split`` (``SimOptions.newton_reuse > 1``): instead of the one-function step, its
+    Newton matrix and stages (:func:`~contirobot_casadi.integrators.split_step_functions`),
+    ``loop_newton(t, s, P, h) -> w_inv`` and ``loop_stages(t, s, P, h, w_inv) -> (t_next,
+    s_next)`` (sampled: ``plant_newton`` / ``plant_stages`` with the held input after
+    ``s_plant``), so that the C driver can keep ``w_inv`` over several steps.
     """
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
@@ -249,6 +270,8 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
             raise ValueError(f"method {method!r} runs continuous control only (no "
                              "control_rate)")
         out.update(adaptive_functions(loop))
+    elif split:
+        out.update(_split_functions(loop, method, newton_iters, sampled))
     elif sampled:
         plant = step_function(fns["plant"], method, newton_iters, "plant_hold",
                               implicit=fns["plant_implicit"])
@@ -267,6 +290,47 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
         out["loop_step"] = ca.Function("loop_step", [t, s, prm, h], [nxt[0], nxt[1:]],
                                        ["t", "s", "P", "h"], ["t_next", "s_next"])
     out["loop_outputs"] = fns["outputs"]
+    return out
+
+
+def _split_functions(loop: ClosedLoop, method: str, newton_iters: int,
+                     sampled: bool) -> dict[str, ca.Function]:
+    """``loop_newton`` / ``loop_stages`` (or ``plant_newton`` / ``plant_stages`` and
+    ``loop_control``): see :func:`loop_functions`."""
+    fns = loop.functions
+    ns, nq = loop.ns, loop.model.nq
+    rhs, implicit = (fns["plant"], fns["plant_implicit"]) if sampled else \
+        (fns["rhs"], fns["implicit"])
+    newton, stages = split_step_functions(rhs, method, newton_iters, "plant" if sampled
+                                          else "loop", implicit=implicit)
+    n = 2 * nq if sampled else ns
+    # the Newton matrix: SX throughout (the residual beside W^-1 is dead code)
+    t_x, s_x, p_x, h_x = (ca.SX.sym("t"), ca.SX.sym("s", n), ca.SX.sym("P", rhs.sparsity_in(3)),
+                          ca.SX.sym("h"))
+    t, s, prm, h = (ca.MX.sym("t"), ca.MX.sym("s", n), ca.MX.sym("P", rhs.sparsity_in(3)),
+                    ca.MX.sym("h"))
+    w_inv = ca.MX.sym("w_inv", newton.sparsity_out(0))
+    out: dict[str, ca.Function] = {}
+    if sampled:
+        u_name = fns["control"].name_out(0)
+        u_x, u = ca.SX.sym(u_name, rhs.sparsity_in(2)), ca.MX.sym(u_name, rhs.sparsity_in(2))
+        out["plant_newton"] = ca.Function(
+            "plant_newton", [t_x, s_x, u_x, p_x, h_x],
+            [newton(ca.vertcat(t_x, s_x), u_x, p_x, h_x)],
+            ["t", "s_plant", u_name, "P", "h"], ["w_inv"])
+        nxt = stages(ca.vertcat(t, s), u, prm, h, w_inv)
+        out["plant_stages"] = ca.Function(
+            "plant_stages", [t, s, u, prm, h, w_inv], [nxt[0], nxt[1:]],
+            ["t", "s_plant", u_name, "P", "h", "w_inv"], ["t_next", "s_plant_next"])
+        out["loop_control"] = fns["control"]
+    else:
+        out["loop_newton"] = ca.Function(
+            "loop_newton", [t_x, s_x, p_x, h_x], [newton(ca.vertcat(t_x, s_x), 0.0, p_x, h_x)],
+            ["t", "s", "P", "h"], ["w_inv"])
+        nxt = stages(ca.vertcat(t, s), ca.MX(0.0), prm, h, w_inv)
+        out["loop_stages"] = ca.Function(
+            "loop_stages", [t, s, prm, h, w_inv], [nxt[0], nxt[1:]],
+            ["t", "s", "P", "h", "w_inv"], ["t_next", "s_next"])
     return out
 
 
@@ -293,7 +357,8 @@ def _fmt(values: np.ndarray) -> str:
 
 
 def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: int,
-               sampled: bool, controllers: Sequence[ControllerFunction], values: bool) -> str:
+               sampled: bool, controllers: Sequence[ControllerFunction], values: bool,
+               split: bool = False) -> str:
     """The header's comment on re-entrancy, layouts and the calling sequence."""
     lines = [
         "/* Embedding: re-entrant, no allocation, no global mutable state.",
@@ -391,6 +456,25 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             " *   plant steps (sampled); returns the samples written (< n_log: the last",
             " *   one diverged: non-finite or |s_i| > bound), or < 0 on an error.",
         ]
+        if split and method not in ADAPTIVE:
+            pre = "plant" if sampled else "loop"
+            lines += [
+                " *",
+                f" * Split Newton (SimOptions.newton_reuse > 1): {name}_{pre}_newton gives the",
+                f" * step's inverse Newton matrix w_inv, {name}_{pre}_stages the step with a",
+                f" * given one; {name}_{'plant_step' if sampled else 'loop_step'} is the two in "
+                "a row (a fresh matrix).",
+                f" * {name}_loop_run_reuse is {name}_loop_run with one more argument, after",
+                " * the divergence bound: newton_reuse >= 1, the steps (plant sub-steps) one",
+                " * matrix serves; it is evaluated on the first step of the call and every",
+                " * newton_reuse steps after it, and kept in w in between:",
+                f" *   {name}_loop_run_reuse_work(&n_arg, &n_res, &n_iw, &n_w);",
+                f" *   n = {name}_loop_run_reuse(ts0, P, h, substeps, ticks_per_log, n_log,",
+                " *                             bound, newton_reuse, ts_log, y_log, arg, res,",
+                " *                             iw, w);",
+                " *   A stale matrix converges to the same stages, more slowly: with few",
+                " *   Newton iterations the step's error grows with newton_reuse.",
+            ]
     lines.append(" */")
     text = "\n".join(lines) + "\n"
     if text.count("/*") != 1 or text.count("*/") != 1:
@@ -468,6 +552,21 @@ int {n}_loop_run(const casadi_real* ts0, const casadi_real* P, casadi_real h,
 """
 
 
+_SPLIT_PROTOTYPES = """/* {n}_{step}: one step with a fresh Newton matrix (loop_reuse.c, from the split
+ * pair; the calling convention of a generated function, no _n_in/_sparsity helpers) */
+int {n}_{step}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w,
+                 int mem);
+int {n}_{step}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w);
+int {n}_loop_run_reuse_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                             casadi_int* sz_w);
+int {n}_loop_run_reuse(const casadi_real* ts0, const casadi_real* P, casadi_real h,
+                       casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
+                       casadi_real state_bound, casadi_int newton_reuse, casadi_real* ts_log,
+                       casadi_real* y_log, const casadi_real** arg, casadi_real** res,
+                       casadi_int* iw, casadi_real* w);
+"""
+
+
 _ADAPTIVE_PROTOTYPES = """int {n}_loop_run_adaptive_work(casadi_int* sz_arg, casadi_int* sz_res,
                                 casadi_int* sz_iw, casadi_int* sz_w);
 int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_real log_dt,
@@ -480,7 +579,7 @@ int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_r
 
 def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
              method: str = "sdirk3", newton_iters: int = 2, sampled: bool = False,
-             model=None, controllers: Sequence[Controller] = (),  # noqa: ANN001
+             split: bool = False, model=None, controllers: Sequence[Controller] = (),  # noqa: ANN001
              with_model: bool = False, initial_state: Sequence[float] | None = None
              ) -> codegen.GeneratedCode:
     """C sources and header of an embeddable library (pure: nothing is written).
@@ -495,6 +594,11 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
     method, newton_iters, sampled
         The integrator (:data:`~contirobot_casadi.integrators.METHODS`) and
         whether control is sampled-data (``SimOptions.control_rate``).
+    split : bool
+        The step as its Newton matrix and stages (:func:`loop_functions`) and the
+        driver ``loop_run_reuse`` that keeps the matrix over ``newton_reuse`` steps
+        (``SimOptions.newton_reuse > 1``); one of
+        :data:`~contirobot_casadi.integrators.REUSABLE` methods.
     model : Model, optional
         The robot model (default: the loop's).
     controllers : sequence of Controller
@@ -518,13 +622,17 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
                                             "for sample period T")
         ctrl_fns.append(cf)
     if loop is not None:
-        fns.update(loop_functions(loop, method, newton_iters, sampled))
+        fns.update(loop_functions(loop, method, newton_iters, sampled, split))
         if loop.n_tendons:  # tendon actuation: the held input is the tensions
             descriptions["loop_control"] = ("the controller of the loop and its tension "
                                             "allocation, held between ticks: tendon tensions f "
                                             "[N] and zdot")
             descriptions["plant_step"] = ("one fixed plant step with the tensions f [N] held: "
                                           "(t, [xi; xid]) -> (t_next, [xi; xid]_next)")
+            descriptions["plant_newton"] = DESCRIPTIONS["plant_newton"].replace(
+                "tau held", "the tensions f [N] held")
+            descriptions["plant_stages"] = DESCRIPTIONS["plant_stages"].replace(
+                "tau held", "the tensions f [N] held")
             descriptions["loop_outputs"] = (DESCRIPTIONS["loop_outputs"] + " (applied, B f), "
                                             "f: tendon tensions [N], tau_c: the controller's "
                                             "command [N m]")
@@ -538,13 +646,14 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
                                              "generation (the experiment's)")
     title = (f"contirobot_casadi, {model.n_sections} section(s), disks {list(model.robot.disks)}; "
              f"q is {model.nq}x1, X is {model.nx}x1, p is {model.np}x1"
-             + ("" if loop is None else f"; closed loop {loop.controller.kind}, {method}"))
+             + ("" if loop is None else f"; closed loop {loop.controller.kind}, {method}")
+             + (", split Newton" if loop is not None and split else ""))
     code = codegen.generate(fns, name, title, descriptions)
     header, sources = code.header, dict(code.sources)
     # Without loop_defaults the library depends on the loop's structure only: runtime
     # values (gains, walls, reference) must not reach the header, or they would key the build.
     doc = _doc_block(name, loop, method, newton_iters, sampled, ctrl_fns,
-                     values=initial_state is not None)
+                     values=initial_state is not None, split=split)
     guard = f"#ifndef {name.upper()}_H"
     tail = "#ifdef __cplusplus\n} /* extern \"C\" */"
     if guard not in header or tail not in header:
@@ -554,9 +663,15 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
     if loop is not None:
         adaptive = method in ADAPTIVE
         protos = _ADAPTIVE_PROTOTYPES if adaptive else _DRIVER_PROTOTYPES
+        if split:
+            protos += _SPLIT_PROTOTYPES.replace("{step}", "plant_step" if sampled else
+                                                "loop_step")
         header = header.replace(tail, protos.format(n=name) + tail, 1)
+        newton_size = 0
+        if split:
+            newton_size = fns["plant_newton" if sampled else "loop_newton"].numel_out(0)
         src = driver_source(name, loop.ns, loop.model.nq, loop.controller.n_states,
-                            loop.model.nx, loop.n_tendons, sampled, adaptive)
+                            loop.model.nx, loop.n_tendons, sampled, adaptive, newton_size)
         sources[f"{name}_loop_run{'_adaptive' if adaptive else ''}.c"] = src
     return dataclasses.replace(code, header=header, sources=sources,
                                digest=codegen.code_digest(header, sources, code.digest))

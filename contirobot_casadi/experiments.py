@@ -322,13 +322,15 @@ def setup(name: str, controller: str | Controller, **overrides: object
         if k in ("actuation", "allocation"):
             continue  # SimOptions names what it expects
         ok = (isinstance(v, str) if k == "method" else
-              isinstance(v, (int, np.integer)) if k in ("newton_iters", "chunk") else
+              isinstance(v, (int, np.integer)) if k in ("newton_iters", "newton_reuse",
+                                                        "chunk") else
               v is None or isinstance(v, (int, float, np.number)) if k in ("control_rate",
                                                                           "h_max")
               else isinstance(v, (int, float, np.number)))
         if not ok or isinstance(v, bool):
             raise ValueError(f"option {k} = {v!r}: expected "
                              + {"method": "a method name", "newton_iters": "an integer",
+                                "newton_reuse": "an integer",
                                 "chunk": "an integer", "control_rate": "a rate [Hz] or None",
                                 "h_max": "a step [s] or None", "rtol": "a number",
                                 "atol": "a number"}.get(k, "a number [s]"))
@@ -362,7 +364,7 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
         ``"position"``, or a controller object.
     **overrides
         Controller gains (``Kp=...``, ``force=...``, ``inner.Kp=...``, ``inner=Compliance()``),
-        integration options (``dt``, ``method``/``integrator``, ``newton_iters``,
+        integration options (``dt``, ``method``/``integrator``, ``newton_iters``, ``newton_reuse``,
         ``log_dt``, ``control_rate``, and for ``integrator="esdirk3"`` ``rtol``, ``atol``,
         ``h_max``; ``actuation="tendons"`` with the tension bounds
         ``f_min``, ``f_max`` [N], one number or one per tendon, or

@@ -165,6 +165,75 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
                        ["ts", "u", "P", "h"], ["ts_next"])
 
 
+#: The methods whose Newton matrix may be kept over several steps (split_step_functions).
+REUSABLE = frozenset({"sdirk3", "sdirk3_id", "euler"})
+
+
+def split_step_functions(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 2,
+                         name: str = "step", implicit: ca.Function | None = None
+                         ) -> tuple[ca.Function, ca.Function]:
+    """:func:`step_function` split into its Newton matrix and its stages.
+
+    The pair lets a driver keep ``W^-1`` over several steps (simplified Newton with a
+    stale matrix, as CVODES does): the stages converge to the same solution with any
+    nonsingular ``W`` close enough, only more slowly.
+
+    Parameters
+    ----------
+    rhs, method, newton_iters, name, implicit
+        As :func:`step_function`; ``method`` one of :data:`REUSABLE`.
+
+    Returns
+    -------
+    newton : casadi.Function
+        ``<name>_newton(ts, u, P, h) -> w_inv``, SX, ``w_inv`` dense ``(m, m)`` (read
+        column-major): the inverse Newton matrix of the step from ``ts = [t; s]``,
+        ``m = ns`` (sdirk3, euler) or ``n_q + n_z`` (sdirk3_id).
+    stages : casadi.Function
+        ``<name>_stages(ts, u, P, h, w_inv) -> ts_next``: the step's stages, every one
+        of their residuals evaluated (``newton_iters`` per stage).  With the ``w_inv``
+        of ``newton`` at the same ``(ts, u, P, h)`` it is :func:`step_function` up to
+        round-off; it costs one residual more (the one-function step shares its first
+        residual with the matrix).
+    """
+    _check(method)
+    if method not in REUSABLE:
+        raise ValueError(f"method {method!r} has no Newton matrix to keep: a split step "
+                         f"needs one of {sorted(REUSABLE)}")
+    if isinstance(newton_iters, bool) or not isinstance(newton_iters, int) or newton_iters < 1:
+        raise ValueError(f"newton_iters must be an integer >= 1, got {newton_iters!r}")
+    ns = rhs.size1_in(1)
+    a_tab, c_tab = _tableau(method)
+    if method == "sdirk3_id":
+        if implicit is None:
+            raise ValueError("method 'sdirk3_id' needs the loop's implicit function")
+        newton = _id_newton(implicit, ns)
+    else:
+        newton = _first_order_newton(rhs)
+    # The matrix as a pure SX function of the step's inputs (only W^-1 is kept: the
+    # residual beside it is dead code here).
+    ts_x, u_x = ca.SX.sym("ts", ns + 1), ca.SX.sym("u", rhs.sparsity_in(2))
+    p_x, h_x = ca.SX.sym("P", rhs.sparsity_in(3)), ca.SX.sym("h")
+    w_x = newton(ts_x[0] + c_tab[0] * h_x, ts_x[1:], u_x, p_x, h_x * a_tab[0][0])[1]
+    newton_fn = ca.Function(f"{name}_newton", [ts_x, u_x, p_x, h_x], [ca.densify(w_x)],
+                            ["ts", "u", "P", "h"], ["w_inv"])
+    ts = ca.MX.sym("ts", ns + 1)
+    u = ca.MX.sym("u", rhs.sparsity_in(2))
+    prm = ca.MX.sym("P", rhs.sparsity_in(3))
+    h = ca.MX.sym("h")
+    w_inv = ca.MX.sym("w_inv", newton_fn.size_out(0))
+    t, s = ts[0], ts[1:]
+    if method == "sdirk3_id":
+        s_next = _id_stages(implicit, t, s, u, prm, h, h * _G, w_inv, newton_iters)
+    else:
+        s_next = _first_order_stages(lambda ti, si: rhs(ti, si, u, prm), a_tab, c_tab, t, s,
+                                     h, w_inv, newton_iters)
+    stages_fn = ca.Function(f"{name}_stages", [ts, u, prm, h, w_inv],
+                            [ca.vertcat(_next_time(t, h), s_next)],
+                            ["ts", "u", "P", "h", "w_inv"], ["ts_next"])
+    return newton_fn, stages_fn
+
+
 def _next_time(t: ca.MX, h: ca.MX) -> ca.MX:
     """``t + h`` re-quantised to the step grid, so that thousands of steps do not drift
     off it (a wall that moves at t = 50 s moves at step 50 000 exactly)."""

@@ -31,7 +31,7 @@ from .allocation import ACTUATIONS, TensionAllocation
 from .compiled import load_build
 from .drivers import AdaptiveRunner, AdaptiveSettings, LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
-from .integrators import ADAPTIVE, METHODS, multistep, step_function
+from .integrators import ADAPTIVE, METHODS, REUSABLE, multistep, step_function
 from .loop import ClosedLoop, Reference, build_loop
 from .model import as_vector
 from .results import SimResult, SimulationDiverged, result_from_log
@@ -41,9 +41,10 @@ from .results import SimResult, SimulationDiverged, result_from_log
 class SimOptions:
     """How to integrate.
 
-    ``method`` and ``newton_iters`` (and whether ``control_rate`` is None) are
-    compiled into the loop's library; ``dt``, ``log_dt``, the rate itself and
-    ``chunk`` are run-time inputs, so changing them never recompiles.
+    ``method`` and ``newton_iters`` (and whether ``control_rate`` is None, and whether
+    ``newton_reuse`` > 1) are compiled into the loop's library; ``dt``, ``log_dt``, the
+    rate itself, ``newton_reuse``'s value and ``chunk`` are run-time inputs, so changing
+    them never recompiles.
 
     Parameters
     ----------
@@ -57,6 +58,14 @@ class SimOptions:
         wall switch time (continuous control and a compiled loop only).
     newton_iters : int
         Newton iterations per implicit stage.
+    newton_reuse : int
+        Steps (plant sub-steps in sampled mode) one Newton matrix serves: the
+        compiled driver evaluates ``W^-1`` every ``newton_reuse`` steps and keeps it
+        in between (simplified Newton with a stale matrix).  1 (default): every step,
+        the one-function step.  > 1 builds the split step (once, whether 2 or 8: the
+        value is a run-time input) with ``sdirk3``, ``sdirk3_id`` or ``euler``; it
+        saves the matrix's cost but converges more slowly, so the error grows with it
+        at few ``newton_iters`` (BENCHMARKS.md, third pass).  Compiled loops only.
     log_dt : float
         Sampling interval of the result [s], a multiple of ``dt`` (and of the
         control period in sampled mode); any interval with an adaptive method, whose
@@ -93,6 +102,7 @@ class SimOptions:
     dt: float = 1e-3
     method: str = "sdirk3"
     newton_iters: int = 2
+    newton_reuse: int = 1
     log_dt: float = 1e-2
     control_rate: float | None = None
     chunk: int = 250
@@ -148,6 +158,7 @@ class SimOptions:
         # The compiled step unrolls the Newton iterations: code and compile time grow
         # with them.  Two converge at the default steps; 20 is far beyond any use.
         integer("newton_iters", 20)
+        integer("newton_reuse", None)
         integer("chunk", None)
         if self.actuation not in ACTUATIONS:
             raise ValueError(f"SimOptions.actuation must be one of {list(ACTUATIONS)}, got "
@@ -161,6 +172,10 @@ class SimOptions:
         if self.method not in METHODS:
             raise ValueError(f"SimOptions.method: unknown integrator {self.method!r}; "
                              f"choose one of {sorted(METHODS)}")
+        if self.newton_reuse > 1 and self.method not in REUSABLE:
+            raise ValueError(f"SimOptions.newton_reuse = {self.newton_reuse} keeps a Newton "
+                             f"matrix, which {self.method!r} has not: use one of "
+                             f"{sorted(REUSABLE)} or newton_reuse = 1")
         if self.method in ADAPTIVE:
             if self.control_rate is not None:
                 raise ValueError(f"SimOptions.control_rate: sampled-data control needs a "
@@ -187,6 +202,11 @@ class SimOptions:
     def adaptive(self) -> bool:
         """Whether the method controls its own step size (:data:`~.integrators.ADAPTIVE`)."""
         return self.method in ADAPTIVE
+
+    @property
+    def split(self) -> bool:
+        """Whether the library has the split Newton step (``newton_reuse > 1``)."""
+        return self.newton_reuse > 1
 
     @property
     def tick(self) -> float:
@@ -268,8 +288,9 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
 
 
 #: Loop libraries by structure: (loop structure, method, Newton iterations,
-#: sampled or continuous control, build folder).  dt, log_dt, control_rate
-#: and chunk are run-time inputs of the driver, so they are not in the key.
+#: sampled or continuous control, split Newton step or not, build folder).  dt,
+#: log_dt, control_rate, chunk and newton_reuse itself are run-time inputs of the
+#: driver, so they are not in the key.
 _LIBRARIES: dict = {}
 _LIBRARIES_LOCK = threading.Lock()
 #: Symbol prefix of the loop libraries: the names a C caller of ``contirobot
@@ -288,7 +309,7 @@ def actuated(loop: ClosedLoop, options: SimOptions) -> ClosedLoop:
 def library_key(loop: ClosedLoop, options: SimOptions) -> tuple:
     """What a compiled loop depends on: structure and integrator, not dt or gains."""
     return (loop.structure_digest(), options.method, options.newton_iters,
-            options.control_rate is not None)
+            options.control_rate is not None, options.split)
 
 
 def _looks_built(out: Path, name: str) -> bool:
@@ -334,6 +355,9 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
     if options.adaptive and not compiled:
         raise ValueError(f"SimOptions.method {options.method!r} runs only in the compiled "
                          "loop's C driver: compiled=False is not available with it")
+    if options.split and not compiled:
+        raise ValueError("SimOptions.newton_reuse > 1 runs only in the compiled loop's C "
+                         "driver: compiled=False is not available with it")
     if compiled:
         key = library_key(loop, options) + (None if build_dir is None else str(build_dir),)
         with _LIBRARIES_LOCK:
@@ -347,6 +371,9 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
                     if options.adaptive:
                         raise ValueError(f"SimOptions.method {options.method!r} needs a C "
                                          f"compiler: {exc}") from None
+                    if options.split:
+                        raise ValueError(f"SimOptions.newton_reuse > 1 needs a C compiler: "
+                                         f"{exc}") from None
                     warnings.warn(f"{exc}; simulating on CasADi's virtual machine",
                                   RuntimeWarning, stacklevel=2)
                 else:
@@ -368,7 +395,8 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
                    announce: bool | str) -> tuple[LoopRunner, codegen.BuildResult]:
     sampled = options.control_rate is not None
     code = embedded.generate(LIBRARY_NAME, loop=loop, method=options.method,
-                             newton_iters=options.newton_iters, sampled=sampled)
+                             newton_iters=options.newton_iters, sampled=sampled,
+                             split=options.split)
     out = Path(build_dir) if build_dir is not None else \
         codegen.default_cache_dir() / f"loop_{loop.controller.kind}-{code.digest[:16]}"
     if isinstance(announce, str):
@@ -377,19 +405,22 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
         walls = ",".join(str(w.component) for w in loop.environment.walls) or "none"
         label = f"{loop.controller.kind}/walls on {walls}"
     what = (f"the closed loop for {label} ({options.method}"
-            f"{', sampled-data' if sampled else ''})")
+            f"{', sampled-data' if sampled else ''}{', split Newton' if options.split else ''})")
     res = build_announced(code, out, what, announce=bool(announce))
-    kind = AdaptiveRunner if options.adaptive else LoopRunner
-    runner = kind(load_build(res)[1], LIBRARY_NAME, loop.ns, loop.n_outputs)
+    lib = load_build(res)[1]
+    if options.adaptive:
+        runner = AdaptiveRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs)
+    else:
+        runner = LoopRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs, split=options.split)
     return runner, res
 
 
 def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list[np.ndarray]]:
-    substeps, per_log = options.substeps, options.ticks_per_log
+    substeps, per_log, reuse = options.substeps, options.ticks_per_log, options.newton_reuse
 
     def chunk(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001
         n = options.chunk if n_log is None else n_log
-        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound))
+        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, reuse))
 
     return chunk
 
@@ -511,6 +542,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     result = result_from_log(loop, tsa, ya)
     result.meta.update({"controller": loop.controller.kind, "method": opt.method,
                         "dt": opt.dt, "newton_iters": opt.newton_iters,
+                        "newton_reuse": opt.newton_reuse,
                         "control_rate": opt.control_rate, "log_dt": opt.log_dt,
                         "wall_time_s": wall, "compiled": cl.build is not None,
                         "steps": int(round(result.t[-1] / opt.dt)),

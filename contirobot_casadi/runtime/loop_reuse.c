@@ -1,0 +1,176 @@
+/* The Newton matrix kept over several fixed steps (SimOptions.newton_reuse > 1).
+ *
+ * Appended to loop_run.c (same translation unit: its macros and helpers) in a library
+ * generated with the split step: instead of one step function it has the step's Newton
+ * matrix and its stages,
+ *
+ *   continuous: loop_newton(t, s, P, h) -> w_inv,
+ *               loop_stages(t, s, P, h, w_inv) -> (t_next, s_next)
+ *   sampled:    plant_newton(t, s_plant, u, P, h) -> w_inv,
+ *               plant_stages(t, s_plant, u, P, h, w_inv) -> (t_next, s_plant_next)
+ *
+ * and this file adds
+ *
+ *   loop_step / plant_step   the one-step function loop_run calls (and a C caller may):
+ *                            a fresh w_inv, then the stages;
+ *   loop_run_reuse           loop_run with one more run-time argument, newton_reuse:
+ *                            w_inv is evaluated on the first step (plant sub-step) of the
+ *                            call and every newton_reuse steps after it, and kept in the
+ *                            driver's own work in between (1: every step, as loop_run).
+ *
+ * The stages converge to the same solution with any matrix close enough to the current
+ * one (simplified Newton); a stale one only converges more slowly, so with few Newton
+ * iterations the step's error grows with newton_reuse (BENCHMARKS.md, third pass).
+ *
+ *   CR_NW   entries of w_inv (m x m, m = the Newton unknowns)
+ *
+ * Re-entrant like loop_run.c: the refresh count is a local of each call, w_inv lives in
+ * the caller's w.
+ */
+#ifndef CR_NW
+#error "loop_reuse.c needs CR_NW (the entries of the Newton matrix)"
+#endif
+
+#if CR_SAMPLED
+CR_DECLARE(plant_newton)
+CR_DECLARE(plant_stages)
+#define CR_NEWTON plant_newton
+#define CR_STAGES plant_stages
+#define CR_STEP plant_step
+#define CR_STEP_NIN 5 /* t, s_plant, u, P, h: w_inv is input 5 of the stages */
+#else
+CR_DECLARE(loop_newton)
+CR_DECLARE(loop_stages)
+#define CR_NEWTON loop_newton
+#define CR_STAGES loop_stages
+#define CR_STEP loop_step
+#define CR_STEP_NIN 4 /* t, s, P, h: w_inv is input 4 of the stages */
+#endif
+
+int CR_CAT(CR(CR_STEP), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                              casadi_int* sz_w) {
+  casadi_int sz[4] = {CR_STEP_NIN + 1, 2, 0, 0};
+  cr_max(CR_CAT(CR(CR_NEWTON), work), sz);
+  cr_max(CR_CAT(CR(CR_STAGES), work), sz);
+  *sz_arg = sz[0];
+  *sz_res = sz[1];
+  *sz_iw = sz[2];
+  *sz_w = sz[3] + CR_NW;
+  return 0;
+}
+
+/* w_inv at the step's start, into w_inv; arg holds the step's inputs. */
+static int cr_newton(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                     casadi_real* w, casadi_real* w_inv) {
+  casadi_real* r0 = res[0];
+  int bad;
+  res[0] = w_inv;
+  bad = CR(CR_NEWTON)(arg, res, iw, w, 0) != 0;
+  res[0] = r0;
+  return bad;
+}
+
+/* The step's inputs in arg (the first CR_STEP_NIN), its outputs in res: the stages. */
+static int cr_stages(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                     casadi_real* w, const casadi_real* w_inv) {
+  arg[CR_STEP_NIN] = w_inv;
+  return CR(CR_STAGES)(arg, res, iw, w, 0) != 0;
+}
+
+/* One step with a fresh matrix, under the generated step's name and calling convention
+   (w: the work sizes of its _work function, the matrix in its first CR_NW doubles). */
+int CR(CR_STEP)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w,
+                int mem) {
+  (void)mem;
+  if (cr_newton(arg, res, iw, w + CR_NW, w)) return 1;
+  return cr_stages(arg, res, iw, w + CR_NW, w);
+}
+
+int CR(loop_run_reuse_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                            casadi_int* sz_w) {
+  CR(loop_run_work)(sz_arg, sz_res, sz_iw, sz_w);
+  *sz_w += CR_NW;
+  return 0;
+}
+
+/* The split step from the step's inputs in arg: the matrix refreshed when *age is 0. */
+static int cr_split_step(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                         casadi_real* w, casadi_real* w_inv, casadi_int reuse,
+                         casadi_int* age) {
+  if (*age == 0 && cr_newton(arg, res, iw, w, w_inv)) return 1;
+  *age = (*age + 1) % reuse;
+  return cr_stages(arg, res, iw, w, w_inv);
+}
+
+/* One tick from ts = [t; s] into nx (not aliasing ts), as cr_tick of loop_run.c. */
+static int cr_tick_reuse(const casadi_real* ts, casadi_real* nx, const casadi_real* P,
+                         casadi_real h, casadi_int substeps, casadi_int reuse, casadi_int* age,
+                         casadi_real* w_inv, const casadi_real** arg, casadi_real** res,
+                         casadi_int* iw, casadi_real* w, casadi_real* tau, casadi_real* zdot) {
+#if CR_SAMPLED
+  casadi_int k, i;
+  casadi_real* cur = nx;
+  const casadi_real* src = ts;
+  casadi_real buf[1 + 2 * CR_NQ];
+  casadi_real period = (casadi_real)substeps * h;
+  arg[0] = ts; arg[1] = ts + 1; arg[2] = P;
+  res[0] = tau; res[1] = zdot;
+  if (CR(loop_control)(arg, res, iw, w, 0)) return 1;
+  for (k = 0; k < substeps; ++k) {
+    cur = ((substeps - k) % 2 == 1) ? nx : buf;
+    arg[0] = src; arg[1] = src + 1; arg[2] = tau; arg[3] = P; arg[4] = &h;
+    res[0] = cur; res[1] = cur + 1;
+    if (cr_split_step(arg, res, iw, w, w_inv, reuse, age)) return 1;
+    src = cur;
+  }
+  for (i = 0; i < CR_NZ; ++i) nx[1 + 2 * CR_NQ + i] = ts[1 + 2 * CR_NQ + i] + period * zdot[i];
+  return 0;
+#else
+  (void)substeps; (void)tau; (void)zdot;
+  arg[0] = ts; arg[1] = ts + 1; arg[2] = P; arg[3] = &h;
+  res[0] = nx; res[1] = nx + 1;
+  return cr_split_step(arg, res, iw, w, w_inv, reuse, age);
+#endif
+}
+
+int CR(loop_run_reuse)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
+                       casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
+                       casadi_real state_bound, casadi_int newton_reuse, casadi_real* ts_log,
+                       casadi_real* y_log, const casadi_real** arg, casadi_real** res,
+                       casadi_int* iw, casadi_real* w) {
+  casadi_real* a = w;
+  casadi_real* b = w + (1 + CR_NS);
+  casadi_real* tau = w + 2 * (1 + CR_NS);
+  casadi_real* zdot = tau + CR_NU;
+  casadi_real* w_inv = w + CR_OWN_W;
+  casadi_real* sub_w = w_inv + CR_NW;
+  casadi_int i, j, k, age = 0;
+  if (!(h > 0) || substeps < 1 || ticks_per_log < 1 || n_log < 0 || newton_reuse < 1)
+    return -2;
+  for (i = 0; i < 1 + CR_NS; ++i) a[i] = ts0[i];
+  for (k = 0; k < n_log; ++k) {
+    int bad = 0;
+    casadi_real* y = y_log + k * CR_NY;
+    for (j = 0; j < ticks_per_log; ++j) {
+      casadi_real* t;
+      if (cr_tick_reuse(a, b, P, h, substeps, newton_reuse, &age, w_inv, arg, res, iw, sub_w,
+                        tau, zdot))
+        return -1;
+      t = a; a = b; b = t;
+    }
+    for (i = 0; i < 1 + CR_NS; ++i) ts_log[k * (1 + CR_NS) + i] = a[i];
+    arg[0] = a; arg[1] = a + 1; arg[2] = P;
+    res[0] = y; res[1] = y + CR_NX; res[2] = y + 2 * CR_NX; res[3] = y + 3 * CR_NX;
+#if CR_NT
+    res[4] = y + 3 * CR_NX + CR_NQ; res[5] = y + 3 * CR_NX + CR_NQ + CR_NT;
+#endif
+    if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
+    /* Stop at the first sample that diverged (it is returned, for the report). */
+    for (i = 0; i < 1 + CR_NS; ++i)
+      if (!isfinite(a[i]) || (i > 0 && fabs(a[i]) > state_bound)) bad = 1;
+    for (i = 0; i < CR_NY; ++i)
+      if (!isfinite(y[i])) bad = 1;
+    if (bad) return (int)(k + 1);
+  }
+  return (int)n_log;
+}
