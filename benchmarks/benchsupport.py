@@ -37,7 +37,12 @@ LOG_DT = {"A": 0.1, "B": 0.02}
 #: ours and CVODES at 1e-3 and 1e-5 ended 3.5 and 5 cm from the 1e-9 reference.
 SAMPLED = {"B": {"controllers": ("impedance_force",), "duration": 20.0,
                  "ours": ({"dt": 1e-3, "method": "sdirk3", "newton_iters": 1},
-                          {"dt": 1e-3, "method": "sdirk3_id", "newton_iters": 1}),
+                          {"dt": 1e-3, "method": "sdirk3_id", "newton_iters": 1},
+                          # the Newton matrix kept over 4 / 8 ticks (SimOptions.newton_reuse)
+                          {"dt": 1e-3, "method": "sdirk3_id", "newton_iters": 1,
+                           "newton_reuse": 4},
+                          {"dt": 1e-3, "method": "sdirk3_id", "newton_iters": 1,
+                           "newton_reuse": 8}),
                  "cvodes_tol": (1e-3, 1e-5)}}
 
 

@@ -1,6 +1,6 @@
 """Where a compiled closed-loop step's time goes: callgrind instruction counts per step.
 
-    python benchmarks/step_cost.py [--out DIR] [--steps N] [--time]
+    python benchmarks/step_cost.py [--out DIR] [--steps N] [--time] [--newton-reuse 1,2,4,8]
 
 For experiment B (impedance_force, dt = 5e-4 s) and A (compliance, dt = 5e-3 s) at
 their default settings (the experiments' integrator and Newton iterations), builds the library
@@ -11,6 +11,8 @@ function of the library is reported with its calls per step and its inclusive
 instructions per call and per step.  Instruction counts are repeatable on a loaded
 machine; --time also prints the wall-clock median per step (9 runs of 4000 steps).
 One log sample every 20 steps in B and every 10 in A (log_dt / dt of the experiments).
+--newton-reuse K,...: each K in turn (SimOptions.newton_reuse), K > 1 through the library
+with the split step (built once) and its loop_run_reuse; "1s" is K = 1 through it.
 """
 from __future__ import annotations
 
@@ -66,29 +68,61 @@ def callgrind_profile(out_file: Path) -> tuple[dict[str, int], dict[str, int], d
     return self_ir, incl, calls
 
 
-def run(exe: Path, lib: Path, h: float, steps: int, per_log: int, tmp: Path, tag: str):
+def run(exe: Path, lib: Path, h: float, steps: int, per_log: int, tmp: Path, tag: str,
+        reuse: int | None = None):
     out = tmp / f"cg_{tag}.out"
     subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", str(exe),
-                    str(lib), "contirobot", repr(h), str(steps), "1", str(per_log)],
-                   check=True, capture_output=True)
+                    str(lib), "contirobot", repr(h), str(steps), "1", str(per_log)]
+                   + ([] if reuse is None else [str(reuse)]), check=True, capture_output=True)
     return callgrind_profile(out)
 
 
 def library(model, case: str, ctrl: str, newton_iters: int | None,  # noqa: ANN001
-            method: str | None = None):
-    """What ``contirobot build`` compiles for the case, with another integrator."""
+            method: str | None = None, split: bool = False):
+    """What ``contirobot build`` compiles for the case, with another integrator (or the
+    split Newton step)."""
     from contirobot_casadi import embedded
     from contirobot_casadi.experiments import setup
 
-    if newton_iters is None and method is None:
+    if newton_iters is None and method is None and not split:
         return embedded.library_code(model, controller=ctrl, experiment=case)
     over = {k: v for k, v in (("newton_iters", newton_iters), ("method", method)) if v}
     exp, loop, options, _ = setup(case, ctrl, model=model, **over)
     newton_iters = options.newton_iters
     return embedded.generate("contirobot", loop=loop, model=model, method=options.method,
-                             newton_iters=newton_iters,
+                             newton_iters=newton_iters, split=split,
                              controllers=embedded.default_controllers(model),
                              with_model=True, initial_state=loop.initial_state(exp.q0))
+
+
+def _profile(exe, lib, case, ctrl, h, per_log, args, tmp, reuse):  # noqa: ANN001
+    """One case's table (and, with --time, its wall-clock median per step)."""
+    n = args.steps - args.steps % per_log
+    a = run(exe, lib, h, n, per_log, tmp, f"{case}1", reuse)
+    b = run(exe, lib, h, 2 * n, per_log, tmp, f"{case}2", reuse)
+    iters = args.newton_iters or "default"
+    print(f"\n{case} {ctrl}, {args.method or 'default method'}, h = {h:g} s, "
+          f"newton_iters = {iters}, "
+          + ("" if reuse is None else f"newton_reuse = {reuse} (split step), ")
+          + f"{n} steps (difference of {2 * n} and {n})")
+    print(f"{'function':44s} {'calls/step':>10s} {'Ir/call':>9s} {'Ir/step':>9s}")
+    rows = []
+    for f in set(b[1]) | set(b[2]):
+        if "contirobot" not in f and "sincos" not in f and f not in ("sin", "cos"):
+            continue
+        d_incl = (b[1].get(f, 0) - a[1].get(f, 0)) / n
+        d_calls = (b[2].get(f, 0) - a[2].get(f, 0)) / n
+        if d_incl > 50:
+            rows.append((d_incl, f, d_calls))
+    for d_incl, f, d_calls in sorted(rows, reverse=True):
+        short = f.split(":")[-1].split(" ")[0]
+        per = d_incl / d_calls if d_calls else float("nan")
+        print(f"{short:44s} {d_calls:10.2f} {per:9.0f} {d_incl:9.0f}")
+    if args.time:
+        t = subprocess.run([str(exe), str(lib), "contirobot", repr(h), "4000", "9",
+                            str(per_log)] + ([] if reuse is None else [str(reuse)]),
+                           capture_output=True, text=True, check=True)
+        print(t.stdout.splitlines()[0])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--newton-iters", type=int, default=None,
                     help="Newton iterations per stage (default: the experiment's)")
     ap.add_argument("--method", default=None, help="integrator (default: the experiment's)")
+    ap.add_argument("--newton-reuse", default=None,
+                    help="comma-separated steps per Newton matrix (1s: 1 via the split step)")
     args = ap.parse_args(argv)
     import contirobot_casadi
     from contirobot_casadi import codegen, embedded
@@ -122,33 +158,17 @@ def main(argv: list[str] | None = None) -> int:
         _, incl, calls = callgrind_profile(tmp / "fd.out")
         f = "contirobot_forward_dynamics"
         print(f"forward_dynamics: {incl[f] / calls[f]:.0f} Ir per call")
+    reuses = [None] if args.newton_reuse is None else args.newton_reuse.split(",")
     for case in args.cases:
         ctrl, h, per_log = CASES[case]
-        lib = codegen.build(library(model, case, ctrl, args.newton_iters, args.method)).library
-        n = args.steps - args.steps % per_log
-        a = run(exe, lib, h, n, per_log, tmp, f"{case}1")
-        b = run(exe, lib, h, 2 * n, per_log, tmp, f"{case}2")
-        iters = args.newton_iters or "default"
-        print(f"\n{case} {ctrl}, {args.method or 'default method'}, h = {h:g} s, "
-              f"newton_iters = {iters}, {n} steps "
-              f"(difference of {2 * n} and {n})")
-        print(f"{'function':44s} {'calls/step':>10s} {'Ir/call':>9s} {'Ir/step':>9s}")
-        rows = []
-        for f in set(b[1]) | set(b[2]):
-            if "contirobot" not in f and "sincos" not in f and f not in ("sin", "cos"):
-                continue
-            d_incl = (b[1].get(f, 0) - a[1].get(f, 0)) / n
-            d_calls = (b[2].get(f, 0) - a[2].get(f, 0)) / n
-            if d_incl > 50:
-                rows.append((d_incl, f, d_calls))
-        for d_incl, f, d_calls in sorted(rows, reverse=True):
-            short = f.split(":")[-1].split(" ")[0]
-            per = d_incl / d_calls if d_calls else float("nan")
-            print(f"{short:44s} {d_calls:10.2f} {per:9.0f} {d_incl:9.0f}")
-        if args.time:
-            t = subprocess.run([str(exe), str(lib), "contirobot", repr(h), "4000", "9",
-                                str(per_log)], capture_output=True, text=True, check=True)
-            print(t.stdout.splitlines()[0])
+        libs = {}
+        for kr in reuses:
+            split = kr not in (None, "1")
+            k = None if kr in (None, "1") else int(kr.rstrip("s"))
+            if split not in libs:
+                libs[split] = codegen.build(library(model, case, ctrl, args.newton_iters,
+                                                    args.method, split)).library
+            _profile(exe, libs[split], case, ctrl, h, per_log, args, tmp, k)
     return 0
 
 

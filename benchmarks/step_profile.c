@@ -1,6 +1,6 @@
 /* Per-step cost of a compiled closed loop through its own driver, for callgrind.
  *
- *   step_profile LIBRARY PREFIX H STEPS [REPEATS [STEPS_PER_LOG]]
+ *   step_profile LIBRARY PREFIX H STEPS [REPEATS [STEPS_PER_LOG [NEWTON_REUSE]]]
  *
  * LIBRARY is a closed-loop library built with loop_defaults (embedded.library_code).
  * Starts from PREFIX_loop_defaults() (the experiment's initial state and P) and calls
@@ -9,6 +9,8 @@
  * from the same initial state.  Prints the wall-clock median per step [ns] over the
  * repeats and the final state, so that instruction counts (callgrind, which reports
  * PREFIX_loop_step and its callees inclusively) and timings come from the same run.
+ * NEWTON_REUSE given: PREFIX_loop_run_reuse instead (a library with the split step,
+ * SimOptions.newton_reuse > 1), keeping the Newton matrix over that many steps.
  * Linked with -ldl only.
  */
 #define _POSIX_C_SOURCE 199309L
@@ -23,6 +25,9 @@ typedef int (*fn_t)(const double**, double**, casadi_int*, double*, int);
 typedef int (*work_t)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
 typedef int (*run_t)(const double*, const double*, double, casadi_int, casadi_int, casadi_int,
                      double, double*, double*, const double**, double**, casadi_int*, double*);
+typedef int (*run_reuse_t)(const double*, const double*, double, casadi_int, casadi_int,
+                           casadi_int, double, casadi_int, double*, double*, const double**,
+                           double**, casadi_int*, double*);
 typedef const casadi_int* (*sp_t)(casadi_int);
 
 static void* sym(void* lib, const char* prefix, const char* fn) {
@@ -50,14 +55,17 @@ int main(int argc, char** argv) {
   long steps = atol(argv[4]);
   int repeats = argc > 5 ? atoi(argv[5]) : 1;
   long per_log = argc > 6 ? atol(argv[6]) : 1;
-  if (!(h > 0) || steps < 1 || repeats < 1 || repeats > 99 || per_log < 1 || steps % per_log) {
+  long reuse = argc > 7 ? atol(argv[7]) : 0;
+  if (!(h > 0) || steps < 1 || repeats < 1 || repeats > 99 || per_log < 1 || steps % per_log
+      || (argc > 7 && reuse < 1)) {
     fprintf(stderr, "bad arguments\n");
     return 2;
   }
   fn_t defaults = (fn_t)sym(lib, prefix, "loop_defaults");
   sp_t def_sp = (sp_t)sym(lib, prefix, "loop_defaults_sparsity_out");
-  work_t run_work = (work_t)sym(lib, prefix, "loop_run_work");
-  run_t run = (run_t)sym(lib, prefix, "loop_run");
+  work_t run_work = (work_t)sym(lib, prefix, reuse ? "loop_run_reuse_work" : "loop_run_work");
+  run_t run = reuse ? NULL : (run_t)sym(lib, prefix, "loop_run");
+  run_reuse_t run_reuse = reuse ? (run_reuse_t)sym(lib, prefix, "loop_run_reuse") : NULL;
   casadi_int ns = def_sp(0)[0], np_ = def_sp(1)[0];
   double* ts0 = calloc((size_t)ns + 1, sizeof *ts0);
   double* P = calloc((size_t)np_, sizeof *P);
@@ -75,7 +83,9 @@ int main(int argc, char** argv) {
     struct timespec t0, t1;
     clock_gettime(CLOCK_MONOTONIC, &t0);
     long n_log = steps / per_log;
-    int n = run(ts0, P, h, 1, per_log, n_log, 1e6, ts_log, y_log, arg, res, iw, w);
+    int n = reuse ? run_reuse(ts0, P, h, 1, per_log, n_log, 1e6, reuse, ts_log, y_log, arg,
+                              res, iw, w)
+                  : run(ts0, P, h, 1, per_log, n_log, 1e6, ts_log, y_log, arg, res, iw, w);
     clock_gettime(CLOCK_MONOTONIC, &t1);
     if (n != n_log) {
       fprintf(stderr, "loop_run returned %d of %ld samples\n", n, n_log);

@@ -116,7 +116,9 @@ RUNS = [(e, c) for e in SAMPLED for c in SAMPLED[e]["controllers"]]
 @pytest.mark.slow
 @pytest.mark.parametrize("exp,ctrl,ours", [(e, c, o) for e, c in RUNS
                                            for o in SAMPLED[e]["ours"]],
-                         ids=lambda v: v["method"] if isinstance(v, dict) else str(v))
+                         ids=lambda v: (v["method"] + (f"_reuse{v['newton_reuse']}"
+                                                       if "newton_reuse" in v else ""))
+                         if isinstance(v, dict) else str(v))
 def test_sampled_ours(benchmark, exp, ctrl, ours):
     c = case(exp, ctrl)
     opt = SimOptions(control_rate=RATE, log_dt=LOG_DT, chunk=c.n_logs, **ours)
@@ -124,7 +126,7 @@ def test_sampled_ours(benchmark, exp, ctrl, ours):
     res = benchmark.pedantic(simulate, (cl, c.duration, c.s0, c.params), rounds=3,
                              iterations=1)
     _record(benchmark, c, "ours_" + opt.method, c.tip_error(res.x[:, -3:]), dt=opt.dt,
-            newton_iters=opt.newton_iters)
+            newton_iters=opt.newton_iters, newton_reuse=opt.newton_reuse)
 
 
 @pytest.mark.slow

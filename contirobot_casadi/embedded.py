@@ -555,15 +555,16 @@ int {n}_loop_run(const casadi_real* ts0, const casadi_real* P, casadi_real h,
 _SPLIT_PROTOTYPES = """/* {n}_{step}: one step with a fresh Newton matrix (loop_reuse.c, from the split
  * pair; the calling convention of a generated function, no _n_in/_sparsity helpers) */
 int {n}_{step}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w,
-                 int mem);
-int {n}_{step}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w);
+    int mem);
+int {n}_{step}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+    casadi_int* sz_w);
 int {n}_loop_run_reuse_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
-                             casadi_int* sz_w);
+    casadi_int* sz_w);
 int {n}_loop_run_reuse(const casadi_real* ts0, const casadi_real* P, casadi_real h,
-                       casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
-                       casadi_real state_bound, casadi_int newton_reuse, casadi_real* ts_log,
-                       casadi_real* y_log, const casadi_real** arg, casadi_real** res,
-                       casadi_int* iw, casadi_real* w);
+    casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
+    casadi_real state_bound, casadi_int newton_reuse, casadi_real* ts_log,
+    casadi_real* y_log, const casadi_real** arg, casadi_real** res, casadi_int* iw,
+    casadi_real* w);
 """
 
 

@@ -173,9 +173,9 @@ class SimOptions:
             raise ValueError(f"SimOptions.method: unknown integrator {self.method!r}; "
                              f"choose one of {sorted(METHODS)}")
         if self.newton_reuse > 1 and self.method not in REUSABLE:
-            raise ValueError(f"SimOptions.newton_reuse = {self.newton_reuse} keeps a Newton "
-                             f"matrix, which {self.method!r} has not: use one of "
-                             f"{sorted(REUSABLE)} or newton_reuse = 1")
+            raise ValueError(f"SimOptions.newton_reuse = {self.newton_reuse}: method "
+                             f"{self.method!r} has no Newton matrix to keep (use one of "
+                             f"{sorted(REUSABLE)}, or 1)")
         if self.method in ADAPTIVE:
             if self.control_rate is not None:
                 raise ValueError(f"SimOptions.control_rate: sampled-data control needs a "
@@ -238,7 +238,8 @@ class CompiledLoop:
     advances ``n_log`` log samples (default ``options.chunk``) from
     ``ts0 = [t; s]``; compiled, it stops after the first diverged sample.
     With an adaptive method ``chunk`` is None and ``adaptive`` the driver
-    (:class:`~contirobot_casadi.drivers.AdaptiveRunner`).
+    (:class:`~contirobot_casadi.drivers.AdaptiveRunner`); compiled with a fixed step,
+    ``driver`` is the :class:`~contirobot_casadi.drivers.LoopRunner` ``chunk`` calls.
     """
 
     loop: ClosedLoop
@@ -246,6 +247,7 @@ class CompiledLoop:
     chunk: Callable[..., list[np.ndarray]] | None
     build: codegen.BuildResult | None
     adaptive: AdaptiveRunner | None = None
+    driver: LoopRunner | None = None
 
 
 def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
@@ -382,7 +384,8 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
             runner, res = entry
             if isinstance(runner, AdaptiveRunner):
                 return CompiledLoop(loop, options, None, res, runner)
-            return CompiledLoop(loop, options, _driver_chunk(runner, options), res)
+            return CompiledLoop(loop, options, _driver_chunk(runner, options), res,
+                                driver=runner)
     fn = chunk_function(loop, options)
 
     def vm(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001

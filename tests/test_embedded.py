@@ -123,6 +123,26 @@ def test_adaptive_library_has_no_mutable_globals_and_documents_its_driver():
     assert "contirobot_loop_jacobian" in header and "contirobot_loop_rhs" in header
 
 
+def test_split_library_has_no_mutable_globals_and_documents_its_driver():
+    """newton_reuse > 1: the split pair and loop_reuse.c, scanned; the header says how to
+    call loop_run_reuse; the default library has none of it."""
+    _, loop, _, _ = setup("B", "impedance_force")
+    for sampled, pre in ((False, "loop"), (True, "plant")):
+        code = embedded.generate("contirobot", loop=loop, method="sdirk3_id", newton_iters=1,
+                                 sampled=sampled, split=True)
+        assert {f"contirobot_{pre}_newton.c", f"contirobot_{pre}_stages.c"} <= set(code.sources)
+        assert f"contirobot_{pre}_step.c" not in code.sources
+        _assert_no_mutable_globals(code)
+        driver = code.sources["contirobot_loop_run.c"]
+        assert "#define CR_NW 16\n" in driver and "int CR(loop_run_reuse)(" in driver
+        header = code.header
+        assert "int contirobot_loop_run_reuse(const casadi_real* ts0" in header
+        assert f"int contirobot_{pre}_step(const casadi_real** arg" in header
+        assert "bound, newton_reuse, ts_log, y_log, arg, res," in header
+    default = embedded.generate("contirobot", loop=loop, method="sdirk3_id", newton_iters=1)
+    assert "loop_run_reuse" not in default.header and "CR_NW" not in "".join(default.sources.values())
+
+
 def _assert_no_mutable_globals(code):
     for fname, src in code.sources.items():
         # File-scope variables: anything declared static that is not const or a function.

@@ -2,8 +2,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from contirobot_casadi.integrators import (ADAPTIVE, METHODS, householder_inverse, multistep,
-                                          stability_limit_rk4, step_function)
+from contirobot_casadi.integrators import (ADAPTIVE, METHODS, REUSABLE, householder_inverse,
+                                          multistep, split_step_functions, stability_limit_rk4,
+                                          step_function)
 
 
 def _scalar_rhs(lam):
@@ -113,6 +114,56 @@ def test_second_order_form_one_iteration_exact_when_linear():
             ts0, 0.0, 0.0, h)).ravel()
         ref = np.array(step_function(rhs, "sdirk3", 1)(ts0, 0.0, 0.0, h)).ravel()
         assert np.allclose(one, ref, rtol=1e-11, atol=1e-12), (h, one - ref)
+
+
+# ----------------------------------------------------------------- the split step
+@pytest.mark.parametrize("method", sorted(REUSABLE))
+def test_split_step_with_a_fresh_matrix_is_the_step(method):
+    # W^-1 from the Newton function, then the stages: the one-function step up to
+    # round-off (it shares the first residual with W; the split stages evaluate it).
+    rhs, implicit = _mechanical()
+    newton, stages = split_step_functions(rhs, method, 1, implicit=implicit)
+    step = step_function(rhs, method, 1, implicit=implicit)
+    for h in (1e-3, 2e-2):
+        ts = np.array([0.2, 0.3, -0.5, 2.0, -4.0, 0.1])
+        for _ in range(3):
+            want = np.array(step(ts, 0.0, 0.0, h)).ravel()
+            ts = np.array(stages(ts, 0.0, 0.0, h, newton(ts, 0.0, 0.0, h))).ravel()
+            assert np.allclose(ts, want, rtol=1e-13, atol=1e-13), (h, ts - want)
+
+
+@pytest.mark.parametrize("method", sorted(REUSABLE))
+def test_split_stages_with_a_stale_matrix_converge_to_the_same_steps(method):
+    # Simplified Newton: on a nonlinear system a W^-1 five steps old still solves the
+    # stage equations, only more slowly.  With 30 iterations both it and the one-function
+    # step (fresh W every step) are converged, so they agree to round-off; with one
+    # iteration the stale matrix is visibly not the fresh one (the test can fail).
+    # Fails if the split stages solve other equations than the step's.
+    rhs, implicit = _mechanical()
+    h = 2e-2
+    ts0 = np.array([0.2, 0.3, -0.5, 2.0, -4.0, 0.1])
+    for iters, same in ((30, True), (1, False)):
+        step = step_function(rhs, method, iters, implicit=implicit)
+        newton, stages = split_step_functions(rhs, method, iters, implicit=implicit)
+        w_inv = newton(ts0, 0.0, 0.0, h)
+        a = b = ts0
+        for _ in range(5):
+            a = np.array(step(a, 0.0, 0.0, h)).ravel()
+            b = np.array(stages(b, 0.0, 0.0, h, w_inv)).ravel()
+        close = np.allclose(a, b, rtol=1e-12, atol=1e-12)
+        assert close == same, (method, iters, a - b)
+        assert a[0] == b[0] == pytest.approx(ts0[0] + 5 * h, abs=1e-15)
+
+
+def test_split_step_bad_arguments():
+    rhs, implicit = _mechanical()
+    for method in ("rk4", "esdirk3"):
+        with pytest.raises(ValueError, match="has no Newton matrix to keep"):
+            split_step_functions(rhs, method, 1)
+    with pytest.raises(ValueError, match="newton_iters must be an integer >= 1"):
+        split_step_functions(rhs, "sdirk3", 0)
+    with pytest.raises(ValueError, match="needs the loop's implicit function"):
+        split_step_functions(rhs, "sdirk3_id", 1)
 
 
 def _linear_rhs(h_stiff):

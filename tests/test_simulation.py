@@ -166,3 +166,109 @@ def test_tendon_loop_on_the_virtual_machine_matches_the_compiled_one():
     for name in ("x", "tau", "tensions", "tau_command"):
         assert np.allclose(getattr(c, name), getattr(v, name), rtol=1e-9, atol=1e-12), name
     assert c.tensions.shape == (11, 6)
+
+
+# ------------------------------------------------------- the Newton matrix kept over steps
+def _split_library(exp, ctrl, **over):
+    """The compiled split-step loop of a paper run, its runner and the generated pair."""
+    from contirobot_casadi import embedded
+
+    e, loop, opt, _ = setup(exp, ctrl, newton_reuse=2, **over)
+    cl = compile_loop(loop, opt)
+    runner = cl.driver
+    assert runner.split
+    fns = embedded.loop_functions(cl.loop, opt.method, opt.newton_iters,
+                                  opt.control_rate is not None, split=True)
+    return e, cl, opt, runner, fns
+
+
+def test_newton_reuse_driver_refreshes_the_matrix_every_k_steps():
+    # The driver's W^-1 schedule against the generated pair called from Python: W at
+    # steps 0, K, 2K, ... of the call, the stages every step.  K = 1 through the split
+    # pair is also the one-function step of the default library, to round-off.
+    e, cl, opt, runner, fns = _split_library("B", "impedance_force")
+    s0, prm, h = cl.loop.initial_state(e.q0), cl.loop.param_vector(), opt.dt
+    ts0 = np.concatenate([[0.0], s0])
+
+    def emulated(k_reuse, n):
+        ts, out = ts0, []
+        for i in range(n):
+            if i % k_reuse == 0:
+                w_inv = fns["loop_newton"](ts[0], ts[1:], prm, h)
+            t1, s1 = fns["loop_stages"](ts[0], ts[1:], prm, h, w_inv)
+            ts = np.concatenate([np.array(t1).ravel(), np.array(s1).ravel()])
+            out.append(ts)
+        return np.array(out).T
+
+    n = 7
+    logs = {k: runner(ts0, prm, h, 1, 1, n, np.inf, k)[0] for k in (1, 3)}
+    for k in (1, 3):
+        assert np.allclose(logs[k], emulated(k, n), rtol=1e-12, atol=1e-15), k
+    # K = 3 is K = 1 on the first step (both fresh), not on the second (stale there)
+    assert np.array_equal(logs[1][:, 0], logs[3][:, 0])
+    assert not np.allclose(logs[1][1:, 1], logs[3][1:, 1], rtol=1e-13, atol=0)
+    default = compile_loop(cl.loop, setup("B", "impedance_force")[2])
+    fused = run_experiment("B", "impedance_force", duration=0.1)
+    split1 = run_experiment("B", "impedance_force", duration=0.1, newton_reuse=1)
+    assert np.array_equal(fused.x, split1.x)  # newton_reuse = 1 is the default library
+    # the split library at K = 1: the fused step up to round-off
+    ts_s, _ = runner(ts0, prm, h, 1, 20, 10, np.inf, 1)
+    ts_f, _ = default.chunk(ts0, prm, h, 10)
+    assert np.allclose(ts_s, ts_f, rtol=1e-12, atol=1e-15)
+
+
+def test_newton_reuse_sampled_counts_plant_substeps_across_ticks():
+    # Sampled data: the matrix is refreshed every K plant sub-steps, the count running on
+    # over control ticks (K = 3, 2 sub-steps a tick: refreshes at sub-steps 0, 3, 6, ...).
+    e, cl, opt, runner, fns = _split_library("B", "impedance_force", control_rate=1000.0,
+                                             dt=5e-4)
+    loop = cl.loop
+    nq, subs = loop.model.nq, opt.substeps
+    assert subs == 2
+    s0, prm, h = loop.initial_state(e.q0), loop.param_vector(), opt.dt
+    ts0 = np.concatenate([[0.0], s0])
+    control = loop.functions["control"]
+    k_reuse, n_ticks = 3, 5
+    ts, out, age = ts0, [], 0
+    for _ in range(n_ticks):
+        tau, zdot = (np.array(v).ravel() for v in control(ts[0], ts[1:], prm))
+        sp = ts[:1 + 2 * nq]
+        for _ in range(subs):
+            if age == 0:
+                w_inv = fns["plant_newton"](sp[0], sp[1:], tau, prm, h)
+            age = (age + 1) % k_reuse
+            t1, s1 = fns["plant_stages"](sp[0], sp[1:], tau, prm, h, w_inv)
+            sp = np.concatenate([np.array(t1).ravel(), np.array(s1).ravel()])
+        ts = np.concatenate([sp, ts[1 + 2 * nq:] + subs * h * zdot])
+        out.append(ts)
+    got = runner(ts0, prm, h, subs, 1, n_ticks, np.inf, k_reuse)[0]
+    assert np.allclose(got, np.array(out).T, rtol=1e-12, atol=1e-15)
+    assert not np.allclose(got, runner(ts0, prm, h, subs, 1, n_ticks, np.inf, 1)[0],
+                           rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("value,msg", [
+    (0, "SimOptions.newton_reuse must be a whole number >= 1, got 0"),
+    (1.5, "SimOptions.newton_reuse must be a whole number >= 1, got 1.5"),
+    (True, "SimOptions.newton_reuse must be a whole number >= 1, got True"),
+])
+def test_newton_reuse_bad_values(value, msg):
+    from contirobot_casadi.simulation import SimOptions
+
+    with pytest.raises(ValueError, match=msg.replace("(", r"\(")):
+        SimOptions(method="sdirk3_id", newton_reuse=value)
+
+
+def test_newton_reuse_needs_a_newton_matrix_and_the_compiled_driver():
+    from contirobot_casadi.simulation import SimOptions
+
+    for method in ("rk4", "esdirk3"):
+        with pytest.raises(ValueError, match=f"SimOptions.newton_reuse = 2: method "
+                                             f"'{method}' has no Newton matrix to keep"):
+            SimOptions(method=method, newton_reuse=2)
+    assert SimOptions(method="rk4", newton_reuse=1).newton_reuse == 1
+    _, loop, opt, _ = setup("B", "impedance_force", newton_reuse=4)
+    with pytest.raises(ValueError, match="newton_reuse > 1 runs only in the compiled"):
+        compile_loop(loop, opt, compiled=False)
+    with pytest.raises(ValueError, match="option newton_reuse = 2.0: expected an integer"):
+        setup("B", "impedance_force", newton_reuse=2.0)
