@@ -31,7 +31,8 @@ from .allocation import ACTUATIONS, TensionAllocation
 from .compiled import load_build
 from .drivers import AdaptiveRunner, AdaptiveSettings, LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
-from .integrators import ADAPTIVE, METHODS, REUSABLE, multistep, step_function
+from .integrators import (ADAPTIVE, METHODS, REUSABLE, multistep, split_step_functions,
+                          step_function)
 from .loop import ClosedLoop, Reference, build_loop
 from .model import as_vector
 from .results import SimResult, SimulationDiverged, result_from_log
@@ -65,7 +66,7 @@ class SimOptions:
         the one-function step.  > 1 builds the split step (once, whether 2 or 8: the
         value is a run-time input) with ``sdirk3``, ``sdirk3_id`` or ``euler``; it
         saves the matrix's cost but converges more slowly, so the error grows with it
-        at few ``newton_iters`` (BENCHMARKS.md, third pass).  Compiled loops only.
+        at few ``newton_iters`` (BENCHMARKS.md, third pass).
     log_dt : float
         Sampling interval of the result [s], a multiple of ``dt`` (and of the
         control period in sampled mode); any interval with an adaptive method, whose
@@ -258,7 +259,12 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
     This CasADi formulation (fold and mapaccum, counts fixed) runs on the
     virtual machine; the compiled loop runs the C driver of
     :mod:`contirobot_casadi.embedded` instead, whose counts are run-time inputs.
+    With ``newton_reuse > 1`` the Newton matrix and its age ride along with the
+    state, refreshed on the chunk's first step and every ``newton_reuse`` steps
+    (plant sub-steps) after it, as the driver does in each call.
     """
+    if options.split:
+        return _split_chunk_function(loop, options)
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
     prm = ca.MX.sym("P", fns["rhs"].sparsity_in(3))
@@ -277,16 +283,64 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
         tick = ca.vertcat(plant_ts, ts[1 + 2 * nq:] + options.substeps * h * zdot)
     tick_f = ca.Function("tick", [ts, ca.MX.sym("u", 1), prm, h],
                          [tick], ["ts", "u", "P", "h"], ["ts_next"])
+    return _chunk_of_ticks(loop, options, tick_f, ns + 1)
+
+
+def _chunk_of_ticks(loop: ClosedLoop, options: SimOptions, tick_f: ca.Function,
+                    n_carry: int) -> ca.Function:
+    """The chunk of :func:`chunk_function` from one tick on a carried vector whose first
+    ``1 + ns`` entries are ``[t; s]`` (the rest: what else a tick hands to the next)."""
+    ns = loop.ns
+    prm = ca.MX.sym("P", loop.functions["rhs"].sparsity_in(3))
+    h = ca.MX.sym("h")
     block = multistep(tick_f, options.ticks_per_log, "block")
-    ts_b = ca.MX.sym("ts", ns + 1)
+    ts_b = ca.MX.sym("ts", n_carry)
     nxt = block(ts_b, ca.MX(0.0), prm, h)
-    outs = fns["outputs"](nxt[0], nxt[1:], prm)
+    outs = loop.functions["outputs"](nxt[0], nxt[1:1 + ns], prm)
     sample = ca.Function("sample", [ts_b, prm, h], [nxt, ca.vertcat(*outs)])
     acc = sample.mapaccum("acc", options.chunk)
     ts0 = ca.MX.sym("ts0", ns + 1)
-    ts_log, y_log = acc(ts0, ca.repmat(prm, 1, options.chunk), ca.repmat(h, 1, options.chunk))
-    return ca.Function("chunk", [ts0, prm, h], [ts_log, y_log], ["ts0", "P", "h"],
-                       ["ts_log", "y_log"])
+    start = ca.vertcat(ts0, ca.MX.zeros(n_carry - ns - 1))  # age 0: a fresh matrix first
+    ts_log, y_log = acc(start, ca.repmat(prm, 1, options.chunk),
+                        ca.repmat(h, 1, options.chunk))
+    return ca.Function("chunk", [ts0, prm, h], [ts_log[:ns + 1, :], y_log],
+                       ["ts0", "P", "h"], ["ts_log", "y_log"])
+
+
+def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
+    """:func:`chunk_function` with the Newton matrix kept over ``newton_reuse`` steps: the
+    carried vector is ``[t; s; vec(W^-1); age]``, the matrix evaluated (a conditional,
+    so only then) when ``age`` is 0, ``age`` counting steps modulo ``newton_reuse``."""
+    fns = loop.functions
+    ns, nq = loop.ns, loop.model.nq
+    sampled = options.control_rate is not None
+    rhs, implicit = (fns["plant"], fns["plant_implicit"]) if sampled else \
+        (fns["rhs"], fns["implicit"])
+    newton, stages = split_step_functions(rhs, options.method, options.newton_iters,
+                                          implicit=implicit)
+    n_w = newton.numel_out(0)
+    n = rhs.size1_in(1)  # the stepped state: s, or the plant's [xi; xid]
+    prm, h = ca.MX.sym("P", rhs.sparsity_in(3)), ca.MX.sym("h")
+    u = ca.MX.sym("u", rhs.sparsity_in(2))
+    c = ca.MX.sym("c", n + 1 + n_w + 1)  # [t; x; vec(W^-1); age]
+    ts, w_old, age = c[:n + 1], c[n + 1:n + 1 + n_w], c[-1]
+    w_new = ca.if_else(age == 0, ca.vec(newton(ts, u, prm, h)), w_old, True)
+    nxt = stages(ts, u, prm, h, ca.reshape(w_new, newton.size_out(0)))
+    sub = ca.Function("substep", [c, u, prm, h],
+                      [ca.vertcat(nxt, w_new, ca.fmod(age + 1, options.newton_reuse))])
+    carry = ca.MX.sym("carry", ns + 1 + n_w + 1)
+    cts, rest = carry[:ns + 1], carry[ns + 1:]
+    if sampled:
+        tau, zdot = fns["control"](cts[0], cts[1:], prm)
+        plant = multistep(sub, options.substeps, "plant_hold")
+        out = plant(ca.vertcat(cts[:1 + 2 * nq], rest), tau, prm, h)
+        tick = ca.vertcat(out[:1 + 2 * nq], cts[1 + 2 * nq:] + options.substeps * h * zdot,
+                          out[1 + 2 * nq:])
+    else:
+        tick = sub(carry, ca.MX(0.0), prm, h)
+    tick_f = ca.Function("tick", [carry, ca.MX.sym("u", 1), prm, h], [tick],
+                         ["ts", "u", "P", "h"], ["ts_next"])
+    return _chunk_of_ticks(loop, options, tick_f, ns + 1 + n_w + 1)
 
 
 #: Loop libraries by structure: (loop structure, method, Newton iterations,
@@ -357,9 +411,6 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
     if options.adaptive and not compiled:
         raise ValueError(f"SimOptions.method {options.method!r} runs only in the compiled "
                          "loop's C driver: compiled=False is not available with it")
-    if options.split and not compiled:
-        raise ValueError("SimOptions.newton_reuse > 1 runs only in the compiled loop's C "
-                         "driver: compiled=False is not available with it")
     if compiled:
         key = library_key(loop, options) + (None if build_dir is None else str(build_dir),)
         with _LIBRARIES_LOCK:
@@ -373,9 +424,6 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
                     if options.adaptive:
                         raise ValueError(f"SimOptions.method {options.method!r} needs a C "
                                          f"compiler: {exc}") from None
-                    if options.split:
-                        raise ValueError(f"SimOptions.newton_reuse > 1 needs a C compiler: "
-                                         f"{exc}") from None
                     warnings.warn(f"{exc}; simulating on CasADi's virtual machine",
                                   RuntimeWarning, stacklevel=2)
                 else:

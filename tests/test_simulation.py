@@ -207,10 +207,8 @@ def test_newton_reuse_driver_refreshes_the_matrix_every_k_steps():
     # K = 3 is K = 1 on the first step (both fresh), not on the second (stale there)
     assert np.array_equal(logs[1][:, 0], logs[3][:, 0])
     assert not np.allclose(logs[1][1:, 1], logs[3][1:, 1], rtol=1e-13, atol=0)
-    default = compile_loop(cl.loop, setup("B", "impedance_force")[2])
-    fused = run_experiment("B", "impedance_force", duration=0.1)
-    split1 = run_experiment("B", "impedance_force", duration=0.1, newton_reuse=1)
-    assert np.array_equal(fused.x, split1.x)  # newton_reuse = 1 is the default library
+    default = compile_loop(cl.loop, setup("B", "impedance_force", newton_reuse=1)[2])
+    assert not default.driver.split  # newton_reuse = 1: the one-function step's library
     # the split library at K = 1: the fused step up to round-off
     ts_s, _ = runner(ts0, prm, h, 1, 20, 10, np.inf, 1)
     ts_f, _ = default.chunk(ts0, prm, h, 10)
@@ -259,7 +257,7 @@ def test_newton_reuse_bad_values(value, msg):
         SimOptions(method="sdirk3_id", newton_reuse=value)
 
 
-def test_newton_reuse_needs_a_newton_matrix_and_the_compiled_driver():
+def test_newton_reuse_needs_a_newton_matrix():
     from contirobot_casadi.simulation import SimOptions
 
     for method in ("rk4", "esdirk3"):
@@ -267,8 +265,20 @@ def test_newton_reuse_needs_a_newton_matrix_and_the_compiled_driver():
                                              f"'{method}' has no Newton matrix to keep"):
             SimOptions(method=method, newton_reuse=2)
     assert SimOptions(method="rk4", newton_reuse=1).newton_reuse == 1
-    _, loop, opt, _ = setup("B", "impedance_force", newton_reuse=4)
-    with pytest.raises(ValueError, match="newton_reuse > 1 runs only in the compiled"):
-        compile_loop(loop, opt, compiled=False)
     with pytest.raises(ValueError, match="option newton_reuse = 2.0: expected an integer"):
         setup("B", "impedance_force", newton_reuse=2.0)
+
+
+@pytest.mark.parametrize("kw", [{}, {"control_rate": 1000.0, "dt": 5e-4}],
+                         ids=["continuous", "sampled"])
+def test_newton_reuse_on_the_virtual_machine_matches_the_driver(kw):
+    # The virtual machine's chunk carries W^-1 and its age as the C driver does; the
+    # run differs from K = 1 (the matrix really is kept).
+    a = run_experiment("B", "impedance_force", duration=0.1, newton_reuse=3, **kw)
+    b = run_experiment("B", "impedance_force", duration=0.1, newton_reuse=3, compiled=False,
+                       **kw)
+    one = run_experiment("B", "impedance_force", duration=0.1, newton_reuse=1, **kw)
+    assert not b.meta["compiled"] and a.meta["newton_reuse"] == 3
+    assert np.allclose(a.x, b.x, rtol=1e-10, atol=1e-14)
+    assert np.allclose(a.f_ext, b.f_ext, rtol=1e-10, atol=1e-12)
+    assert np.abs(a.x - one.x).max() > 1e-12
