@@ -49,13 +49,16 @@ from .loop import ClosedLoop
 DESCRIPTIONS = {
     "loop_step": "one fixed step of the closed loop: (t, s) -> (t_next, s_next) for step h [s]",
     "loop_newton": "the inverse Newton matrix of one fixed step from (t, s) (dense, "
-                   "column-major): kept over steps by loop_run_reuse",
+                   "column-major), kept over steps by loop_run_reuse, and the contact code "
+                   "at (t, s): sum of 2^i over the unilateral walls i touched",
     "loop_stages": "one fixed step's stages with a given inverse Newton matrix w_inv: "
-                   "(t, s) -> (t_next, s_next)",
+                   "(t, s) -> (t_next, s_next), and the contact code at (t_next, s_next)",
     "plant_newton": "the inverse Newton matrix of one plant step from (t, [xi; xid]) with tau "
-                    "held (dense, column-major): kept over sub-steps by loop_run_reuse",
+                    "held (dense, column-major), kept over sub-steps by loop_run_reuse, and "
+                    "the contact code there",
     "plant_stages": "one plant step's stages with tau held and a given inverse Newton matrix "
-                    "w_inv: (t, [xi; xid]) -> (t_next, [xi; xid]_next)",
+                    "w_inv: (t, [xi; xid]) -> (t_next, [xi; xid]_next), and the contact code "
+                    "there",
     "loop_outputs": "x: section end points [m] (tip = last 3), x_d: reference [m], "
                     "f_ext: force on the environment [N], tau: generalised force of xi [N m]",
     "loop_control": "the controller of the loop, held between ticks: tau (of xi) [N m] and "
@@ -293,16 +296,39 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
     return out
 
 
+def contact_code(loop: ClosedLoop) -> ca.Function:
+    """``contact(t, xi, P) -> c``: which unilateral walls the robot touches, as a number.
+
+    ``c = sum_i 2^i [x_i > x_e,i(t)]`` over the loop's unilateral walls ``i`` (the task
+    coordinate against the wall's position at ``t``; 0 without such walls).  A contact
+    made or broken changes the loop's Jacobian by the wall's stiffness, so the driver
+    that keeps a Newton matrix (``newton_reuse``) refreshes it when ``c`` changes.
+    """
+    model, env = loop.model, loop.environment
+    t, xi = ca.SX.sym("t"), ca.SX.sym("xi", model.nq)
+    prm = ca.SX.sym("P", loop.functions["rhs"].sparsity_in(3))
+    p, env_p = prm[:model.np], prm[model.np:model.np + env.n_params]
+    x = model.functions["fk_xi"](xi, p)
+    code = ca.SX(0.0)
+    for i, (comp, _, x_e, uni) in enumerate(env.symbolic(env_p, t)):
+        if uni:
+            code = code + 2.0 ** i * ca.if_else(x[comp] > x_e, 1.0, 0.0)
+    return ca.Function("contact", [t, xi, prm], [ca.cse(code)], ["t", "xi", "P"], ["c"])
+
+
 def _split_functions(loop: ClosedLoop, method: str, newton_iters: int,
                      sampled: bool) -> dict[str, ca.Function]:
     """``loop_newton`` / ``loop_stages`` (or ``plant_newton`` / ``plant_stages`` and
-    ``loop_control``): see :func:`loop_functions`."""
+    ``loop_control``): see :func:`loop_functions`.  Each also returns the contact code
+    (:func:`contact_code`) of its state: the newton function's at the step's start, the
+    stages' at its end."""
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
     rhs, implicit = (fns["plant"], fns["plant_implicit"]) if sampled else \
         (fns["rhs"], fns["implicit"])
     newton, stages = split_step_functions(rhs, method, newton_iters, "plant" if sampled
                                           else "loop", implicit=implicit)
+    contact = contact_code(loop)
     n = 2 * nq if sampled else ns
     # the Newton matrix: SX throughout (the residual beside W^-1 is dead code)
     t_x, s_x, p_x, h_x = (ca.SX.sym("t"), ca.SX.sym("s", n), ca.SX.sym("P", rhs.sparsity_in(3)),
@@ -310,27 +336,31 @@ def _split_functions(loop: ClosedLoop, method: str, newton_iters: int,
     t, s, prm, h = (ca.MX.sym("t"), ca.MX.sym("s", n), ca.MX.sym("P", rhs.sparsity_in(3)),
                     ca.MX.sym("h"))
     w_inv = ca.MX.sym("w_inv", newton.sparsity_out(0))
+    c_x = contact(t_x, s_x[:nq], p_x)
     out: dict[str, ca.Function] = {}
     if sampled:
         u_name = fns["control"].name_out(0)
         u_x, u = ca.SX.sym(u_name, rhs.sparsity_in(2)), ca.MX.sym(u_name, rhs.sparsity_in(2))
         out["plant_newton"] = ca.Function(
             "plant_newton", [t_x, s_x, u_x, p_x, h_x],
-            [newton(ca.vertcat(t_x, s_x), u_x, p_x, h_x)],
-            ["t", "s_plant", u_name, "P", "h"], ["w_inv"])
+            [newton(ca.vertcat(t_x, s_x), u_x, p_x, h_x), c_x],
+            ["t", "s_plant", u_name, "P", "h"], ["w_inv", "contact"])
         nxt = stages(ca.vertcat(t, s), u, prm, h, w_inv)
         out["plant_stages"] = ca.Function(
-            "plant_stages", [t, s, u, prm, h, w_inv], [nxt[0], nxt[1:]],
-            ["t", "s_plant", u_name, "P", "h", "w_inv"], ["t_next", "s_plant_next"])
+            "plant_stages", [t, s, u, prm, h, w_inv],
+            [nxt[0], nxt[1:], contact(nxt[0], nxt[1:1 + nq], prm)],
+            ["t", "s_plant", u_name, "P", "h", "w_inv"], ["t_next", "s_plant_next", "contact"])
         out["loop_control"] = fns["control"]
     else:
         out["loop_newton"] = ca.Function(
-            "loop_newton", [t_x, s_x, p_x, h_x], [newton(ca.vertcat(t_x, s_x), 0.0, p_x, h_x)],
-            ["t", "s", "P", "h"], ["w_inv"])
+            "loop_newton", [t_x, s_x, p_x, h_x],
+            [newton(ca.vertcat(t_x, s_x), 0.0, p_x, h_x), c_x],
+            ["t", "s", "P", "h"], ["w_inv", "contact"])
         nxt = stages(ca.vertcat(t, s), ca.MX(0.0), prm, h, w_inv)
         out["loop_stages"] = ca.Function(
-            "loop_stages", [t, s, prm, h, w_inv], [nxt[0], nxt[1:]],
-            ["t", "s", "P", "h", "w_inv"], ["t_next", "s_next"])
+            "loop_stages", [t, s, prm, h, w_inv],
+            [nxt[0], nxt[1:], contact(nxt[0], nxt[1:1 + nq], prm)],
+            ["t", "s", "P", "h", "w_inv"], ["t_next", "s_next", "contact"])
     return out
 
 
@@ -467,7 +497,9 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
                 f" * {name}_loop_run_reuse is {name}_loop_run with one more argument, after",
                 " * the divergence bound: newton_reuse >= 1, the steps (plant sub-steps) one",
                 " * matrix serves; it is evaluated on the first step of the call and every",
-                " * newton_reuse steps after it, and kept in w in between:",
+                " * newton_reuse steps after it, and whenever the contact code changes (a",
+                " * contact made or broken: the stiffness in the matrix changes), and kept",
+                " * in w in between:",
                 f" *   {name}_loop_run_reuse_work(&n_arg, &n_res, &n_iw, &n_w);",
                 f" *   n = {name}_loop_run_reuse(ts0, P, h, substeps, ticks_per_log, n_log,",
                 " *                             bound, newton_reuse, ts_log, y_log, arg, res,",
@@ -708,6 +740,6 @@ def library_code(model, name: str = "contirobot",  # noqa: ANN001 - Model
                     with_model=True, initial_state=s0, **opts)
 
 
-__all__ = ["CONTROLLER_KINDS", "ControllerFunction", "controller_function",
+__all__ = ["CONTROLLER_KINDS", "ControllerFunction", "contact_code", "controller_function",
            "adaptive_functions", "default_controllers", "driver_source", "generate",
            "library_code", "loop_functions", "param_layout"]

@@ -308,9 +308,11 @@ def _chunk_of_ticks(loop: ClosedLoop, options: SimOptions, tick_f: ca.Function,
 
 
 def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
-    """:func:`chunk_function` with the Newton matrix kept over ``newton_reuse`` steps: the
-    carried vector is ``[t; s; vec(W^-1); age]``, the matrix evaluated (a conditional,
-    so only then) when ``age`` is 0, ``age`` counting steps modulo ``newton_reuse``."""
+    """:func:`chunk_function` with the Newton matrix kept over ``newton_reuse`` steps, as
+    ``runtime/loop_reuse.c`` keeps it: the carried vector is ``[t; s; vec(W^-1); contact;
+    age]``, the matrix and the contact code at its point evaluated (a conditional, so only
+    then) when ``age`` is 0; ``age`` counts steps modulo ``newton_reuse`` and is set to 0
+    by a step that ends in another contact state (:func:`embedded.contact_code`)."""
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
     sampled = options.control_rate is not None
@@ -318,17 +320,20 @@ def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
         (fns["rhs"], fns["implicit"])
     newton, stages = split_step_functions(rhs, options.method, options.newton_iters,
                                           implicit=implicit)
+    contact = embedded.contact_code(loop)
     n_w = newton.numel_out(0)
     n = rhs.size1_in(1)  # the stepped state: s, or the plant's [xi; xid]
     prm, h = ca.MX.sym("P", rhs.sparsity_in(3)), ca.MX.sym("h")
     u = ca.MX.sym("u", rhs.sparsity_in(2))
-    c = ca.MX.sym("c", n + 1 + n_w + 1)  # [t; x; vec(W^-1); age]
-    ts, w_old, age = c[:n + 1], c[n + 1:n + 1 + n_w], c[-1]
-    w_new = ca.if_else(age == 0, ca.vec(newton(ts, u, prm, h)), w_old, True)
-    nxt = stages(ts, u, prm, h, ca.reshape(w_new, newton.size_out(0)))
-    sub = ca.Function("substep", [c, u, prm, h],
-                      [ca.vertcat(nxt, w_new, ca.fmod(age + 1, options.newton_reuse))])
-    carry = ca.MX.sym("carry", ns + 1 + n_w + 1)
+    c = ca.MX.sym("c", n + 1 + n_w + 2)  # [t; x; vec(W^-1); contact; age]
+    ts, kept, age = c[:n + 1], c[n + 1:n + 1 + n_w + 1], c[-1]
+    fresh = ca.vertcat(ca.vec(newton(ts, u, prm, h)), contact(ts[0], ts[1:1 + nq], prm))
+    kept = ca.if_else(age == 0, fresh, kept, True)
+    nxt = stages(ts, u, prm, h, ca.reshape(kept[:n_w], newton.size_out(0)))
+    changed = contact(nxt[0], nxt[1:1 + nq], prm) != kept[n_w]
+    age_next = ca.if_else(changed, 0.0, ca.fmod(age + 1, options.newton_reuse))
+    sub = ca.Function("substep", [c, u, prm, h], [ca.vertcat(nxt, kept, age_next)])
+    carry = ca.MX.sym("carry", ns + 1 + n_w + 2)
     cts, rest = carry[:ns + 1], carry[ns + 1:]
     if sampled:
         tau, zdot = fns["control"](cts[0], cts[1:], prm)
@@ -340,7 +345,7 @@ def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
         tick = sub(carry, ca.MX(0.0), prm, h)
     tick_f = ca.Function("tick", [carry, ca.MX.sym("u", 1), prm, h], [tick],
                          ["ts", "u", "P", "h"], ["ts_next"])
-    return _chunk_of_ticks(loop, options, tick_f, ns + 1 + n_w + 1)
+    return _chunk_of_ticks(loop, options, tick_f, ns + 1 + n_w + 2)
 
 
 #: Loop libraries by structure: (loop structure, method, Newton iterations,

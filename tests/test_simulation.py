@@ -194,13 +194,13 @@ def test_newton_reuse_driver_refreshes_the_matrix_every_k_steps():
         ts, out = ts0, []
         for i in range(n):
             if i % k_reuse == 0:
-                w_inv = fns["loop_newton"](ts[0], ts[1:], prm, h)
-            t1, s1 = fns["loop_stages"](ts[0], ts[1:], prm, h, w_inv)
+                w_inv, _ = fns["loop_newton"](ts[0], ts[1:], prm, h)
+            t1, s1, _ = fns["loop_stages"](ts[0], ts[1:], prm, h, w_inv)
             ts = np.concatenate([np.array(t1).ravel(), np.array(s1).ravel()])
             out.append(ts)
         return np.array(out).T
 
-    n = 7
+    n = 7  # far from the contact (at ~1.1 s): no refresh by a contact change
     logs = {k: runner(ts0, prm, h, 1, 1, n, np.inf, k)[0] for k in (1, 3)}
     for k in (1, 3):
         assert np.allclose(logs[k], emulated(k, n), rtol=1e-12, atol=1e-15), k
@@ -215,6 +215,30 @@ def test_newton_reuse_driver_refreshes_the_matrix_every_k_steps():
     assert np.allclose(ts_s, ts_f, rtol=1e-12, atol=1e-15)
 
 
+def test_newton_reuse_driver_refreshes_the_matrix_when_a_contact_is_made():
+    # From 1.0 s, through the wall contact at ~1.11 s, with a matrix kept "forever": the
+    # driver refreshes it only after a step that changed the contact code (the wall's
+    # stiffness enters the loop's Jacobian), as the emulation does.
+    e, cl, opt, runner, fns = _split_library("B", "impedance_force")
+    prm, h = cl.loop.param_vector(), opt.dt
+    ts_start = np.concatenate([[0.0], cl.loop.initial_state(e.q0)])
+    ts0 = runner(ts_start, prm, h, 1, 2000, 1, np.inf, 1)[0][:, -1]  # t = 1 s, no contact
+    assert ts0[0] == pytest.approx(1.0)
+    n, big = 400, 10 ** 6
+    ts, out, refreshes, c_w, age = ts0, [], [], None, 0
+    for i in range(n):
+        if age == 0:
+            w_inv, c_w = fns["loop_newton"](ts[0], ts[1:], prm, h)
+            refreshes.append(i)
+        t1, s1, c1 = fns["loop_stages"](ts[0], ts[1:], prm, h, w_inv)
+        ts = np.concatenate([np.array(t1).ravel(), np.array(s1).ravel()])
+        out.append(ts)
+        age = 0 if float(c1) != float(c_w) else (age + 1) % big
+    assert len(refreshes) == 2, refreshes  # the call's first step, and the contact's
+    got = runner(ts0, prm, h, 1, 1, n, np.inf, big)[0]
+    assert np.allclose(got, np.array(out).T, rtol=1e-12, atol=1e-15)
+
+
 def test_newton_reuse_sampled_counts_plant_substeps_across_ticks():
     # Sampled data: the matrix is refreshed every K plant sub-steps, the count running on
     # over control ticks (K = 3, 2 sub-steps a tick: refreshes at sub-steps 0, 3, 6, ...).
@@ -227,15 +251,15 @@ def test_newton_reuse_sampled_counts_plant_substeps_across_ticks():
     ts0 = np.concatenate([[0.0], s0])
     control = loop.functions["control"]
     k_reuse, n_ticks = 3, 5
-    ts, out, age = ts0, [], 0
+    ts, out, age, c_w = ts0, [], 0, None
     for _ in range(n_ticks):
         tau, zdot = (np.array(v).ravel() for v in control(ts[0], ts[1:], prm))
         sp = ts[:1 + 2 * nq]
         for _ in range(subs):
             if age == 0:
-                w_inv = fns["plant_newton"](sp[0], sp[1:], tau, prm, h)
-            age = (age + 1) % k_reuse
-            t1, s1 = fns["plant_stages"](sp[0], sp[1:], tau, prm, h, w_inv)
+                w_inv, c_w = fns["plant_newton"](sp[0], sp[1:], tau, prm, h)
+            t1, s1, c1 = fns["plant_stages"](sp[0], sp[1:], tau, prm, h, w_inv)
+            age = 0 if float(c1) != float(c_w) else (age + 1) % k_reuse
             sp = np.concatenate([np.array(t1).ravel(), np.array(s1).ravel()])
         ts = np.concatenate([sp, ts[1 + 2 * nq:] + subs * h * zdot])
         out.append(ts)

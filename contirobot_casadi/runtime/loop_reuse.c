@@ -4,10 +4,13 @@
  * generated with the split step: instead of one step function it has the step's Newton
  * matrix and its stages,
  *
- *   continuous: loop_newton(t, s, P, h) -> w_inv,
- *               loop_stages(t, s, P, h, w_inv) -> (t_next, s_next)
- *   sampled:    plant_newton(t, s_plant, u, P, h) -> w_inv,
- *               plant_stages(t, s_plant, u, P, h, w_inv) -> (t_next, s_plant_next)
+ *   continuous: loop_newton(t, s, P, h) -> (w_inv, contact),
+ *               loop_stages(t, s, P, h, w_inv) -> (t_next, s_next, contact)
+ *   sampled:    plant_newton(t, s_plant, u, P, h) -> (w_inv, contact),
+ *               plant_stages(t, s_plant, u, P, h, w_inv) -> (t_next, s_plant_next, contact)
+ *
+ * where contact is a number for the unilateral walls touched (embedded.contact_code) at
+ * the step's start (newton) and end (stages),
  *
  * and this file adds
  *
@@ -15,8 +18,10 @@
  *                            a fresh w_inv, then the stages;
  *   loop_run_reuse           loop_run with one more run-time argument, newton_reuse:
  *                            w_inv is evaluated on the first step (plant sub-step) of the
- *                            call and every newton_reuse steps after it, and kept in the
- *                            driver's own work in between (1: every step, as loop_run).
+ *                            call, every newton_reuse steps after it and on the step after
+ *                            one that changed the contact code from the matrix's (a contact
+ *                            made or broken changes the loop's stiffness by the wall's), and
+ *                            kept in the driver's own work in between (1: every step).
  *
  * The stages converge to the same solution with any matrix close enough to the current
  * one (simplified Newton); a stale one only converges more slowly, so with few Newton
@@ -24,8 +29,8 @@
  *
  *   CR_NW   entries of w_inv (m x m, m = the Newton unknowns)
  *
- * Re-entrant like loop_run.c: the refresh count is a local of each call, w_inv lives in
- * the caller's w.
+ * Re-entrant like loop_run.c: the refresh count and contact code are locals of each call,
+ * w_inv lives in the caller's w.
  */
 #ifndef CR_NW
 #error "loop_reuse.c needs CR_NW (the entries of the Newton matrix)"
@@ -49,7 +54,7 @@ CR_DECLARE(loop_stages)
 
 int CR_CAT(CR(CR_STEP), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
                               casadi_int* sz_w) {
-  casadi_int sz[4] = {CR_STEP_NIN + 1, 2, 0, 0};
+  casadi_int sz[4] = {CR_STEP_NIN + 1, 3, 0, 0};
   cr_max(CR_CAT(CR(CR_NEWTON), work), sz);
   cr_max(CR_CAT(CR(CR_STAGES), work), sz);
   *sz_arg = sz[0];
@@ -59,31 +64,39 @@ int CR_CAT(CR(CR_STEP), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int
   return 0;
 }
 
-/* w_inv at the step's start, into w_inv; arg holds the step's inputs. */
+/* w_inv and the contact code at the step's start; arg holds the step's inputs. */
 static int cr_newton(const casadi_real** arg, casadi_real** res, casadi_int* iw,
-                     casadi_real* w, casadi_real* w_inv) {
+                     casadi_real* w, casadi_real* w_inv, casadi_real* contact) {
   casadi_real* r0 = res[0];
+  casadi_real* r1 = res[1];
   int bad;
-  res[0] = w_inv;
+  res[0] = w_inv; res[1] = contact;
   bad = CR(CR_NEWTON)(arg, res, iw, w, 0) != 0;
-  res[0] = r0;
+  res[0] = r0; res[1] = r1;
   return bad;
 }
 
-/* The step's inputs in arg (the first CR_STEP_NIN), its outputs in res: the stages. */
+/* The step's inputs in arg (the first CR_STEP_NIN), its outputs in res[0..1]: the stages,
+   and the contact code at the step's end into contact. */
 static int cr_stages(const casadi_real** arg, casadi_real** res, casadi_int* iw,
-                     casadi_real* w, const casadi_real* w_inv) {
+                     casadi_real* w, const casadi_real* w_inv, casadi_real* contact) {
+  casadi_real* r2 = res[2];
+  int bad;
   arg[CR_STEP_NIN] = w_inv;
-  return CR(CR_STAGES)(arg, res, iw, w, 0) != 0;
+  res[2] = contact;
+  bad = CR(CR_STAGES)(arg, res, iw, w, 0) != 0;
+  res[2] = r2;
+  return bad;
 }
 
 /* One step with a fresh matrix, under the generated step's name and calling convention
    (w: the work sizes of its _work function, the matrix in its first CR_NW doubles). */
 int CR(CR_STEP)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w,
                 int mem) {
+  casadi_real contact;
   (void)mem;
-  if (cr_newton(arg, res, iw, w + CR_NW, w)) return 1;
-  return cr_stages(arg, res, iw, w + CR_NW, w);
+  if (cr_newton(arg, res, iw, w + CR_NW, w, &contact)) return 1;
+  return cr_stages(arg, res, iw, w + CR_NW, w, &contact);
 }
 
 int CR(loop_run_reuse_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
@@ -93,18 +106,29 @@ int CR(loop_run_reuse_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* 
   return 0;
 }
 
-/* The split step from the step's inputs in arg: the matrix refreshed when *age is 0. */
+/* What the driver keeps between steps besides w_inv: the steps since the matrix was
+   evaluated (0: evaluate it now) and the contact code where it was. */
+typedef struct {
+  casadi_int age;
+  casadi_real contact;
+} cr_keep;
+
+/* The split step from the step's inputs in arg: the matrix refreshed when age is 0; age
+   set to 0 after newton_reuse steps, or after a step that ended in another contact
+   state than the matrix's point. */
 static int cr_split_step(const casadi_real** arg, casadi_real** res, casadi_int* iw,
-                         casadi_real* w, casadi_real* w_inv, casadi_int reuse,
-                         casadi_int* age) {
-  if (*age == 0 && cr_newton(arg, res, iw, w, w_inv)) return 1;
-  *age = (*age + 1) % reuse;
-  return cr_stages(arg, res, iw, w, w_inv);
+                         casadi_real* w, casadi_real* w_inv, casadi_int reuse, cr_keep* keep) {
+  casadi_real contact;
+  if (keep->age == 0 && cr_newton(arg, res, iw, w, w_inv, &keep->contact)) return 1;
+  if (cr_stages(arg, res, iw, w, w_inv, &contact)) return 1;
+  keep->age = (keep->age + 1) % reuse;
+  if (contact != keep->contact) keep->age = 0;
+  return 0;
 }
 
 /* One tick from ts = [t; s] into nx (not aliasing ts), as cr_tick of loop_run.c. */
 static int cr_tick_reuse(const casadi_real* ts, casadi_real* nx, const casadi_real* P,
-                         casadi_real h, casadi_int substeps, casadi_int reuse, casadi_int* age,
+                         casadi_real h, casadi_int substeps, casadi_int reuse, cr_keep* keep,
                          casadi_real* w_inv, const casadi_real** arg, casadi_real** res,
                          casadi_int* iw, casadi_real* w, casadi_real* tau, casadi_real* zdot) {
 #if CR_SAMPLED
@@ -120,7 +144,7 @@ static int cr_tick_reuse(const casadi_real* ts, casadi_real* nx, const casadi_re
     cur = ((substeps - k) % 2 == 1) ? nx : buf;
     arg[0] = src; arg[1] = src + 1; arg[2] = tau; arg[3] = P; arg[4] = &h;
     res[0] = cur; res[1] = cur + 1;
-    if (cr_split_step(arg, res, iw, w, w_inv, reuse, age)) return 1;
+    if (cr_split_step(arg, res, iw, w, w_inv, reuse, keep)) return 1;
     src = cur;
   }
   for (i = 0; i < CR_NZ; ++i) nx[1 + 2 * CR_NQ + i] = ts[1 + 2 * CR_NQ + i] + period * zdot[i];
@@ -129,7 +153,7 @@ static int cr_tick_reuse(const casadi_real* ts, casadi_real* nx, const casadi_re
   (void)substeps; (void)tau; (void)zdot;
   arg[0] = ts; arg[1] = ts + 1; arg[2] = P; arg[3] = &h;
   res[0] = nx; res[1] = nx + 1;
-  return cr_split_step(arg, res, iw, w, w_inv, reuse, age);
+  return cr_split_step(arg, res, iw, w, w_inv, reuse, keep);
 #endif
 }
 
@@ -144,7 +168,8 @@ int CR(loop_run_reuse)(const casadi_real* ts0, const casadi_real* P, casadi_real
   casadi_real* zdot = tau + CR_NU;
   casadi_real* w_inv = w + CR_OWN_W;
   casadi_real* sub_w = w_inv + CR_NW;
-  casadi_int i, j, k, age = 0;
+  casadi_int i, j, k;
+  cr_keep keep = {0, 0.0};
   if (!(h > 0) || substeps < 1 || ticks_per_log < 1 || n_log < 0 || newton_reuse < 1)
     return -2;
   for (i = 0; i < 1 + CR_NS; ++i) a[i] = ts0[i];
@@ -153,8 +178,8 @@ int CR(loop_run_reuse)(const casadi_real* ts0, const casadi_real* P, casadi_real
     casadi_real* y = y_log + k * CR_NY;
     for (j = 0; j < ticks_per_log; ++j) {
       casadi_real* t;
-      if (cr_tick_reuse(a, b, P, h, substeps, newton_reuse, &age, w_inv, arg, res, iw, sub_w,
-                        tau, zdot))
+      if (cr_tick_reuse(a, b, P, h, substeps, newton_reuse, &keep, w_inv, arg, res, iw,
+                        sub_w, tau, zdot))
         return -1;
       t = a; a = b; b = t;
     }
