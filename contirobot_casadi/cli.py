@@ -265,7 +265,8 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
                        "loop, and compile lib<name>.so (cached)",
                        description="Generate C for every function of the model, a discrete "
                        "controller per kind (<name>_controller_<kind>) and one closed loop "
-                       "(<name>_loop_step, _loop_outputs, _loop_run: the code simulate runs) "
+                       "(<name>_loop_step, _loop_outputs, _loop_run: the code simulate runs "
+                       "with --newton-reuse 1) "
                        "and compile a shared library: OUT/include/<name>.h, "
                        "OUT/lib/lib<name>.so, OUT/src/. Physical parameters, gains, walls and "
                        "the step size are runtime inputs; the structure (sections, disks, "
@@ -427,7 +428,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from .experiments import default_model, experiment, run_experiment
+    from .experiments import default_model, experiment, override_options, run_experiment
     from .metrics import compute_metrics
 
     model_override = _model_override(args)
@@ -449,7 +450,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise ValueError(f"{' and '.join('--' + k.replace('_', '-') for k in bounds)} "
                          "set tension bounds: give --actuation tendons")
     try:
-        options = dataclasses.replace(exp.options, **opts)
+        options = override_options(exp.options, opts)
         if bounds:
             from .allocation import TensionAllocation
 

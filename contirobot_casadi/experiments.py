@@ -25,6 +25,7 @@ from .allocation import TensionAllocation
 from .controllers import CONTROLLERS, Admittance, Compliance, Controller, Impedance, \
     ImpedanceForce, PositionControl
 from .environment import Environment, Wall
+from .integrators import REUSABLE
 from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams, param_names
@@ -107,9 +108,12 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
                          "position": PositionControl()},
             force_component=3, force_target=None, phases=(50.0,),
             # SDIRK3 on the inverse-dynamics residual with one Newton iteration per stage:
-            # as accurate here as two on the first-order form, at half the cost
-            # (BENCHMARKS.md, "Where the step's time goes").
-            options=SimOptions(dt=5e-3, method="sdirk3_id", newton_iters=1, log_dt=0.05),
+            # as accurate here as two on the first-order form, at half the cost; its Newton
+            # matrix kept over 8 steps (and refreshed at contacts): the four paper runs'
+            # errors as with a fresh one, 1.6x faster (BENCHMARKS.md, "Where the step's
+            # time goes").
+            options=SimOptions(dt=5e-3, method="sdirk3_id", newton_iters=1, newton_reuse=8,
+                               log_dt=0.05),
             paper={"compliance": {"note": "lower force, no spike; smaller error before 50 s"},
                    "impedance": {"note": "force spike; smaller error after 50 s"}})
     if name == "B":
@@ -126,7 +130,8 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
                                                   inner=Compliance(Kp=1.0, Kv=8.0)),
                          "position": PositionControl()},
             force_component=3, force_target=0.5,
-            options=SimOptions(dt=5e-4, method="sdirk3_id", newton_iters=1, log_dt=0.01),
+            options=SimOptions(dt=5e-4, method="sdirk3_id", newton_iters=1, newton_reuse=8,
+                               log_dt=0.01),
             paper={"impedance_force": {"overshoot_pct": 0.0, "settling_time_s": 1.1244},
                    "admittance": {"overshoot_pct": 5.3, "settling_time_s": 7.2339}})
     raise ValueError(f"unknown experiment {name!r}; choose 'A' or 'B'")
@@ -334,7 +339,7 @@ def setup(name: str, controller: str | Controller, **overrides: object
                                 "chunk": "an integer", "control_rate": "a rate [Hz] or None",
                                 "h_max": "a step [s] or None", "rtol": "a number",
                                 "atol": "a number"}.get(k, "a number [s]"))
-    options = dataclasses.replace(exp.options, **opts)
+    options = override_options(exp.options, opts)
     if robot_changes:
         robot = _robot_with(base.robot, robot_changes)
         # Experiment A's walls are placed with the robot's own kinematics.
@@ -351,6 +356,24 @@ def setup(name: str, controller: str | Controller, **overrides: object
 
 
 _COMPILED: dict = {}
+
+
+def override_options(base: SimOptions, opts: Mapping[str, object]) -> SimOptions:
+    """``base`` (an experiment's options) with the fields in ``opts`` replaced.
+
+    The experiment's ``newton_reuse`` goes with its own method and continuous control:
+    given another method without a Newton matrix (rk4, esdirk3) or a ``control_rate``
+    and no ``newton_reuse``, the run takes 1.  Under sampled-data control one Newton
+    iteration with a kept matrix misses fast dynamics: B admittance at 1 kHz and dt =
+    1e-4 s diverges at 0.02 s with a fresh matrix (as at dt = 1e-5 s), not at all with
+    newton_reuse = 4 or 8 (BENCHMARKS.md, third pass).  Asked for, it is used.
+    """
+    opts = dict(opts)
+    if "newton_reuse" not in opts and (
+            opts.get("method", base.method) not in REUSABLE
+            or opts.get("control_rate", base.control_rate) is not None):
+        opts["newton_reuse"] = 1
+    return dataclasses.replace(base, **opts)
 
 
 def run_experiment(name: str, controller: str | Controller, **overrides: object) -> SimResult:

@@ -166,7 +166,8 @@ def parse_param(text: str) -> tuple[str, Range | list]:
         except ValueError:
             vals.append(v)
         else:
-            vals.append(int(f) if name in ("newton_iters", "chunk") and f.is_integer() else f)
+            vals.append(int(f) if name in ("newton_iters", "newton_reuse", "chunk")
+                        and f.is_integer() else f)
     return name, vals
 
 
@@ -522,8 +523,8 @@ def _structure_order(job: Job) -> tuple:
     """Sort key putting points that share a compiled loop next to each other."""
     v = job.values
     return (job.experiment, job.controller, *(repr(v.get(k)) for k in
-            ("method", "integrator", "dt", "control_rate", "newton_iters", "log_dt", "chunk",
-             "component")))
+            ("method", "integrator", "dt", "control_rate", "newton_iters", "newton_reuse",
+             "log_dt", "chunk", "component")))
 
 
 def execute(jobs: Sequence[Job], names: Sequence[str], *, out: str | Path | None = None,
@@ -913,7 +914,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
   LO:HI:N:log    N log-spaced values             -p wall.stiffness=1e2:1e6:5:log
   V1,V2,...      a list (none = continuous)      -p control_rate=none,5000,1000 -p dt=1e-4
 Names: controller gains (k_ai, Kd, inner.Kv, ...), wall.stiffness, wall.position,
-dt, control_rate, method, newton_iters, duration,
+dt, control_rate, method, newton_iters, newton_reuse, duration,
 sections[i].<field> and gravity[k] (the robot's runtime parameters).
 
 examples:

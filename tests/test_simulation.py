@@ -306,3 +306,20 @@ def test_newton_reuse_on_the_virtual_machine_matches_the_driver(kw):
     assert np.allclose(a.x, b.x, rtol=1e-10, atol=1e-14)
     assert np.allclose(a.f_ext, b.f_ext, rtol=1e-10, atol=1e-12)
     assert np.abs(a.x - one.x).max() > 1e-12
+
+
+def test_the_experiments_keep_the_newton_matrix_in_continuous_control_only():
+    # The paper's runs keep it over 8 steps; another method without a matrix, or sampled
+    # control, steps with a fresh one unless newton_reuse is given (experiments.py says
+    # why); the CLI takes the same rule.
+    from contirobot_casadi.experiments import experiment, override_options
+
+    for name in ("A", "B"):
+        base = experiment(name).options
+        assert base.newton_reuse == 8 and setup(name, "compliance")[2].newton_reuse == 8
+        assert override_options(base, {"method": "rk4"}).newton_reuse == 1
+        assert override_options(base, {"method": "esdirk3"}).newton_reuse == 1
+        assert override_options(base, {"control_rate": 1000.0}).newton_reuse == 1
+        assert override_options(base, {"control_rate": 1000.0,
+                                       "newton_reuse": 4}).newton_reuse == 4
+        assert override_options(base, {"method": "sdirk3"}).newton_reuse == 8
