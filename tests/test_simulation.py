@@ -319,7 +319,7 @@ def test_the_experiments_keep_the_newton_matrix_in_continuous_control_only():
         assert base.newton_reuse == 8 and setup(name, "compliance")[2].newton_reuse == 8
         assert override_options(base, {"method": "rk4"}).newton_reuse == 1
         assert override_options(base, {"method": "esdirk3"}).newton_reuse == 1
-        assert override_options(base, {"control_rate": 1000.0}).newton_reuse == 1
-        assert override_options(base, {"control_rate": 1000.0,
+        assert override_options(base, {"control_rate": 100.0}).newton_reuse == 1
+        assert override_options(base, {"control_rate": 100.0,
                                        "newton_reuse": 4}).newton_reuse == 4
         assert override_options(base, {"method": "sdirk3"}).newton_reuse == 8
