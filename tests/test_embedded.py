@@ -41,7 +41,8 @@ def test_c_demo_runs_experiment_b_as_run_experiment_does(examples):
     run = subprocess.run([str(examples / "closed_loop_demo")], capture_output=True, text=True,
                          check=True, env={"PATH": os.environ.get("PATH", "")})
     out = _lines(run.stdout)
-    res = run_experiment("B", "impedance_force")
+    # the demo steps with loop_step, a fresh Newton matrix each step (newton_reuse 1)
+    res = run_experiment("B", "impedance_force", newton_reuse=1)
     assert int(out["steps"][0]) == 40000 and float(out["t"][0]) == pytest.approx(20.0, abs=1e-12)
     force = float(out["final_force_N"][0])
     # The same generated step, called from C by hand and by the driver from Python.
@@ -54,7 +55,7 @@ def test_c_demo_runs_experiment_b_as_run_experiment_does(examples):
 def test_c_demo_gain_is_a_runtime_entry_of_p(examples):
     run = subprocess.run([str(examples / "closed_loop_demo"), "0.5", "5e-4", "60"],
                          capture_output=True, text=True, check=True)
-    res = run_experiment("B", "impedance_force", duration=0.5,
+    res = run_experiment("B", "impedance_force", duration=0.5, newton_reuse=1,
                          Kd=(0.2, 0.2, 0.2, 60.0, 0.2, 0.2))
     assert_close(np.array(_lines(run.stdout)["tip"], dtype=float), res.x[-1, 3:], EXACT, "tip")
 
@@ -378,7 +379,8 @@ def test_run_experiment_announces_with_progress_only(monkeypatch, capfd):
     monkeypatch.setattr(experiments, "_COMPILED", {})
     run_experiment("B", "impedance_force", duration=0.02, progress=True)
     first = capfd.readouterr().err.splitlines()[0]
-    assert re.fullmatch(r"compiling the closed loop for impedance_force/B \(sdirk3_id\) "
+    assert re.fullmatch(r"compiling the closed loop for impedance_force/B \(sdirk3_id, "
+                        r"split Newton\) "
                         r"\(once; cached in .+\)", first), first
 
 
