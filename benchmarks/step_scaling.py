@@ -1,12 +1,14 @@
 """Per-step cost of the compiled closed loop against the number of sections (issue #12, target 2).
 
-    python benchmarks/step_scaling.py [N ...]     (default 1 2 3 4)
+    python benchmarks/step_scaling.py [N ...] [reuse=K]    (default 1 2 3 4)
 
 For n uniform sections: the compliance loop (default gains, no wall, a fixed target at
 20 deg per section), the experiments' integrator (sdirk3_id, one Newton iteration) at
 dt = 5e-3 s, built without the model's other functions; callgrind on ``step_profile.c``
 (difference of 400 and 200 steps, one log sample per 10 steps) gives instructions per
 step, and ``step_profile`` alone the wall-clock median per step (4000 steps, 5 repeats).
+``reuse=K``: the split step with its Newton matrix kept over K steps
+(SimOptions.newton_reuse), through ``loop_run_reuse``.
 """
 from __future__ import annotations
 
@@ -30,7 +32,10 @@ def main(argv: list[str]) -> int:
     from contirobot_casadi.environment import Environment
     from contirobot_casadi.loop import Reference, build_loop
 
-    sections = [int(a) for a in argv] or [1, 2, 3, 4]
+    reuse = [int(a.split("=")[1]) for a in argv if a.startswith("reuse=")]
+    k = reuse[0] if reuse else None
+    sections = [int(a) for a in argv if not a.startswith("reuse=")] or [1, 2, 3, 4]
+    extra = [] if k is None else [str(k)]
     tmp = Path(tempfile.mkdtemp(prefix="step_scaling_"))
     exe = tmp / "step_profile"
     subprocess.run(["cc", "-O2", "-std=c99", str(HERE / "step_profile.c"), "-o", str(exe),
@@ -43,20 +48,22 @@ def main(argv: list[str]) -> int:
         loop = build_loop(model, Compliance(), Environment(), Reference(q_start=tuple(q0)))
         s0 = loop.initial_state(np.radians(1.0) * np.ones(2 * n))
         code = embedded.generate("contirobot", loop=loop, method="sdirk3_id", newton_iters=1,
-                                 initial_state=s0)
+                                 initial_state=s0, split=k is not None)
         lib = codegen.build(code).library
         prof = []
         for steps in (200, 400):
             out = tmp / f"cg_{n}_{steps}.out"
             subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}",
-                            str(exe), str(lib), "contirobot", "0.005", str(steps), "1", "10"],
+                            str(exe), str(lib), "contirobot", "0.005", str(steps), "1", "10",
+                            *extra],
                            check=True, capture_output=True)
             prof.append(callgrind_profile(out))
-        f = "contirobot_loop_run"
+        f = "contirobot_loop_run" + ("" if k is None else "_reuse")
         per = (prof[1][1][f] - prof[0][1][f]) / 200
-        newton = [k for k in prof[1][1] if k.endswith("loop_step_f2")]
+        newton = [g for g in prof[1][1] if g.endswith("loop_step_f2" if k is None
+                                                      else "contirobot_loop_newton")]
         nf = (prof[1][1][newton[0]] - prof[0][1][newton[0]]) / 200 if newton else float("nan")
-        t = subprocess.run([str(exe), str(lib), "contirobot", "0.005", "4000", "5", "10"],
+        t = subprocess.run([str(exe), str(lib), "contirobot", "0.005", "4000", "5", "10", *extra],
                            capture_output=True, text=True, check=True).stdout
         print(f"{n:8d} {per / 1e3:7.1f}k {float(t.split()[1]) / 1e3:8.2f} {nf / 1e3:8.1f}k",
               flush=True)
