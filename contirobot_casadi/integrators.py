@@ -9,6 +9,9 @@ state ``ts = [t; s]``::
 built from MX calls to ``F`` (and to its Jacobian), so the generated C calls
 the right-hand side as a function instead of inlining it at every stage.
 :func:`multistep` then folds many steps into one function (a C loop).
+:func:`split_step_functions` gives the implicit methods' step as two functions, its
+Newton matrix and its stages, so that a driver can keep the matrix over several steps
+(``SimOptions.newton_reuse``; the C driver ``runtime/loop_reuse.c``).
 
 Methods
 -------
