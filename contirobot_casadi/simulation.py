@@ -66,7 +66,10 @@ class SimOptions:
         the one-function step.  > 1 builds the split step (once, whether 2 or 8: the
         value is a run-time input) with ``sdirk3``, ``sdirk3_id`` or ``euler``; it
         saves the matrix's cost but converges more slowly, so the error grows with it
-        at few ``newton_iters`` (BENCHMARKS.md, third pass).
+        at few ``newton_iters``, and it can make a step unstable that a fresh matrix
+        keeps stable (six sections at dt = 5e-3 s, one iteration: K >= 4 diverges, K = 3
+        does not).  The driver also refreshes the matrix after a step that makes or
+        breaks a wall contact (BENCHMARKS.md, third pass).
     log_dt : float
         Sampling interval of the result [s], a multiple of ``dt`` (and of the
         control period in sampled mode); any interval with an adaptive method, whose
@@ -638,6 +641,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             f"{np.array2string(qd_last, precision=4)}; "
             + ("try a smaller dt or the sdirk3 integrator" if opt.method == "rk4"
                else "try a tighter rtol" if opt.adaptive
+               else "try newton_reuse = 1, a smaller dt or more newton_iters" if opt.split
                else "try a smaller dt or more newton_iters"), float(result.t[-1]),
             np.concatenate([q_last, qd_last, result.z[-1]]), result)
     return result

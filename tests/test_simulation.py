@@ -323,3 +323,12 @@ def test_the_experiments_keep_the_newton_matrix_in_continuous_control_only():
         assert override_options(base, {"control_rate": 100.0,
                                        "newton_reuse": 4}).newton_reuse == 4
         assert override_options(base, {"method": "sdirk3"}).newton_reuse == 8
+
+
+def test_a_run_diverging_with_a_kept_matrix_suggests_a_fresh_one():
+    # (a state bound below the initial state's: "diverged" on the first sample)
+    e, loop, opt, _ = setup("B", "impedance_force")
+    assert opt.newton_reuse == 8
+    cl = compile_loop(loop, opt)
+    with pytest.raises(SimulationDiverged, match="try newton_reuse = 1, a smaller dt"):
+        simulate(cl, 0.1, loop.initial_state(e.q0), state_bound=1e-9)
