@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Sequence
 
 from . import __version__, codegen, experiments, fmu, study, sweep
-from .integrators import METHODS
+from .integrators import METHODS, REUSABLE
 from .controllers import CONTROLLERS, Controller
 from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
@@ -754,9 +754,10 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
                    help="Newton iterations per implicit stage, 1 to 20 (default: the "
                    f"experiment's, {_experiment_default('newton_iters')})")
     p.add_argument("--newton-reuse", dest="newton_reuse", type=int,
-                   help="steps one Newton matrix serves, >= 1, with sdirk3, sdirk3_id or "
-                   "euler (a run-time input of the split build; default: the experiment's, "
-                   f"{_experiment_default('newton_reuse')})")
+                   help="steps one Newton matrix serves, >= 1, with "
+                   f"{', '.join(sorted(REUSABLE))} (a run-time input of the split build; "
+                   f"default: the experiment's, {_experiment_default('newton_reuse')}; 1 with "
+                   "--control-rate)")
     p.add_argument("--rtol", type=float,
                    help="with --integrator esdirk3 (adaptive; --dt is its first step): relative "
                    "error tolerance per step (default: %s)" % SimOptions.rtol)

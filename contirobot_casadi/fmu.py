@@ -55,7 +55,7 @@ import numpy as np
 
 from . import codegen
 from .embedded import param_layout
-from .integrators import step_function
+from .integrators import SECOND_ORDER, step_function
 from .loop import ClosedLoop
 
 #: FMU kinds: FMI 2.0 co-simulation and FMI 3.0 model exchange.
@@ -190,7 +190,7 @@ def disturbed_step(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
     held over the step.
     """
     step = step_function(disturbed_rhs(loop), method, newton_iters, "step_dist",
-                         implicit=disturbed_implicit(loop) if method == "sdirk3_id" else None)
+                         implicit=disturbed_implicit(loop) if method in SECOND_ORDER else None)
     t, s = ca.MX.sym("t"), ca.MX.sym("s", loop.ns)
     f_dist, prm, h = ca.MX.sym("f_dist", 3), ca.MX.sym("P", loop.param_vector().size), \
         ca.MX.sym("h")

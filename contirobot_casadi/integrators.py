@@ -39,6 +39,10 @@ Methods
     Converged, its stages are sdirk3's; one iteration is ~18 % cheaper and, at the
     experiments' steps, as accurate as two of sdirk3 (BENCHMARKS.md), but less
     accurate than sdirk3's one iteration at large steps (``dt`` >= 0.02 s here).
+``sdirk2_id``
+    The 2-stage SDIRK2 (``gamma = 1 - 1/sqrt(2)``, L-stable, stiffly accurate, order 2)
+    in the second-order form of ``sdirk3_id``: two residuals per iteration where
+    SDIRK3 has three (BENCHMARKS.md, third pass).
 ``euler``
     Implicit (backward) Euler, order 1, L-stable; the same Newton machinery.
 ``esdirk3``
@@ -63,6 +67,11 @@ _SDIRK3_A = ((_G, 0.0, 0.0),
              ((1 - _G) / 2, _G, 0.0),
              (-(6 * _G ** 2 - 16 * _G + 1) / 4, (6 * _G ** 2 - 20 * _G + 5) / 4, _G))
 _SDIRK3_C = (_G, (1 + _G) / 2, 1.0)
+# The 2-stage SDIRK2 with gamma = 1 - 1/sqrt(2): L-stable, stiffly accurate, order 2
+# (Alexander 1977; Hairer & Wanner IV.6).
+_G2 = 1 - 1 / math.sqrt(2)
+_SDIRK2_A = ((_G2, 0.0), (1 - _G2, _G2))
+_SDIRK2_C = (_G2, 1.0)
 
 
 @dataclass(frozen=True)
@@ -101,7 +110,9 @@ ESDIRK3 = ButcherTableau(
     c=(0.0, 2 * _EG, 3 / 5, 1.0), order=3, embedded_order=2)
 
 #: Integrators by name, with their order.
-METHODS = {"rk4": 4, "sdirk3": 3, "sdirk3_id": 3, "euler": 1, "esdirk3": 3}
+METHODS = {"rk4": 4, "sdirk3": 3, "sdirk3_id": 3, "sdirk2_id": 2, "euler": 1, "esdirk3": 3}
+#: The methods solved in the second-order (inverse-dynamics) form: they need ``implicit``.
+SECOND_ORDER = frozenset({"sdirk3_id", "sdirk2_id"})
 #: The methods with step-size control (SimOptions.rtol/atol; dt is the first step).
 ADAPTIVE = frozenset({"esdirk3"})
 
@@ -126,7 +137,8 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
     implicit : casadi.Function, optional
         ``(t, s, u, P, a) -> [M a + bias - tau; zdot]``, the second-order form of
         ``rhs`` for ``s = [q; qd; z]`` and an acceleration ``a`` (n_q,): required by
-        ``sdirk3_id`` (:func:`contirobot_casadi.loop.build_loop` makes it).
+        the methods of :data:`SECOND_ORDER` (:func:`contirobot_casadi.loop.build_loop`
+        makes it).
 
     Returns
     -------
@@ -149,10 +161,11 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
     def f(ti: ca.MX, si: ca.MX) -> ca.MX:
         return rhs(ti, si, u, prm)
 
-    if method == "sdirk3_id":
+    if method in SECOND_ORDER:
         if implicit is None:
-            raise ValueError("method 'sdirk3_id' needs the loop's implicit function")
-        s_next = _sdirk_second_order(implicit, t, s, u, prm, h, newton_iters)
+            raise ValueError(f"method {method!r} needs the loop's implicit function")
+        s_next = _sdirk_second_order(implicit, t, s, u, prm, h, newton_iters,
+                                     *_tableau(method))
     elif method == "rk4":
         k1 = f(t, s)
         k2 = f(t + h / 2, s + h / 2 * k1)
@@ -169,7 +182,7 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
 
 
 #: The methods whose Newton matrix may be kept over several steps (split_step_functions).
-REUSABLE = frozenset({"sdirk3", "sdirk3_id", "euler"})
+REUSABLE = frozenset({"sdirk3", "sdirk3_id", "sdirk2_id", "euler"})
 
 
 def split_step_functions(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 2,
@@ -191,7 +204,7 @@ def split_step_functions(rhs: ca.Function, method: str = "sdirk3", newton_iters:
     newton : casadi.Function
         ``<name>_newton(ts, u, P, h) -> w_inv``, SX, ``w_inv`` dense ``(m, m)`` (read
         column-major): the inverse Newton matrix of the step from ``ts = [t; s]``,
-        ``m = ns`` (sdirk3, euler) or ``n_q + n_z`` (sdirk3_id).
+        ``m = ns`` (sdirk3, euler) or ``n_q + n_z`` (:data:`SECOND_ORDER`).
     stages : casadi.Function
         ``<name>_stages(ts, u, P, h, w_inv) -> ts_next``: the step's stages, every one
         of their residuals evaluated (``newton_iters`` per stage).  With the ``w_inv``
@@ -207,9 +220,9 @@ def split_step_functions(rhs: ca.Function, method: str = "sdirk3", newton_iters:
         raise ValueError(f"newton_iters must be an integer >= 1, got {newton_iters!r}")
     ns = rhs.size1_in(1)
     a_tab, c_tab = _tableau(method)
-    if method == "sdirk3_id":
+    if method in SECOND_ORDER:
         if implicit is None:
-            raise ValueError("method 'sdirk3_id' needs the loop's implicit function")
+            raise ValueError(f"method {method!r} needs the loop's implicit function")
         newton = _id_newton(implicit, ns)
     else:
         newton = _first_order_newton(rhs)
@@ -226,8 +239,9 @@ def split_step_functions(rhs: ca.Function, method: str = "sdirk3", newton_iters:
     h = ca.MX.sym("h")
     w_inv = ca.MX.sym("w_inv", newton_fn.size_out(0))
     t, s = ts[0], ts[1:]
-    if method == "sdirk3_id":
-        s_next = _id_stages(implicit, t, s, u, prm, h, h * _G, w_inv, newton_iters)
+    if method in SECOND_ORDER:
+        s_next = _id_stages(implicit, t, s, u, prm, h, h * a_tab[0][0], w_inv, newton_iters,
+                            a_tab=a_tab, c_tab=c_tab)
     else:
         s_next = _first_order_stages(lambda ti, si: rhs(ti, si, u, prm), a_tab, c_tab, t, s,
                                      h, w_inv, newton_iters)
@@ -244,7 +258,10 @@ def _next_time(t: ca.MX, h: ca.MX) -> ca.MX:
 
 
 def _tableau(method: str) -> tuple[tuple[tuple[float, ...], ...], tuple[float, ...]]:
-    """``(A, c)`` of the singly diagonally implicit methods (sdirk3, sdirk3_id, euler)."""
+    """``(A, c)`` of the singly diagonally implicit methods (sdirk3, sdirk3_id, sdirk2_id,
+    euler)."""
+    if method == "sdirk2_id":
+        return _SDIRK2_A, _SDIRK2_C
     return (_SDIRK3_A, _SDIRK3_C) if method in ("sdirk3", "sdirk3_id") else (((1.0,),), (1.0,))
 
 
@@ -301,8 +318,10 @@ def _first_order_stages(f, a_tab, c_tab, t, s, h, w_inv, newton_iters,  # noqa: 
 
 
 def _sdirk_second_order(implicit: ca.Function, t: ca.MX, s: ca.MX, u: ca.MX, prm: ca.MX,
-                        h: ca.MX, newton_iters: int) -> ca.MX:
-    """The SDIRK3 step solved for each stage's acceleration and controller state.
+                        h: ca.MX, newton_iters: int, a_tab=_SDIRK3_A,  # noqa: ANN001
+                        c_tab=_SDIRK3_C) -> ca.MX:  # noqa: ANN001
+    """The SDIRK step (tableau ``a_tab``, ``c_tab``; SDIRK3 by default) solved for each
+    stage's acceleration and controller state.
 
     A stage ``y = base + h gamma f(y)`` of ``s = [q; v; z]`` is, exactly,
     ``v = v_b + h gamma a``, ``q = q_b + h gamma v`` and the ``n_q + n_z`` equations
@@ -314,9 +333,10 @@ def _sdirk_second_order(implicit: ca.Function, t: ca.MX, s: ca.MX, u: ca.MX, prm
     stage slope is ``(v, a, (z - z_b) / (h gamma))``, consistent with the iterate.
     """
     newton = _id_newton(implicit, s.size1())
-    hg = h * _G
-    r_first, w_inv = newton(t + _SDIRK3_C[0] * h, s, u, prm, hg)
-    return _id_stages(implicit, t, s, u, prm, h, hg, w_inv, newton_iters, r_first)
+    hg = h * a_tab[0][0]
+    r_first, w_inv = newton(t + c_tab[0] * h, s, u, prm, hg)
+    return _id_stages(implicit, t, s, u, prm, h, hg, w_inv, newton_iters, r_first,
+                      a_tab, c_tab)
 
 
 def _id_residual(implicit, nq, ti, base, a, z, hg, ui, pi):  # noqa: ANN001, ANN202
@@ -345,8 +365,9 @@ def _id_newton(implicit: ca.Function, ns: int) -> ca.Function:
 
 
 def _id_stages(implicit, t, s, u, prm, h, hg, w_inv, newton_iters,  # noqa: ANN001
-               r_first=None) -> ca.MX:  # noqa: ANN001
-    """The three SDIRK3 stages in the second-order form with a given ``W^-1``.
+               r_first=None, a_tab=_SDIRK3_A, c_tab=_SDIRK3_C) -> ca.MX:  # noqa: ANN001
+    """The SDIRK stages (tableau ``a_tab``, ``c_tab``; SDIRK3's three by default) in the
+    second-order form with a given ``W^-1``.
 
     ``hg = h gamma``; ``r_first``, if given, is the residual at the first stage's predictor (the
     one-function step shares it with ``W``); otherwise every residual is evaluated.
@@ -354,12 +375,12 @@ def _id_stages(implicit, t, s, u, prm, h, hg, w_inv, newton_iters,  # noqa: ANN0
     """
     nq = implicit.size1_in(4)
     ks: list[ca.MX] = []
-    for i, row in enumerate(_SDIRK3_A):
+    for i, row in enumerate(a_tab):
         base = s
         for j in range(i):
             base = base + h * row[j] * ks[j]
         bv, bz = base[nq:2 * nq], base[2 * nq:]
-        ti = t + _SDIRK3_C[i] * h
+        ti = t + c_tab[i] * h
         # Predictor a = 0 (W's point at the first stage), z its explicit part.  The
         # previous stage's acceleration was tried: worse after one iteration in A.
         a, z = ca.MX.zeros(nq), bz
@@ -371,7 +392,7 @@ def _id_stages(implicit, t, s, u, prm, h, hg, w_inv, newton_iters,  # noqa: ANN0
         v = bv + hg * a
         ks.append(ca.vertcat(v, a, (z - bz) / hg))
     s_next = s
-    for bj, kj in zip(_SDIRK3_A[-1], ks):  # stiffly accurate: b = last row of A
+    for bj, kj in zip(a_tab[-1], ks):  # stiffly accurate: b = last row of A
         s_next = s_next + h * bj * kj
     return s_next
 

@@ -53,7 +53,8 @@ class SimOptions:
         Integrator step [s]; with an adaptive method, its first step.
     method : str
         ``"sdirk3"`` (default, L-stable), ``"sdirk3_id"`` (the same method solved in
-        the second-order, inverse-dynamics form: integrators.step_function), ``"rk4"``,
+        the second-order, inverse-dynamics form: integrators.step_function),
+        ``"sdirk2_id"`` (a 2-stage, order-2 L-stable SDIRK in that form), ``"rk4"``,
         ``"euler"``, or ``"esdirk3"``: adaptive, L-stable, order 3 with step-size
         control to ``rtol``/``atol`` in the compiled C driver, ending a step on every
         wall switch time (continuous control and a compiled loop only).
@@ -64,7 +65,8 @@ class SimOptions:
         compiled driver evaluates ``W^-1`` every ``newton_reuse`` steps and keeps it
         in between (simplified Newton with a stale matrix).  1 (default): every step,
         the one-function step.  > 1 builds the split step (once, whether 2 or 8: the
-        value is a run-time input) with ``sdirk3``, ``sdirk3_id`` or ``euler``; it
+        value is a run-time input) with ``sdirk3``, ``sdirk3_id``, ``sdirk2_id`` or
+        ``euler``; it
         saves the matrix's cost but converges more slowly, so the error grows with it
         at few ``newton_iters``, and it can make a step unstable that a fresh matrix
         keeps stable (six sections at dt = 5e-3 s, one iteration: K >= 4 diverges, K = 3

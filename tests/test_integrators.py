@@ -2,9 +2,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from contirobot_casadi.integrators import (ADAPTIVE, METHODS, REUSABLE, householder_inverse,
-                                          multistep, split_step_functions, stability_limit_rk4,
-                                          step_function)
+from contirobot_casadi.integrators import (ADAPTIVE, METHODS, REUSABLE, SECOND_ORDER,
+                                          householder_inverse, multistep, split_step_functions,
+                                          stability_limit_rk4, step_function)
 
 
 def _scalar_rhs(lam):
@@ -19,8 +19,9 @@ def _run(step, s0, h, n):
     return ts
 
 
-# sdirk3_id needs `implicit`; the adaptive methods have no fixed step (test_drivers.py)
-@pytest.mark.parametrize("method", sorted(set(METHODS) - {"sdirk3_id"} - ADAPTIVE))
+# sdirk3_id and sdirk2_id need `implicit` (below); the adaptive methods have no fixed step
+# (test_drivers.py)
+@pytest.mark.parametrize("method", sorted(set(METHODS) - SECOND_ORDER - ADAPTIVE))
 def test_order_of_accuracy(method):
     # s' = lam (s - cos t) - sin t has the solution s = cos t for s(0) = 1.
     step = step_function(_scalar_rhs(-2.0), method, newton_iters=1)  # linear: Newton is exact
@@ -102,6 +103,26 @@ def test_second_order_form_solves_the_same_stages(h):
     second = np.array(step_function(rhs, "sdirk3_id", 12, implicit=implicit)(
         ts0, 0.0, 0.0, h)).ravel()
     assert np.allclose(first, second, rtol=1e-12, atol=1e-12), first - second
+
+
+@pytest.mark.parametrize("method", sorted(SECOND_ORDER))
+def test_order_of_accuracy_second_order_form(method):
+    # The nonlinear mechanical loop, converged stages (12 iterations), against the same
+    # method at a 16x finer step: the error falls by 2^order per halving of h.
+    rhs, implicit = _mechanical()
+    ts0 = np.array([0.0, 0.3, -0.5, 2.0, -4.0, 0.1])
+
+    def run(n, t_end=0.1):
+        step = step_function(rhs, method, 12, implicit=implicit)
+        ts = ts0
+        for _ in range(n):
+            ts = np.array(step(ts, 0.0, 0.0, t_end / n)).ravel()
+        return ts[1:]
+
+    ref = run(640)
+    errs = [np.abs(run(n) - ref).max() for n in (20, 40)]
+    order = np.log2(errs[0] / errs[1])
+    assert abs(order - METHODS[method]) < 0.35, (method, order, errs)
 
 
 def test_second_order_form_one_iteration_exact_when_linear():
