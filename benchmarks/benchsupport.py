@@ -42,6 +42,9 @@ SAMPLED = {"B": {"controllers": ("impedance_force",), "duration": 20.0,
                           {"dt": 1e-3, "method": "sdirk3_id", "newton_iters": 1,
                            "newton_reuse": 4},
                           {"dt": 1e-3, "method": "sdirk3_id", "newton_iters": 1,
+                           "newton_reuse": 8},
+                          # two stages instead of three (integrators: sdirk2_id)
+                          {"dt": 1e-3, "method": "sdirk2_id", "newton_iters": 1,
                            "newton_reuse": 8}),
                  "cvodes_tol": (1e-3, 1e-5)}}
 
