@@ -69,8 +69,8 @@ class SimOptions:
         ``euler``; it
         saves the matrix's cost but converges more slowly, so the error grows with it
         at few ``newton_iters``, and it can make a step unstable that a fresh matrix
-        keeps stable (six sections at dt = 5e-3 s, one iteration: K >= 4 diverges, K = 3
-        does not).  The driver also refreshes the matrix after a step that makes or
+        keeps stable (the compliance loop at dt = 5e-3 s, one iteration: six sections
+        diverge at K >= 4, eight at K >= 2; two are stable at K = 8 up to dt = 0.5 s).  The driver also refreshes the matrix after a step that makes or
         breaks a wall contact (BENCHMARKS.md, third pass).
     log_dt : float
         Sampling interval of the result [s], a multiple of ``dt`` (and of the
