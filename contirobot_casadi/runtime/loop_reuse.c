@@ -10,9 +10,7 @@
  *               plant_stages(t, s_plant, u, P, h, w_inv) -> (t_next, s_plant_next, contact)
  *
  * where contact is a number for the unilateral walls touched (embedded.contact_code) at
- * the step's start (newton) and end (stages),
- *
- * and this file adds
+ * the step's start (newton) and end (stages).  This file adds
  *
  *   loop_step / plant_step   the one-step function loop_run calls (and a C caller may):
  *                            a fresh w_inv, then the stages;
@@ -25,7 +23,8 @@
  *
  * The stages converge to the same solution with any matrix close enough to the current
  * one (simplified Newton); a stale one only converges more slowly, so with few Newton
- * iterations the step's error grows with newton_reuse (BENCHMARKS.md, third pass).
+ * iterations the step's error can grow with newton_reuse, and a step can even go
+ * unstable (BENCHMARKS.md, third pass).
  *
  *   CR_NW   entries of w_inv (m x m, m = the Newton unknowns)
  *
