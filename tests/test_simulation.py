@@ -1,4 +1,6 @@
 """The compiled fixed-step loop against CVODES, divergence, options, results."""
+import dataclasses
+
 import numpy as np
 import pytest
 from tolerances import SIM_FORCE, SIM_POSITION
@@ -289,6 +291,12 @@ def test_newton_reuse_needs_a_newton_matrix():
                                              f"'{method}' has no Newton matrix to keep"):
             SimOptions(method=method, newton_reuse=2)
     assert SimOptions(method="rk4", newton_reuse=1).newton_reuse == 1
+    # the value is a run-time input: one library for every K > 1, another for K = 1
+    from contirobot_casadi.simulation import library_key
+
+    _, loop, opt, _ = setup("B", "impedance_force")
+    keys = {k: library_key(loop, dataclasses.replace(opt, newton_reuse=k)) for k in (1, 2, 8)}
+    assert keys[2] == keys[8] != keys[1]
     with pytest.raises(ValueError, match="option newton_reuse = 2.0: expected an integer"):
         setup("B", "impedance_force", newton_reuse=2.0)
 
