@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Sequence
 
 from . import __version__, codegen, experiments, fmu, study, sweep
-from .integrators import METHODS
+from .integrators import METHODS, REUSABLE
 from .controllers import CONTROLLERS, Controller
 from .model import DEFAULT_N_QUAD
 from .parameters import RobotParams
@@ -61,11 +61,13 @@ def _experiment_default(option: str) -> str:
 
 #: SimOptions fields and the flags that set them (error messages name the flag).
 _OPTION_FLAGS = {"dt": "--dt", "log_dt": "--log-dt", "newton_iters": "--newton-iters",
+                 "newton_reuse": "--newton-reuse",
                  "control_rate": "--control-rate", "method": "--integrator",
                  "actuation": "--actuation", "rtol": "--rtol", "atol": "--atol"}
 #: Options that take a number, so that ``--dt -1e-3`` reaches our check (argparse
 #: would read ``-1e-3`` as an option).
 _NUMERIC_FLAGS = {"--dt", "--duration", "--log-dt", "--control-rate", "--newton-iters",
+                  "--newton-reuse",
                   "--rtol", "--atol",
                   "--sections", "--n-quad", "--subdivisions",
                   "--f-min", "--f-max"}
@@ -263,7 +265,8 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
                        "loop, and compile lib<name>.so (cached)",
                        description="Generate C for every function of the model, a discrete "
                        "controller per kind (<name>_controller_<kind>) and one closed loop "
-                       "(<name>_loop_step, _loop_outputs, _loop_run: the code simulate runs) "
+                       "(<name>_loop_step, _loop_outputs, _loop_run: the code simulate runs "
+                       "with --newton-reuse 1) "
                        "and compile a shared library: OUT/include/<name>.h, "
                        "OUT/lib/lib<name>.so, OUT/src/. Physical parameters, gains, walls and "
                        "the step size are runtime inputs; the structure (sections, disks, "
@@ -425,7 +428,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from .experiments import default_model, experiment, run_experiment
+    from .experiments import default_model, experiment, override_options, run_experiment
     from .metrics import compute_metrics
 
     model_override = _model_override(args)
@@ -433,8 +436,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     ctrl = _controller(exp, args.controller)
     overrides: dict = _gains(args.gain, ctrl, args.controller,
                              model_override.get("model", default_model()).nx)
-    opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "control_rate", "log_dt",
-                                          "rtol", "atol")
+    opts = {k: getattr(args, k) for k in ("dt", "newton_iters", "newton_reuse",
+                                          "control_rate", "log_dt", "rtol", "atol")
             if getattr(args, k) is not None}
     if args.integrator:
         opts["method"] = args.integrator
@@ -447,7 +450,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise ValueError(f"{' and '.join('--' + k.replace('_', '-') for k in bounds)} "
                          "set tension bounds: give --actuation tendons")
     try:
-        options = dataclasses.replace(exp.options, **opts)
+        options = override_options(exp.options, opts)
         if bounds:
             from .allocation import TensionAllocation
 
@@ -750,6 +753,11 @@ Exit status: 0 done, 2 bad input, 3 simulation diverged, 130 interrupted.""")
     p.add_argument("--newton-iters", dest="newton_iters", type=int,
                    help="Newton iterations per implicit stage, 1 to 20 (default: the "
                    f"experiment's, {_experiment_default('newton_iters')})")
+    p.add_argument("--newton-reuse", dest="newton_reuse", type=int,
+                   help="steps one Newton matrix serves, >= 1, with "
+                   f"{', '.join(sorted(REUSABLE))} (a run-time input of the split build; "
+                   f"default: the experiment's, {_experiment_default('newton_reuse')}; 1 with "
+                   "--control-rate)")
     p.add_argument("--rtol", type=float,
                    help="with --integrator esdirk3 (adaptive; --dt is its first step): relative "
                    "error tolerance per step (default: %s)" % SimOptions.rtol)

@@ -31,7 +31,8 @@ from .allocation import ACTUATIONS, TensionAllocation
 from .compiled import load_build
 from .drivers import AdaptiveRunner, AdaptiveSettings, LoopRunner
 from .cvodes import cvodes_integrators, reference_solution, run_integrators, switch_segments
-from .integrators import ADAPTIVE, METHODS, multistep, step_function
+from .integrators import (ADAPTIVE, METHODS, REUSABLE, multistep, split_step_functions,
+                          step_function)
 from .loop import ClosedLoop, Reference, build_loop
 from .model import as_vector
 from .results import SimResult, SimulationDiverged, result_from_log
@@ -41,9 +42,10 @@ from .results import SimResult, SimulationDiverged, result_from_log
 class SimOptions:
     """How to integrate.
 
-    ``method`` and ``newton_iters`` (and whether ``control_rate`` is None) are
-    compiled into the loop's library; ``dt``, ``log_dt``, the rate itself and
-    ``chunk`` are run-time inputs, so changing them never recompiles.
+    ``method`` and ``newton_iters`` (and whether ``control_rate`` is None, and whether
+    ``newton_reuse`` > 1) are compiled into the loop's library; ``dt``, ``log_dt``, the
+    rate itself, ``newton_reuse``'s value and ``chunk`` are run-time inputs, so changing
+    them never recompiles.
 
     Parameters
     ----------
@@ -51,12 +53,25 @@ class SimOptions:
         Integrator step [s]; with an adaptive method, its first step.
     method : str
         ``"sdirk3"`` (default, L-stable), ``"sdirk3_id"`` (the same method solved in
-        the second-order, inverse-dynamics form: integrators.step_function), ``"rk4"``,
+        the second-order, inverse-dynamics form: integrators.step_function),
+        ``"sdirk2_id"`` (a 2-stage, order-2 L-stable SDIRK in that form), ``"rk4"``,
         ``"euler"``, or ``"esdirk3"``: adaptive, L-stable, order 3 with step-size
         control to ``rtol``/``atol`` in the compiled C driver, ending a step on every
         wall switch time (continuous control and a compiled loop only).
     newton_iters : int
         Newton iterations per implicit stage.
+    newton_reuse : int
+        Steps (plant sub-steps in sampled mode) one Newton matrix serves: the
+        compiled driver evaluates ``W^-1`` every ``newton_reuse`` steps and keeps it
+        in between (simplified Newton with a stale matrix).  1 (default): every step,
+        the one-function step.  > 1 builds the split step (once, whether 2 or 8: the
+        value is a run-time input) with ``sdirk3``, ``sdirk3_id``, ``sdirk2_id`` or
+        ``euler``; it
+        saves the matrix's cost but converges more slowly, so the error grows with it
+        at few ``newton_iters``, and it can make a step unstable that a fresh matrix
+        keeps stable (the compliance loop at dt = 5e-3 s, one iteration: six sections
+        diverge at K >= 4, eight at K >= 2; two are stable at K = 8 up to dt = 0.5 s).  The driver also refreshes the matrix after a step that makes or
+        breaks a wall contact (BENCHMARKS.md, third pass).
     log_dt : float
         Sampling interval of the result [s], a multiple of ``dt`` (and of the
         control period in sampled mode); any interval with an adaptive method, whose
@@ -93,6 +108,7 @@ class SimOptions:
     dt: float = 1e-3
     method: str = "sdirk3"
     newton_iters: int = 2
+    newton_reuse: int = 1
     log_dt: float = 1e-2
     control_rate: float | None = None
     chunk: int = 250
@@ -148,6 +164,7 @@ class SimOptions:
         # The compiled step unrolls the Newton iterations: code and compile time grow
         # with them.  Two converge at the default steps; 20 is far beyond any use.
         integer("newton_iters", 20)
+        integer("newton_reuse", None)
         integer("chunk", None)
         if self.actuation not in ACTUATIONS:
             raise ValueError(f"SimOptions.actuation must be one of {list(ACTUATIONS)}, got "
@@ -161,6 +178,10 @@ class SimOptions:
         if self.method not in METHODS:
             raise ValueError(f"SimOptions.method: unknown integrator {self.method!r}; "
                              f"choose one of {sorted(METHODS)}")
+        if self.newton_reuse > 1 and self.method not in REUSABLE:
+            raise ValueError(f"SimOptions.newton_reuse = {self.newton_reuse}: method "
+                             f"{self.method!r} has no Newton matrix to keep (use one of "
+                             f"{sorted(REUSABLE)}, or 1)")
         if self.method in ADAPTIVE:
             if self.control_rate is not None:
                 raise ValueError(f"SimOptions.control_rate: sampled-data control needs a "
@@ -187,6 +208,11 @@ class SimOptions:
     def adaptive(self) -> bool:
         """Whether the method controls its own step size (:data:`~.integrators.ADAPTIVE`)."""
         return self.method in ADAPTIVE
+
+    @property
+    def split(self) -> bool:
+        """Whether the library has the split Newton step (``newton_reuse > 1``)."""
+        return self.newton_reuse > 1
 
     @property
     def tick(self) -> float:
@@ -218,7 +244,8 @@ class CompiledLoop:
     advances ``n_log`` log samples (default ``options.chunk``) from
     ``ts0 = [t; s]``; compiled, it stops after the first diverged sample.
     With an adaptive method ``chunk`` is None and ``adaptive`` the driver
-    (:class:`~contirobot_casadi.drivers.AdaptiveRunner`).
+    (:class:`~contirobot_casadi.drivers.AdaptiveRunner`); compiled with a fixed step,
+    ``driver`` is the :class:`~contirobot_casadi.drivers.LoopRunner` ``chunk`` calls.
     """
 
     loop: ClosedLoop
@@ -226,6 +253,7 @@ class CompiledLoop:
     chunk: Callable[..., list[np.ndarray]] | None
     build: codegen.BuildResult | None
     adaptive: AdaptiveRunner | None = None
+    driver: LoopRunner | None = None
 
 
 def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
@@ -236,7 +264,12 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
     This CasADi formulation (fold and mapaccum, counts fixed) runs on the
     virtual machine; the compiled loop runs the C driver of
     :mod:`contirobot_casadi.embedded` instead, whose counts are run-time inputs.
+    With ``newton_reuse > 1`` the Newton matrix and its age ride along with the
+    state, refreshed on the chunk's first step and every ``newton_reuse`` steps
+    (plant sub-steps) after it, as the driver does in each call.
     """
+    if options.split:
+        return _split_chunk_function(loop, options)
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
     prm = ca.MX.sym("P", fns["rhs"].sparsity_in(3))
@@ -255,21 +288,75 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
         tick = ca.vertcat(plant_ts, ts[1 + 2 * nq:] + options.substeps * h * zdot)
     tick_f = ca.Function("tick", [ts, ca.MX.sym("u", 1), prm, h],
                          [tick], ["ts", "u", "P", "h"], ["ts_next"])
+    return _chunk_of_ticks(loop, options, tick_f, ns + 1)
+
+
+def _chunk_of_ticks(loop: ClosedLoop, options: SimOptions, tick_f: ca.Function,
+                    n_carry: int) -> ca.Function:
+    """The chunk of :func:`chunk_function` from one tick on a carried vector whose first
+    ``1 + ns`` entries are ``[t; s]`` (the rest: what else a tick hands to the next)."""
+    ns = loop.ns
+    prm = ca.MX.sym("P", loop.functions["rhs"].sparsity_in(3))
+    h = ca.MX.sym("h")
     block = multistep(tick_f, options.ticks_per_log, "block")
-    ts_b = ca.MX.sym("ts", ns + 1)
+    ts_b = ca.MX.sym("ts", n_carry)
     nxt = block(ts_b, ca.MX(0.0), prm, h)
-    outs = fns["outputs"](nxt[0], nxt[1:], prm)
+    outs = loop.functions["outputs"](nxt[0], nxt[1:1 + ns], prm)
     sample = ca.Function("sample", [ts_b, prm, h], [nxt, ca.vertcat(*outs)])
     acc = sample.mapaccum("acc", options.chunk)
     ts0 = ca.MX.sym("ts0", ns + 1)
-    ts_log, y_log = acc(ts0, ca.repmat(prm, 1, options.chunk), ca.repmat(h, 1, options.chunk))
-    return ca.Function("chunk", [ts0, prm, h], [ts_log, y_log], ["ts0", "P", "h"],
-                       ["ts_log", "y_log"])
+    start = ca.vertcat(ts0, ca.MX.zeros(n_carry - ns - 1))  # age 0: a fresh matrix first
+    ts_log, y_log = acc(start, ca.repmat(prm, 1, options.chunk),
+                        ca.repmat(h, 1, options.chunk))
+    return ca.Function("chunk", [ts0, prm, h], [ts_log[:ns + 1, :], y_log],
+                       ["ts0", "P", "h"], ["ts_log", "y_log"])
+
+
+def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
+    """:func:`chunk_function` with the Newton matrix kept over ``newton_reuse`` steps, as
+    ``runtime/loop_reuse.c`` keeps it: the carried vector is ``[t; s; vec(W^-1); contact;
+    age]``, the matrix and the contact code at its point evaluated (a conditional, so only
+    then) when ``age`` is 0; ``age`` counts steps modulo ``newton_reuse`` and is set to 0
+    by a step that ends in another contact state (:func:`embedded.contact_code`)."""
+    fns = loop.functions
+    ns, nq = loop.ns, loop.model.nq
+    sampled = options.control_rate is not None
+    rhs, implicit = (fns["plant"], fns["plant_implicit"]) if sampled else \
+        (fns["rhs"], fns["implicit"])
+    newton, stages = split_step_functions(rhs, options.method, options.newton_iters,
+                                          implicit=implicit)
+    contact = embedded.contact_code(loop)
+    n_w = newton.numel_out(0)
+    n = rhs.size1_in(1)  # the stepped state: s, or the plant's [xi; xid]
+    prm, h = ca.MX.sym("P", rhs.sparsity_in(3)), ca.MX.sym("h")
+    u = ca.MX.sym("u", rhs.sparsity_in(2))
+    c = ca.MX.sym("c", n + 1 + n_w + 2)  # [t; x; vec(W^-1); contact; age]
+    ts, kept, age = c[:n + 1], c[n + 1:n + 1 + n_w + 1], c[-1]
+    fresh = ca.vertcat(ca.vec(newton(ts, u, prm, h)), contact(ts[0], ts[1:1 + nq], prm))
+    kept = ca.if_else(age == 0, fresh, kept, True)
+    nxt = stages(ts, u, prm, h, ca.reshape(kept[:n_w], newton.size_out(0)))
+    changed = contact(nxt[0], nxt[1:1 + nq], prm) != kept[n_w]
+    age_next = ca.if_else(changed, 0.0, ca.fmod(age + 1, options.newton_reuse))
+    sub = ca.Function("substep", [c, u, prm, h], [ca.vertcat(nxt, kept, age_next)])
+    carry = ca.MX.sym("carry", ns + 1 + n_w + 2)
+    cts, rest = carry[:ns + 1], carry[ns + 1:]
+    if sampled:
+        tau, zdot = fns["control"](cts[0], cts[1:], prm)
+        plant = multistep(sub, options.substeps, "plant_hold")
+        out = plant(ca.vertcat(cts[:1 + 2 * nq], rest), tau, prm, h)
+        tick = ca.vertcat(out[:1 + 2 * nq], cts[1 + 2 * nq:] + options.substeps * h * zdot,
+                          out[1 + 2 * nq:])
+    else:
+        tick = sub(carry, ca.MX(0.0), prm, h)
+    tick_f = ca.Function("tick", [carry, ca.MX.sym("u", 1), prm, h], [tick],
+                         ["ts", "u", "P", "h"], ["ts_next"])
+    return _chunk_of_ticks(loop, options, tick_f, ns + 1 + n_w + 2)
 
 
 #: Loop libraries by structure: (loop structure, method, Newton iterations,
-#: sampled or continuous control, build folder).  dt, log_dt, control_rate
-#: and chunk are run-time inputs of the driver, so they are not in the key.
+#: sampled or continuous control, split Newton step or not, build folder).  dt,
+#: log_dt, control_rate, chunk and newton_reuse itself are run-time inputs of the
+#: driver, so they are not in the key.
 _LIBRARIES: dict = {}
 _LIBRARIES_LOCK = threading.Lock()
 #: Symbol prefix of the loop libraries: the names a C caller of ``contirobot
@@ -288,7 +375,7 @@ def actuated(loop: ClosedLoop, options: SimOptions) -> ClosedLoop:
 def library_key(loop: ClosedLoop, options: SimOptions) -> tuple:
     """What a compiled loop depends on: structure and integrator, not dt or gains."""
     return (loop.structure_digest(), options.method, options.newton_iters,
-            options.control_rate is not None)
+            options.control_rate is not None, options.split)
 
 
 def _looks_built(out: Path, name: str) -> bool:
@@ -355,7 +442,8 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
             runner, res = entry
             if isinstance(runner, AdaptiveRunner):
                 return CompiledLoop(loop, options, None, res, runner)
-            return CompiledLoop(loop, options, _driver_chunk(runner, options), res)
+            return CompiledLoop(loop, options, _driver_chunk(runner, options), res,
+                                driver=runner)
     fn = chunk_function(loop, options)
 
     def vm(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001
@@ -368,7 +456,8 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
                    announce: bool | str) -> tuple[LoopRunner, codegen.BuildResult]:
     sampled = options.control_rate is not None
     code = embedded.generate(LIBRARY_NAME, loop=loop, method=options.method,
-                             newton_iters=options.newton_iters, sampled=sampled)
+                             newton_iters=options.newton_iters, sampled=sampled,
+                             split=options.split)
     out = Path(build_dir) if build_dir is not None else \
         codegen.default_cache_dir() / f"loop_{loop.controller.kind}-{code.digest[:16]}"
     if isinstance(announce, str):
@@ -377,19 +466,22 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
         walls = ",".join(str(w.component) for w in loop.environment.walls) or "none"
         label = f"{loop.controller.kind}/walls on {walls}"
     what = (f"the closed loop for {label} ({options.method}"
-            f"{', sampled-data' if sampled else ''})")
+            f"{', sampled-data' if sampled else ''}{', split Newton' if options.split else ''})")
     res = build_announced(code, out, what, announce=bool(announce))
-    kind = AdaptiveRunner if options.adaptive else LoopRunner
-    runner = kind(load_build(res)[1], LIBRARY_NAME, loop.ns, loop.n_outputs)
+    lib = load_build(res)[1]
+    if options.adaptive:
+        runner = AdaptiveRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs)
+    else:
+        runner = LoopRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs, split=options.split)
     return runner, res
 
 
 def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list[np.ndarray]]:
-    substeps, per_log = options.substeps, options.ticks_per_log
+    substeps, per_log, reuse = options.substeps, options.ticks_per_log, options.newton_reuse
 
     def chunk(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001
         n = options.chunk if n_log is None else n_log
-        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound))
+        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, reuse))
 
     return chunk
 
@@ -511,6 +603,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     result = result_from_log(loop, tsa, ya)
     result.meta.update({"controller": loop.controller.kind, "method": opt.method,
                         "dt": opt.dt, "newton_iters": opt.newton_iters,
+                        "newton_reuse": opt.newton_reuse,
                         "control_rate": opt.control_rate, "log_dt": opt.log_dt,
                         "wall_time_s": wall, "compiled": cl.build is not None,
                         "steps": int(round(result.t[-1] / opt.dt)),
@@ -550,6 +643,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             f"{np.array2string(qd_last, precision=4)}; "
             + ("try a smaller dt or the sdirk3 integrator" if opt.method == "rk4"
                else "try a tighter rtol" if opt.adaptive
+               else "try newton_reuse = 1, a smaller dt or more newton_iters" if opt.split
                else "try a smaller dt or more newton_iters"), float(result.t[-1]),
             np.concatenate([q_last, qd_last, result.z[-1]]), result)
     return result

@@ -41,7 +41,8 @@ def test_c_demo_runs_experiment_b_as_run_experiment_does(examples):
     run = subprocess.run([str(examples / "closed_loop_demo")], capture_output=True, text=True,
                          check=True, env={"PATH": os.environ.get("PATH", "")})
     out = _lines(run.stdout)
-    res = run_experiment("B", "impedance_force")
+    # the demo steps with loop_step, a fresh Newton matrix each step (newton_reuse 1)
+    res = run_experiment("B", "impedance_force", newton_reuse=1)
     assert int(out["steps"][0]) == 40000 and float(out["t"][0]) == pytest.approx(20.0, abs=1e-12)
     force = float(out["final_force_N"][0])
     # The same generated step, called from C by hand and by the driver from Python.
@@ -54,7 +55,7 @@ def test_c_demo_runs_experiment_b_as_run_experiment_does(examples):
 def test_c_demo_gain_is_a_runtime_entry_of_p(examples):
     run = subprocess.run([str(examples / "closed_loop_demo"), "0.5", "5e-4", "60"],
                          capture_output=True, text=True, check=True)
-    res = run_experiment("B", "impedance_force", duration=0.5,
+    res = run_experiment("B", "impedance_force", duration=0.5, newton_reuse=1,
                          Kd=(0.2, 0.2, 0.2, 60.0, 0.2, 0.2))
     assert_close(np.array(_lines(run.stdout)["tip"], dtype=float), res.x[-1, 3:], EXACT, "tip")
 
@@ -121,6 +122,26 @@ def test_adaptive_library_has_no_mutable_globals_and_documents_its_driver():
     assert "int contirobot_loop_run_adaptive(const casadi_real* ts0" in header
     assert "contirobot_loop_run_adaptive_work(&n_arg, &n_res, &n_iw, &n_w)" in header
     assert "contirobot_loop_jacobian" in header and "contirobot_loop_rhs" in header
+
+
+def test_split_library_has_no_mutable_globals_and_documents_its_driver():
+    """newton_reuse > 1: the split pair and loop_reuse.c, scanned; the header says how to
+    call loop_run_reuse; the default library has none of it."""
+    _, loop, _, _ = setup("B", "impedance_force")
+    for sampled, pre in ((False, "loop"), (True, "plant")):
+        code = embedded.generate("contirobot", loop=loop, method="sdirk3_id", newton_iters=1,
+                                 sampled=sampled, split=True)
+        assert {f"contirobot_{pre}_newton.c", f"contirobot_{pre}_stages.c"} <= set(code.sources)
+        assert f"contirobot_{pre}_step.c" not in code.sources
+        _assert_no_mutable_globals(code)
+        driver = code.sources["contirobot_loop_run.c"]
+        assert "#define CR_NW 16\n" in driver and "int CR(loop_run_reuse)(" in driver
+        header = code.header
+        assert "int contirobot_loop_run_reuse(const casadi_real* ts0" in header
+        assert f"int contirobot_{pre}_step(const casadi_real** arg" in header
+        assert "bound, newton_reuse, ts_log, y_log, arg, res," in header
+    default = embedded.generate("contirobot", loop=loop, method="sdirk3_id", newton_iters=1)
+    assert "loop_run_reuse" not in default.header and "CR_NW" not in "".join(default.sources.values())
 
 
 def _assert_no_mutable_globals(code):
@@ -358,7 +379,8 @@ def test_run_experiment_announces_with_progress_only(monkeypatch, capfd):
     monkeypatch.setattr(experiments, "_COMPILED", {})
     run_experiment("B", "impedance_force", duration=0.02, progress=True)
     first = capfd.readouterr().err.splitlines()[0]
-    assert re.fullmatch(r"compiling the closed loop for impedance_force/B \(sdirk3_id\) "
+    assert re.fullmatch(r"compiling the closed loop for impedance_force/B \(sdirk3_id, "
+                        r"split Newton\) "
                         r"\(once; cached in .+\)", first), first
 
 
