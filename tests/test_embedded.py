@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from tolerances import EXACT, FD, FD_STEP, assert_close
 
-from contirobot_casadi import codegen, embedded, simulation
+from contirobot_casadi import codegen, compiled_loop, embedded, simulation
 from contirobot_casadi.controllers import Admittance, Compliance, Impedance, ImpedanceForce
 from contirobot_casadi.experiments import default_model, experiment, run_experiment, setup
 from c_examples import build_examples
@@ -308,7 +308,7 @@ def test_dt_log_dt_and_chunk_are_runtime_inputs(monkeypatch):
         builds.append(code.digest)
         return real(code, *a, **kw)
 
-    monkeypatch.setattr(simulation, "_LIBRARIES", {})  # forget what this process built
+    monkeypatch.setattr(compiled_loop, "_LIBRARIES", {})  # forget what this process built
     monkeypatch.setattr(codegen, "build", counting)
     e, loop, opt, _ = setup("B", "impedance_force")
     s0 = loop.initial_state(e.q0)
@@ -368,14 +368,14 @@ def test_announces_a_compile_only_when_one_runs(tmp_path, capfd):
 
 def test_run_experiment_announces_with_progress_only(monkeypatch, capfd):
     # Pretend nothing is built: the library is still found in the cache (no real compile).
-    monkeypatch.setattr(simulation, "_LIBRARIES", {})
-    monkeypatch.setattr(simulation, "_looks_built", lambda out, name: False)
+    monkeypatch.setattr(compiled_loop, "_LIBRARIES", {})
+    monkeypatch.setattr(compiled_loop, "_looks_built", lambda out, name: False)
     import contirobot_casadi.experiments as experiments
 
     monkeypatch.setattr(experiments, "_COMPILED", {})
     run_experiment("B", "impedance_force", duration=0.02)
     assert "compiling" not in capfd.readouterr().err
-    monkeypatch.setattr(simulation, "_LIBRARIES", {})
+    monkeypatch.setattr(compiled_loop, "_LIBRARIES", {})
     monkeypatch.setattr(experiments, "_COMPILED", {})
     run_experiment("B", "impedance_force", duration=0.02, progress=True)
     first = capfd.readouterr().err.splitlines()[0]
