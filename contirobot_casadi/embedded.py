@@ -103,12 +103,13 @@ def driver_source(name: str, ns: int, nq: int, nz: int, nx: int, nt: int = 0,
     defines = (f"#define CR_PREFIX {name}\n#define CR_NS {ns}\n#define CR_NQ {nq}\n"
                f"#define CR_NZ {nz}\n#define CR_NX {nx}\n#define CR_NT {nt}\n"
                f"#define CR_SAMPLED {int(bool(sampled))}\n")
+    prelude = _runtime_source("driver_prelude.c")  # what both drivers share
     if adaptive:
-        return defines + _tableau_defines() + _runtime_source("esdirk_run.c")
+        return defines + _tableau_defines() + prelude + _runtime_source("esdirk_run.c")
     if newton_size:
-        return (defines + f"#define CR_NW {int(newton_size)}\n" + _runtime_source()
+        return (defines + f"#define CR_NW {int(newton_size)}\n" + prelude + _runtime_source()
                 + _runtime_source("loop_reuse.c"))
-    return defines + _runtime_source()
+    return defines + prelude + _runtime_source()
 
 
 # --------------------------------------------------------------------------- layouts

@@ -3,9 +3,9 @@
  *
  * Shipped with contirobot_casadi and compiled into the closed-loop libraries of
  * method "esdirk3".  The generator prepends the defines of loop_run.c
- * (CR_PREFIX, CR_NS, CR_NQ, CR_NZ, CR_NX, CR_NT) and the tableau (CR_ESD_*,
- * from contirobot_casadi.integrators, the one source of its numbers); the rest
- * is plain C99.  It calls three generated functions:
+ * (CR_PREFIX, CR_NS, CR_NQ, CR_NZ, CR_NX, CR_NT), the tableau (CR_ESD_*,
+ * from contirobot_casadi.integrators, the one source of its numbers) and
+ * driver_prelude.c (shared with loop_run.c); the rest is plain C99.  It calls three generated functions:
  *
  *   loop_rhs(t, s, P) -> sdot
  *   loop_jacobian(t, s, P) -> (sdot, J)      J = d sdot / ds, dense, column-major
@@ -26,39 +26,9 @@
  * Re-entrant: no global or static mutable state, no allocation; every call
  * works in the arrays its caller passes.
  */
-#include <math.h>
-
-#ifndef casadi_real
-#define casadi_real double
-#endif
-#ifndef casadi_int
-#define casadi_int long long int
-#endif
-
-#define CR_CAT2(a, b) a##_##b
-#define CR_CAT(a, b) CR_CAT2(a, b)
-#define CR(name) CR_CAT(CR_PREFIX, name)
-
-typedef int (*cr_work)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
-
-#define CR_DECLARE(f) \
-  int CR(f)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, \
-            int mem); \
-  int CR_CAT(CR(f), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, \
-                          casadi_int* sz_w);
-
 CR_DECLARE(loop_rhs)
 CR_DECLARE(loop_jacobian)
 CR_DECLARE(loop_outputs)
-
-#ifndef CR_NT
-#define CR_NT 0
-#endif
-#if CR_NT
-#define CR_NY (3 * CR_NX + 2 * CR_NQ + CR_NT)
-#else
-#define CR_NY (3 * CR_NX + CR_NQ)
-#endif
 
 /* Own doubles at the start of w: y, y_new, 4 slopes, z, base, dz, f, e, wt, y_out
    (13 CR_NS), then J and LU (CR_NS^2 each).  Own integers after CASADI's iw: pivots. */
@@ -88,19 +58,12 @@ CR_DECLARE(loop_outputs)
 #define CR_ST_LU 5
 #define CR_ST_STATUS 6
 
-static void cr_ada_max(cr_work work, casadi_int* sz) {
-  casadi_int s[4];
-  int i;
-  work(&s[0], &s[1], &s[2], &s[3]);
-  for (i = 0; i < 4; ++i) if (s[i] > sz[i]) sz[i] = s[i];
-}
-
 int CR(loop_run_adaptive_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
                                casadi_int* sz_w) {
   casadi_int sz[4] = {3, 6, 0, 0};
-  cr_ada_max(CR(loop_rhs_work), sz);
-  cr_ada_max(CR(loop_jacobian_work), sz);
-  cr_ada_max(CR(loop_outputs_work), sz);
+  cr_max(CR(loop_rhs_work), sz);
+  cr_max(CR(loop_jacobian_work), sz);
+  cr_max(CR(loop_outputs_work), sz);
   *sz_arg = sz[0];
   *sz_res = sz[1];
   *sz_iw = sz[2] + CR_NS;

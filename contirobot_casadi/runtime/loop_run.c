@@ -2,7 +2,8 @@
  *
  * Shipped with contirobot_casadi and compiled into every closed-loop library.
  * The generator prepends the defines below (the library's symbol prefix and
- * the loop's sizes); everything else is plain C99.  The step size, the number
+ * the loop's sizes), then driver_prelude.c (the symbol macros, CR_DECLARE, CR_NY,
+ * cr_max); everything else is plain C99.  The step size, the number
  * of steps per log sample, of plant sub-steps per control tick and of log
  * samples are run-time arguments, so changing dt, log_dt, control_rate or the
  * chunk length needs no rebuild.
@@ -21,26 +22,6 @@
  * Re-entrant: no global or static mutable state, no allocation; every call
  * works in the arrays its caller passes.
  */
-#include <math.h>
-
-#ifndef casadi_real
-#define casadi_real double
-#endif
-#ifndef casadi_int
-#define casadi_int long long int
-#endif
-
-#define CR_CAT2(a, b) a##_##b
-#define CR_CAT(a, b) CR_CAT2(a, b)
-#define CR(name) CR_CAT(CR_PREFIX, name)
-
-typedef int (*cr_eval)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
-typedef int (*cr_work)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
-
-#define CR_DECLARE(f) \
-  int CR(f)(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem); \
-  int CR_CAT(CR(f), work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w);
-
 CR_DECLARE(loop_outputs)
 #if CR_SAMPLED
 CR_DECLARE(loop_control)
@@ -49,26 +30,14 @@ CR_DECLARE(plant_step)
 CR_DECLARE(loop_step)
 #endif
 
-#ifndef CR_NT
-#define CR_NT 0
-#endif
+/* the held input: the tensions f with tendon actuation, else tau */
 #if CR_NT
-/* y = [x; x_d; f_ext; tau; f; tau_c], the held input is f */
-#define CR_NY (3 * CR_NX + 2 * CR_NQ + CR_NT)
 #define CR_NU CR_NT
 #else
-#define CR_NY (3 * CR_NX + CR_NQ)
 #define CR_NU CR_NQ
 #endif
 /* Own doubles at the start of w: two copies of [t; s], then the held input and zdot. */
 #define CR_OWN_W (2 * (1 + CR_NS) + CR_NU + CR_NZ)
-
-static void cr_max(cr_work work, casadi_int* sz) {
-  casadi_int s[4];
-  int i;
-  work(&s[0], &s[1], &s[2], &s[3]);
-  for (i = 0; i < 4; ++i) if (s[i] > sz[i]) sz[i] = s[i];
-}
 
 int CR(loop_run_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
                       casadi_int* sz_w) {
