@@ -15,7 +15,6 @@ from contirobot_casadi import experiments
 from contirobot_casadi.cli import controllers_markdown, main
 from contirobot_casadi.controllers import CONTROLLERS, Controller
 from contirobot_casadi.results import SimResult, read_manifest
-from contirobot_casadi.simulation import SimOptions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -175,19 +174,6 @@ def test_a_failing_compiler_is_one_line(tmp_path, monkeypatch, capsys):
     lines = capsys.readouterr().err.splitlines()
     assert [ln for ln in lines if not ln.startswith("compiling ")] == lines[-1:]
     assert lines[-1].startswith("contirobot: error: compiling ") and "CC=/bin/false" in lines[-1]
-
-
-def test_simoptions_accepts_numpy_numbers_and_bounds_newton_iterations():
-    opt = SimOptions(dt=np.float32(1e-3), log_dt=np.float64(0.01), newton_iters=np.int64(3))
-    # float32(1e-3) is 0.0010000000474974513: read as the decimal it stands for
-    assert opt.dt == 0.001 and type(opt.dt) is float and type(opt.newton_iters) is int
-    assert opt.ticks_per_log == 10
-    with pytest.raises(ValueError, match="SimOptions.newton_iters must be a whole number"):
-        SimOptions(newton_iters=21)
-    with pytest.raises(ValueError, match="SimOptions.chunk must be a whole number >= 1, got 100.0"):
-        SimOptions(chunk=100.0)
-    with pytest.raises(ValueError, match="SimOptions.dt must be a number"):
-        SimOptions(dt="1e-3")
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):

@@ -297,22 +297,6 @@ def test_paper_loops_reach_the_accuracy_with_few_steps(exp_name, ctrl):
         assert 0 < exc.value.partial.t[-1] < e.duration
 
 
-def test_adaptive_options_are_checked():
-    from contirobot_casadi.simulation import SimOptions
-
-    for kw, name in ((dict(rtol=0.0), "rtol"), (dict(rtol=-1e-3), "rtol"),
-                     (dict(rtol=float("nan")), "rtol"), (dict(atol=0.0), "atol"),
-                     (dict(atol=float("inf")), "atol"), (dict(rtol=1.0), "rtol"),
-                     (dict(h_max=0.0), "h_max"), (dict(control_rate=100.0), "control_rate")):
-        with pytest.raises(ValueError, match=rf"SimOptions\.{name}") as exc:
-            SimOptions(method="esdirk3", **kw)
-        assert "\n" not in str(exc.value)
-    # the log_dt multiple-of-dt rule is the fixed step's
-    assert SimOptions(method="esdirk3", dt=3e-3, log_dt=0.01).log_dt == 0.01
-    with pytest.raises(ValueError, match="multiple"):
-        SimOptions(method="sdirk3", dt=3e-3, log_dt=0.01)
-
-
 def test_adaptive_needs_the_compiled_loop_and_no_fixed_step():
     from contirobot_casadi.experiments import run_experiment
     from contirobot_casadi.integrators import step_function

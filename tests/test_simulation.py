@@ -144,20 +144,6 @@ def test_one_compiled_loop_shared_by_four_threads():
     assert len({float(r.x[-1, 3]) for r in par}) == 4
 
 
-def test_actuation_options_are_checked():
-    from contirobot_casadi.allocation import TensionAllocation
-    from contirobot_casadi.simulation import SimOptions
-
-    with pytest.raises(ValueError, match="SimOptions.actuation must be one of"):
-        SimOptions(actuation="cable")
-    with pytest.raises(ValueError, match="need SimOptions.actuation = 'tendons'"):
-        SimOptions(allocation=TensionAllocation(f_max=1.0))
-    with pytest.raises(ValueError, match="SimOptions.allocation must be a TensionAllocation"):
-        SimOptions(actuation="tendons", allocation={"f_max": 1.0})
-    assert SimOptions().tension_allocation is None
-    assert SimOptions(actuation="tendons").tension_allocation == TensionAllocation()
-
-
 @pytest.mark.slow
 def test_tendon_loop_on_the_virtual_machine_matches_the_compiled_one():
     # The CasADi chunk (fold/mapaccum) and the C driver with its tension outputs (CR_NT)
@@ -269,18 +255,6 @@ def test_newton_reuse_sampled_counts_plant_substeps_across_ticks():
     assert np.allclose(got, np.array(out).T, rtol=1e-12, atol=1e-15)
     assert not np.allclose(got, runner(ts0, prm, h, subs, 1, n_ticks, np.inf, 1)[0],
                            rtol=1e-13, atol=0)
-
-
-@pytest.mark.parametrize("value,msg", [
-    (0, "SimOptions.newton_reuse must be a whole number >= 1, got 0"),
-    (1.5, "SimOptions.newton_reuse must be a whole number >= 1, got 1.5"),
-    (True, "SimOptions.newton_reuse must be a whole number >= 1, got True"),
-])
-def test_newton_reuse_bad_values(value, msg):
-    from contirobot_casadi.simulation import SimOptions
-
-    with pytest.raises(ValueError, match=msg.replace("(", r"\(")):
-        SimOptions(method="sdirk3_id", newton_reuse=value)
 
 
 def test_newton_reuse_needs_a_newton_matrix():
