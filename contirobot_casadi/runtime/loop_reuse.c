@@ -173,8 +173,7 @@ int CR(loop_run_reuse)(const casadi_real* ts0, const casadi_real* P, casadi_real
     return -2;
   for (i = 0; i < 1 + CR_NS; ++i) a[i] = ts0[i];
   for (k = 0; k < n_log; ++k) {
-    int bad = 0;
-    casadi_real* y = y_log + k * CR_NY;
+    int bad;
     for (j = 0; j < ticks_per_log; ++j) {
       casadi_real* t;
       if (cr_tick_reuse(a, b, P, h, substeps, newton_reuse, &keep, w_inv, arg, res, iw,
@@ -182,18 +181,10 @@ int CR(loop_run_reuse)(const casadi_real* ts0, const casadi_real* P, casadi_real
         return -1;
       t = a; a = b; b = t;
     }
-    for (i = 0; i < 1 + CR_NS; ++i) ts_log[k * (1 + CR_NS) + i] = a[i];
-    arg[0] = a; arg[1] = a + 1; arg[2] = P;
-    res[0] = y; res[1] = y + CR_NX; res[2] = y + 2 * CR_NX; res[3] = y + 3 * CR_NX;
-#if CR_NT
-    res[4] = y + 3 * CR_NX + CR_NQ; res[5] = y + 3 * CR_NX + CR_NQ + CR_NT;
-#endif
-    if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
+    bad = cr_log_sample(a, P, state_bound, ts_log + k * (1 + CR_NS), y_log + k * CR_NY, arg, res,
+                        iw, sub_w);
+    if (bad < 0) return -1;
     /* Stop at the first sample that diverged (it is returned, for the report). */
-    for (i = 0; i < 1 + CR_NS; ++i)
-      if (!isfinite(a[i]) || (i > 0 && fabs(a[i]) > state_bound)) bad = 1;
-    for (i = 0; i < CR_NY; ++i)
-      if (!isfinite(y[i])) bad = 1;
     if (bad) return (int)(k + 1);
   }
   return (int)n_log;

@@ -56,6 +56,29 @@ int CR(loop_run_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
   return 0;
 }
 
+/* Log sample: [t; s] = a into ts_row, the outputs at it into y_row.  -1 if
+   loop_outputs failed, 1 if the sample diverged (not finite, or |s_i| > state_bound),
+   else 0. */
+static int cr_log_sample(const casadi_real* a, const casadi_real* P, casadi_real state_bound,
+                         casadi_real* ts_row, casadi_real* y_row, const casadi_real** arg,
+                         casadi_real** res, casadi_int* iw, casadi_real* w) {
+  casadi_int i;
+  int bad = 0;
+  for (i = 0; i < 1 + CR_NS; ++i) ts_row[i] = a[i];
+  arg[0] = a; arg[1] = a + 1; arg[2] = P;
+  res[0] = y_row; res[1] = y_row + CR_NX; res[2] = y_row + 2 * CR_NX;
+  res[3] = y_row + 3 * CR_NX;
+#if CR_NT
+  res[4] = y_row + 3 * CR_NX + CR_NQ; res[5] = y_row + 3 * CR_NX + CR_NQ + CR_NT;
+#endif
+  if (CR(loop_outputs)(arg, res, iw, w, 0)) return -1;
+  for (i = 0; i < 1 + CR_NS; ++i)
+    if (!isfinite(a[i]) || (i > 0 && fabs(a[i]) > state_bound)) bad = 1;
+  for (i = 0; i < CR_NY; ++i)
+    if (!isfinite(y_row[i])) bad = 1;
+  return bad;
+}
+
 /* One tick from ts = [t; s] into nx (which must not alias ts). */
 static int cr_tick(const casadi_real* ts, casadi_real* nx, const casadi_real* P, casadi_real h,
                    casadi_int substeps, const casadi_real** arg, casadi_real** res,
@@ -102,25 +125,16 @@ int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
   if (!(h > 0) || substeps < 1 || ticks_per_log < 1 || n_log < 0) return -2;
   for (i = 0; i < 1 + CR_NS; ++i) a[i] = ts0[i];
   for (k = 0; k < n_log; ++k) {
-    int bad = 0;
-    casadi_real* y = y_log + k * CR_NY;
+    int bad;
     for (j = 0; j < ticks_per_log; ++j) {
       casadi_real* t;
       if (cr_tick(a, b, P, h, substeps, arg, res, iw, sub_w, tau, zdot)) return -1;
       t = a; a = b; b = t;
     }
-    for (i = 0; i < 1 + CR_NS; ++i) ts_log[k * (1 + CR_NS) + i] = a[i];
-    arg[0] = a; arg[1] = a + 1; arg[2] = P;
-    res[0] = y; res[1] = y + CR_NX; res[2] = y + 2 * CR_NX; res[3] = y + 3 * CR_NX;
-#if CR_NT
-    res[4] = y + 3 * CR_NX + CR_NQ; res[5] = y + 3 * CR_NX + CR_NQ + CR_NT;
-#endif
-    if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
+    bad = cr_log_sample(a, P, state_bound, ts_log + k * (1 + CR_NS), y_log + k * CR_NY, arg, res,
+                        iw, sub_w);
+    if (bad < 0) return -1;
     /* Stop at the first sample that diverged (it is returned, for the report). */
-    for (i = 0; i < 1 + CR_NS; ++i)
-      if (!isfinite(a[i]) || (i > 0 && fabs(a[i]) > state_bound)) bad = 1;
-    for (i = 0; i < CR_NY; ++i)
-      if (!isfinite(y[i])) bad = 1;
     if (bad) return (int)(k + 1);
   }
   return (int)n_log;
