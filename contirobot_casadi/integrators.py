@@ -122,6 +122,11 @@ def _check(method: str) -> None:
         raise ValueError(f"unknown integrator {method!r}; choose one of {sorted(METHODS)}")
 
 
+def _check_iters(newton_iters: int) -> None:
+    if isinstance(newton_iters, bool) or not isinstance(newton_iters, int) or newton_iters < 1:
+        raise ValueError(f"newton_iters must be an integer >= 1, got {newton_iters!r}")
+
+
 def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 2,
                   name: str = "step", implicit: ca.Function | None = None) -> ca.Function:
     """One fixed step of ``method`` for ``rhs(t, s, u, P)``.
@@ -149,8 +154,7 @@ def step_function(rhs: ca.Function, method: str = "sdirk3", newton_iters: int = 
     if method in ADAPTIVE:
         raise ValueError(f"method {method!r} is adaptive: it has no fixed step function (its "
                          "step-size control runs in the compiled loop's C driver)")
-    if isinstance(newton_iters, bool) or not isinstance(newton_iters, int) or newton_iters < 1:
-        raise ValueError(f"newton_iters must be an integer >= 1, got {newton_iters!r}")
+    _check_iters(newton_iters)
     ns = rhs.size1_in(1)
     ts = ca.MX.sym("ts", ns + 1)
     u = ca.MX.sym("u", rhs.sparsity_in(2))
@@ -216,8 +220,7 @@ def split_step_functions(rhs: ca.Function, method: str = "sdirk3", newton_iters:
     if method not in REUSABLE:
         raise ValueError(f"method {method!r} has no Newton matrix to keep: a split step "
                          f"needs one of {sorted(REUSABLE)}")
-    if isinstance(newton_iters, bool) or not isinstance(newton_iters, int) or newton_iters < 1:
-        raise ValueError(f"newton_iters must be an integer >= 1, got {newton_iters!r}")
+    _check_iters(newton_iters)
     ns = rhs.size1_in(1)
     a_tab, c_tab = _tableau(method)
     if method in SECOND_ORDER:
