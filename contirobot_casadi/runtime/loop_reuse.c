@@ -40,14 +40,12 @@ CR_DECLARE(plant_newton)
 CR_DECLARE(plant_stages)
 #define CR_NEWTON plant_newton
 #define CR_STAGES plant_stages
-#define CR_STEP plant_step
 #define CR_STEP_NIN 5 /* t, s_plant, u, P, h: w_inv is input 5 of the stages */
 #else
 CR_DECLARE(loop_newton)
 CR_DECLARE(loop_stages)
 #define CR_NEWTON loop_newton
 #define CR_STAGES loop_stages
-#define CR_STEP loop_step
 #define CR_STEP_NIN 4 /* t, s, P, h: w_inv is input 4 of the stages */
 #endif
 
@@ -105,55 +103,28 @@ int CR(loop_run_reuse_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* 
   return 0;
 }
 
-/* What the driver keeps between steps besides w_inv: the steps since the matrix was
-   evaluated (0: evaluate it now) and the contact code where it was. */
+/* What the split step keeps between steps: the matrix (in the driver's own work), the
+   steps per matrix, the steps since it was evaluated (0: evaluate it now) and the contact
+   code where it was. */
 typedef struct {
+  casadi_real* w_inv;
+  casadi_int reuse;
   casadi_int age;
   casadi_real contact;
 } cr_keep;
 
-/* The split step from the step's inputs in arg: the matrix refreshed when age is 0; age
-   set to 0 after newton_reuse steps, or after a step that ended in another contact
-   state than the matrix's point. */
+/* The split step from the step's inputs in arg, as a cr_step with ctx a cr_keep: the
+   matrix refreshed when age is 0; age set to 0 after reuse steps, or after a step that
+   ended in another contact state than the matrix's point. */
 static int cr_split_step(const casadi_real** arg, casadi_real** res, casadi_int* iw,
-                         casadi_real* w, casadi_real* w_inv, casadi_int reuse, cr_keep* keep) {
+                         casadi_real* w, void* ctx) {
+  cr_keep* keep = (cr_keep*)ctx;
   casadi_real contact;
-  if (keep->age == 0 && cr_newton(arg, res, iw, w, w_inv, &keep->contact)) return 1;
-  if (cr_stages(arg, res, iw, w, w_inv, &contact)) return 1;
-  keep->age = (keep->age + 1) % reuse;
+  if (keep->age == 0 && cr_newton(arg, res, iw, w, keep->w_inv, &keep->contact)) return 1;
+  if (cr_stages(arg, res, iw, w, keep->w_inv, &contact)) return 1;
+  keep->age = (keep->age + 1) % keep->reuse;
   if (contact != keep->contact) keep->age = 0;
   return 0;
-}
-
-/* One tick from ts = [t; s] into nx (not aliasing ts), as cr_tick of loop_run.c. */
-static int cr_tick_reuse(const casadi_real* ts, casadi_real* nx, const casadi_real* P,
-                         casadi_real h, casadi_int substeps, casadi_int reuse, cr_keep* keep,
-                         casadi_real* w_inv, const casadi_real** arg, casadi_real** res,
-                         casadi_int* iw, casadi_real* w, casadi_real* tau, casadi_real* zdot) {
-#if CR_SAMPLED
-  casadi_int k, i;
-  casadi_real* cur = nx;
-  const casadi_real* src = ts;
-  casadi_real buf[1 + 2 * CR_NQ];
-  casadi_real period = (casadi_real)substeps * h;
-  arg[0] = ts; arg[1] = ts + 1; arg[2] = P;
-  res[0] = tau; res[1] = zdot;
-  if (CR(loop_control)(arg, res, iw, w, 0)) return 1;
-  for (k = 0; k < substeps; ++k) {
-    cur = ((substeps - k) % 2 == 1) ? nx : buf;
-    arg[0] = src; arg[1] = src + 1; arg[2] = tau; arg[3] = P; arg[4] = &h;
-    res[0] = cur; res[1] = cur + 1;
-    if (cr_split_step(arg, res, iw, w, w_inv, reuse, keep)) return 1;
-    src = cur;
-  }
-  for (i = 0; i < CR_NZ; ++i) nx[1 + 2 * CR_NQ + i] = ts[1 + 2 * CR_NQ + i] + period * zdot[i];
-  return 0;
-#else
-  (void)substeps; (void)tau; (void)zdot;
-  arg[0] = ts; arg[1] = ts + 1; arg[2] = P; arg[3] = &h;
-  res[0] = nx; res[1] = nx + 1;
-  return cr_split_step(arg, res, iw, w, w_inv, reuse, keep);
-#endif
 }
 
 int CR(loop_run_reuse)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
@@ -161,31 +132,13 @@ int CR(loop_run_reuse)(const casadi_real* ts0, const casadi_real* P, casadi_real
                        casadi_real state_bound, casadi_int newton_reuse, casadi_real* ts_log,
                        casadi_real* y_log, const casadi_real** arg, casadi_real** res,
                        casadi_int* iw, casadi_real* w) {
-  casadi_real* a = w;
-  casadi_real* b = w + (1 + CR_NS);
-  casadi_real* tau = w + 2 * (1 + CR_NS);
-  casadi_real* zdot = tau + CR_NU;
-  casadi_real* w_inv = w + CR_OWN_W;
-  casadi_real* sub_w = w_inv + CR_NW;
-  casadi_int i, j, k;
-  cr_keep keep = {0, 0.0};
-  if (!(h > 0) || substeps < 1 || ticks_per_log < 1 || n_log < 0 || newton_reuse < 1)
-    return -2;
-  for (i = 0; i < 1 + CR_NS; ++i) a[i] = ts0[i];
-  for (k = 0; k < n_log; ++k) {
-    int bad;
-    for (j = 0; j < ticks_per_log; ++j) {
-      casadi_real* t;
-      if (cr_tick_reuse(a, b, P, h, substeps, newton_reuse, &keep, w_inv, arg, res, iw,
-                        sub_w, tau, zdot))
-        return -1;
-      t = a; a = b; b = t;
-    }
-    bad = cr_log_sample(a, P, state_bound, ts_log + k * (1 + CR_NS), y_log + k * CR_NY, arg, res,
-                        iw, sub_w);
-    if (bad < 0) return -1;
-    /* Stop at the first sample that diverged (it is returned, for the report). */
-    if (bad) return (int)(k + 1);
-  }
-  return (int)n_log;
+  /* the matrix right after the driver's own doubles, the generated functions' work after it */
+  cr_keep keep;
+  keep.w_inv = w + CR_OWN_W;
+  keep.reuse = newton_reuse;
+  keep.age = 0;
+  keep.contact = 0.0;
+  if (newton_reuse < 1) return -2;
+  return cr_run(ts0, P, h, substeps, ticks_per_log, n_log, state_bound, ts_log, y_log,
+                cr_split_step, &keep, arg, res, iw, w, keep.w_inv + CR_NW);
 }

@@ -79,10 +79,31 @@ static int cr_log_sample(const casadi_real* a, const casadi_real* P, casadi_real
   return bad;
 }
 
-/* One tick from ts = [t; s] into nx (which must not alias ts). */
+/* The one step of a tick (the step function, or each plant sub-step in sampled mode):
+   its inputs in arg, its outputs in res[0..1] (t_next, s_next), under the generated step's
+   calling convention; ctx is the step's own state between calls (loop_reuse.c's Newton
+   matrix; unused by the generated step).  Nonzero if it failed. */
+typedef int (*cr_step)(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                       casadi_real* w, void* ctx);
+
+#if CR_SAMPLED
+#define CR_STEP plant_step
+#else
+#define CR_STEP loop_step
+#endif
+
+/* The generated step (loop_step, or plant_step) as a cr_step: loop_run's. */
+static int cr_plain_step(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                         casadi_real* w, void* ctx) {
+  (void)ctx;
+  return CR(CR_STEP)(arg, res, iw, w, 0) != 0;
+}
+
+/* One tick from ts = [t; s] into nx (which must not alias ts), each step by step(ctx). */
 static int cr_tick(const casadi_real* ts, casadi_real* nx, const casadi_real* P, casadi_real h,
-                   casadi_int substeps, const casadi_real** arg, casadi_real** res,
-                   casadi_int* iw, casadi_real* w, casadi_real* tau, casadi_real* zdot) {
+                   casadi_int substeps, cr_step step, void* ctx, const casadi_real** arg,
+                   casadi_real** res, casadi_int* iw, casadi_real* w, casadi_real* tau,
+                   casadi_real* zdot) {
 #if CR_SAMPLED
   /* The controller at the tick, its torque held over `substeps` plant steps,
      its own state advanced by forward Euler over the control period. */
@@ -99,7 +120,7 @@ static int cr_tick(const casadi_real* ts, casadi_real* nx, const casadi_real* P,
     cur = ((substeps - k) % 2 == 1) ? nx : buf;
     arg[0] = src; arg[1] = src + 1; arg[2] = tau; arg[3] = P; arg[4] = &h;
     res[0] = cur; res[1] = cur + 1;
-    if (CR(plant_step)(arg, res, iw, w, 0)) return 1;
+    if (step(arg, res, iw, w, ctx)) return 1;
     src = cur;
   }
   for (i = 0; i < CR_NZ; ++i) nx[1 + 2 * CR_NQ + i] = ts[1 + 2 * CR_NQ + i] + period * zdot[i];
@@ -108,19 +129,23 @@ static int cr_tick(const casadi_real* ts, casadi_real* nx, const casadi_real* P,
   (void)substeps; (void)tau; (void)zdot;
   arg[0] = ts; arg[1] = ts + 1; arg[2] = P; arg[3] = &h;
   res[0] = nx; res[1] = nx + 1;
-  return CR(loop_step)(arg, res, iw, w, 0) != 0;
+  return step(arg, res, iw, w, ctx);
 #endif
 }
 
-int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
-                 casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
-                 casadi_real state_bound, casadi_real* ts_log, casadi_real* y_log,
-                 const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w) {
+/* The fixed-step chunk of loop_run (and loop_run_reuse): from ts0, n_log samples of
+   ticks_per_log ticks each, every step by step(ctx); the driver's own doubles at the
+   start of w (CR_OWN_W), sub_w what the generated functions may use.  The return codes
+   of loop_run. */
+static int cr_run(const casadi_real* ts0, const casadi_real* P, casadi_real h,
+                  casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
+                  casadi_real state_bound, casadi_real* ts_log, casadi_real* y_log,
+                  cr_step step, void* ctx, const casadi_real** arg, casadi_real** res,
+                  casadi_int* iw, casadi_real* w, casadi_real* sub_w) {
   casadi_real* a = w;
   casadi_real* b = w + (1 + CR_NS);
   casadi_real* tau = w + 2 * (1 + CR_NS);
   casadi_real* zdot = tau + CR_NU;
-  casadi_real* sub_w = w + CR_OWN_W;
   casadi_int i, j, k;
   if (!(h > 0) || substeps < 1 || ticks_per_log < 1 || n_log < 0) return -2;
   for (i = 0; i < 1 + CR_NS; ++i) a[i] = ts0[i];
@@ -128,7 +153,7 @@ int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
     int bad;
     for (j = 0; j < ticks_per_log; ++j) {
       casadi_real* t;
-      if (cr_tick(a, b, P, h, substeps, arg, res, iw, sub_w, tau, zdot)) return -1;
+      if (cr_tick(a, b, P, h, substeps, step, ctx, arg, res, iw, sub_w, tau, zdot)) return -1;
       t = a; a = b; b = t;
     }
     bad = cr_log_sample(a, P, state_bound, ts_log + k * (1 + CR_NS), y_log + k * CR_NY, arg, res,
@@ -138,4 +163,12 @@ int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
     if (bad) return (int)(k + 1);
   }
   return (int)n_log;
+}
+
+int CR(loop_run)(const casadi_real* ts0, const casadi_real* P, casadi_real h,
+                 casadi_int substeps, casadi_int ticks_per_log, casadi_int n_log,
+                 casadi_real state_bound, casadi_real* ts_log, casadi_real* y_log,
+                 const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w) {
+  return cr_run(ts0, P, h, substeps, ticks_per_log, n_log, state_bound, ts_log, y_log,
+                cr_plain_step, 0, arg, res, iw, w, w + CR_OWN_W);
 }
