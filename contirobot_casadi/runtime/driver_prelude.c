@@ -3,7 +3,7 @@
  * Shipped with contirobot_casadi; the generator puts it after its defines
  * (CR_PREFIX, CR_NS, CR_NQ, CR_NZ, CR_NX, CR_NT, CR_SAMPLED) and before the
  * driver: the symbol names, the declarations of the generated functions, the
- * size of one output row.  Plain C99.
+ * size of one output row, the outputs at a logged sample.  Plain C99.
  */
 #include <math.h>
 
@@ -44,4 +44,24 @@ static void cr_max(cr_work work, casadi_int* sz) {
   int i;
   work(&s[0], &s[1], &s[2], &s[3]);
   for (i = 0; i < 4; ++i) if (s[i] > sz[i]) sz[i] = s[i];
+}
+
+CR_DECLARE(loop_outputs)
+
+/* The outputs y = loop_outputs(t, s, P) at ts = [t; s] into y_row (CR_NY doubles).  -1 if
+   loop_outputs failed, 1 if an output is not finite, else 0. */
+static int cr_outputs(const casadi_real* ts, const casadi_real* P, casadi_real* y_row,
+                      const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                      casadi_real* w) {
+  casadi_int i;
+  arg[0] = ts; arg[1] = ts + 1; arg[2] = P;
+  res[0] = y_row; res[1] = y_row + CR_NX; res[2] = y_row + 2 * CR_NX;
+  res[3] = y_row + 3 * CR_NX;
+#if CR_NT
+  res[4] = y_row + 3 * CR_NX + CR_NQ; res[5] = y_row + 3 * CR_NX + CR_NQ + CR_NT;
+#endif
+  if (CR(loop_outputs)(arg, res, iw, w, 0)) return -1;
+  for (i = 0; i < CR_NY; ++i)
+    if (!isfinite(y_row[i])) return 1;
+  return 0;
 }

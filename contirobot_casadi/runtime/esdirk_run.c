@@ -28,7 +28,6 @@
  */
 CR_DECLARE(loop_rhs)
 CR_DECLARE(loop_jacobian)
-CR_DECLARE(loop_outputs)
 
 /* Own doubles at the start of w: y, y_new, 4 slopes, z, base, dz, f, e, wt, y_out
    (13 CR_NS), then J and LU (CR_NS^2 each).  Own integers after CASADI's iw: pivots. */
@@ -332,14 +331,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
         ts_k[0] = tk;
         for (i = 0; i < CR_NS; ++i) ts_k[1 + i] = src[i];
         if (yk) {  /* y_log NULL: states only */
-          arg[0] = &ts_k[0]; arg[1] = ts_k + 1; arg[2] = P;
-          res[0] = yk; res[1] = yk + CR_NX; res[2] = yk + 2 * CR_NX; res[3] = yk + 3 * CR_NX;
-#if CR_NT
-          res[4] = yk + 3 * CR_NX + CR_NQ; res[5] = yk + 3 * CR_NX + CR_NQ + CR_NT;
-#endif
-          if (CR(loop_outputs)(arg, res, iw, sub_w, 0)) return -1;
-          for (i = 0; i < CR_NY; ++i)
-            if (!isfinite(yk[i])) bad = 1;
+          bad = cr_outputs(ts_k, P, yk, arg, res, iw, sub_w);
+          if (bad < 0) return -1;
         }
         ++n_out;
         for (i = 0; i < CR_NS; ++i)

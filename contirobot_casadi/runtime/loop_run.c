@@ -3,7 +3,7 @@
  * Shipped with contirobot_casadi and compiled into every closed-loop library.
  * The generator prepends the defines below (the library's symbol prefix and
  * the loop's sizes), then driver_prelude.c (the symbol macros, CR_DECLARE, CR_NY,
- * cr_max); everything else is plain C99.  The step size, the number
+ * cr_max, cr_outputs); everything else is plain C99.  The step size, the number
  * of steps per log sample, of plant sub-steps per control tick and of log
  * samples are run-time arguments, so changing dt, log_dt, control_rate or the
  * chunk length needs no rebuild.
@@ -22,7 +22,6 @@
  * Re-entrant: no global or static mutable state, no allocation; every call
  * works in the arrays its caller passes.
  */
-CR_DECLARE(loop_outputs)
 #if CR_SAMPLED
 CR_DECLARE(loop_control)
 CR_DECLARE(plant_step)
@@ -63,19 +62,12 @@ static int cr_log_sample(const casadi_real* a, const casadi_real* P, casadi_real
                          casadi_real* ts_row, casadi_real* y_row, const casadi_real** arg,
                          casadi_real** res, casadi_int* iw, casadi_real* w) {
   casadi_int i;
-  int bad = 0;
+  int bad;
   for (i = 0; i < 1 + CR_NS; ++i) ts_row[i] = a[i];
-  arg[0] = a; arg[1] = a + 1; arg[2] = P;
-  res[0] = y_row; res[1] = y_row + CR_NX; res[2] = y_row + 2 * CR_NX;
-  res[3] = y_row + 3 * CR_NX;
-#if CR_NT
-  res[4] = y_row + 3 * CR_NX + CR_NQ; res[5] = y_row + 3 * CR_NX + CR_NQ + CR_NT;
-#endif
-  if (CR(loop_outputs)(arg, res, iw, w, 0)) return -1;
+  bad = cr_outputs(a, P, y_row, arg, res, iw, w);
+  if (bad < 0) return -1;
   for (i = 0; i < 1 + CR_NS; ++i)
     if (!isfinite(a[i]) || (i > 0 && fabs(a[i]) > state_bound)) bad = 1;
-  for (i = 0; i < CR_NY; ++i)
-    if (!isfinite(y_row[i])) bad = 1;
   return bad;
 }
 
