@@ -365,18 +365,15 @@ def rotational_energy(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSam
     return _rotary_energy(xi, xid, pv, sums, ends)
 
 
-def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples,
-                     lumped: LumpedInertia | None = None) -> tuple[ca.SX, ca.SX]:
-    """``(M_rot, C_rot xid)`` of :func:`rotational_energy`: ``d^2 T/d xid^2`` and
-    ``(d^2 T / d xid d xi) xid - dT/dxi`` (the Euler-Lagrange terms).
+def _rotary_lagrangian(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples,
+                       lumped: LumpedInertia) -> tuple:
+    """The rotational energy's pieces for its Euler-Lagrange terms.
 
-    By automatic differentiation of the energy written on symbols for the per-section
-    sums (functions of ``theta_i^2`` only) and the section-end factors, whose derivatives
-    with respect to ``theta^2`` are formed once, by the product rule on the symbols
-    ``dF/dt2`` of ``lumped``'s factor table (:meth:`Chain.rates`), which
-    :meth:`Chain.finalize` fills in.
+    Returns ``(grad_v, args, tangent, g_xi, sym, values)``: ``dT/dxid`` written on the
+    symbols ``sym`` of the per-section sums (``args = [xi; sym]``), the sums' rate along the
+    motion ``tangent = d args/dt`` (with ``xid``), the total ``dT/dxi`` and the sums'
+    ``values`` to substitute for ``sym``.
     """
-    lumped = lumped_inertia(xi, pv, samples) if lumped is None else lumped
     chain = lumped.chain
     n = pv.n_sections
     sym = ca.SX.sym("rot_sums", 16 * n)  # 13 sums and (sinc, f, g) at the end, per section
@@ -395,16 +392,41 @@ def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamp
     rate = ca.vertcat(*[ca.repmat(2.0 * ca.dot(xi[2 * i:2 * i + 2], xid[2 * i:2 * i + 2]), 16, 1)
                         for i in range(n)])
     grad_v = ca.gradient(energy, xid)
-    m_rot = ca.jacobian(grad_v, xid)
     args = ca.vertcat(xi, sym)
-    dgrad = ca.jtimes(grad_v, args, ca.vertcat(xid, slopes * rate))
     g_all = ca.gradient(energy, args)
     g_xi = g_all[:2 * n]
     for i in range(n):
         w = ca.dot(g_all[2 * n + 16 * i:2 * n + 16 * (i + 1)], slopes[16 * i:16 * (i + 1)])
         g_xi[2 * i:2 * i + 2] += 2.0 * w * xi[2 * i:2 * i + 2]
-    out = ca.substitute([m_rot, dgrad - g_xi], [sym], [values])
-    return chain.finalize(out[0]), chain.finalize(out[1])
+    return grad_v, args, ca.vertcat(xid, slopes * rate), g_xi, sym, values
+
+
+def rotational_terms(xi: ca.SX, xid: ca.SX, pv: SymbolicParams, samples: ArcSamples,
+                     lumped: LumpedInertia | None = None) -> tuple[ca.SX, ca.SX]:
+    """``(M_rot, C_rot xid)`` of :func:`rotational_energy`: ``d^2 T/d xid^2`` and
+    ``(d^2 T / d xid d xi) xid - dT/dxi`` (the Euler-Lagrange terms).
+
+    By automatic differentiation of the energy written on symbols for the per-section
+    sums (functions of ``theta_i^2`` only) and the section-end factors, whose derivatives
+    with respect to ``theta^2`` are formed once, by the product rule on the symbols
+    ``dF/dt2`` of ``lumped``'s factor table (:meth:`Chain.rates`), which
+    :meth:`Chain.finalize` fills in.
+    """
+    lumped = lumped_inertia(xi, pv, samples) if lumped is None else lumped
+    grad_v, args, tangent, g_xi, sym, values = _rotary_lagrangian(xi, xid, pv, samples, lumped)
+    m_rot = ca.jacobian(grad_v, xid)
+    out = ca.substitute([m_rot, ca.jtimes(grad_v, args, tangent) - g_xi], [sym], [values])
+    return lumped.chain.finalize(out[0]), lumped.chain.finalize(out[1])
+
+
+def rotational_forces(xi: ca.SX, xid: ca.SX, xidd: ca.SX, pv: SymbolicParams,
+                      samples: ArcSamples, lumped: LumpedInertia) -> ca.SX:
+    """``M_rot xidd + C_rot xid`` (2n,) [N m]: ``d/dt dT/dxid - dT/dxi`` of
+    :func:`rotational_energy` along ``(xid, xidd)``, one directional derivative instead
+    of ``M_rot``'s ``2n`` (:func:`rotational_terms`)."""
+    grad_v, args, tangent, g_xi, sym, values = _rotary_lagrangian(xi, xid, pv, samples, lumped)
+    rate = ca.jtimes(grad_v, ca.vertcat(xid, args), ca.vertcat(xidd, tangent))
+    return lumped.chain.finalize(ca.substitute(rate - g_xi, sym, values))
 
 
 def rotational_coriolis_matrix(xi: ca.SX, xid: ca.SX, m_rot: ca.SX) -> ca.SX:
@@ -607,6 +629,31 @@ def gravity_vector(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX
     if len(lumped.section_points) >= COMPOSITE_FROM:
         return gravity_vector_composite(q, pv, lumped)
     return gravity_vector_pointwise(q, pv, lumped)
+
+
+def euler_lagrange(xi: ca.SX, xid: ca.SX, xidd: ca.SX, pv: SymbolicParams,
+                   samples: ArcSamples, lumped: LumpedInertia) -> ca.SX:
+    """``M(xi) xidd + C(xi, xid) xid + G(xi)`` (2n,) [N m] without forming ``M``: the
+    Euler-Lagrange operator ``d/dt dT/dxid - dT/dxi + dV/dxi`` along ``(xid, xidd)``.
+
+    The translational inertia and gravity are the generalised forces
+    (:func:`generalized_forces`, one backward pass) of the point forces
+    ``w_k (J_k xidd + Jdot_k xid - g)``, each point's acceleration two directional
+    derivatives of its position; the sliding rods' the same in their lengths; the
+    rotation :func:`rotational_forces`; bending :func:`bending_forces`.  This is the
+    inverse dynamics' O(n) form (the recursive Newton-Euler idea): `M xidd` costs about
+    one ``C xid`` more, where forming ``M`` costs ``2n`` Jacobian columns per point and
+    their products (BENCHMARKS.md, "the Euler-Lagrange residual").
+    """
+    ch = lumped.chain
+    forces = [[w * (ch.jtimes(x, xidd) + ch.jtimes(ch.jtimes(x, xid), xid) - pv.gravity)
+               for w, x in pts] for pts in lumped.section_points]
+    out = generalized_forces(xi, lumped, forces)
+    for w, length in lumped.tendons:
+        grad = ca.jacobian(length, xi)
+        out += w * grad.T * (ca.mtimes(grad, xidd) + _velocity_product(length, xi, xid))
+    return ch.finalize(out) + bending_forces(xi, pv) \
+        + rotational_forces(xi, xid, xidd, pv, samples, lumped)
 
 
 def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples,

@@ -289,6 +289,46 @@ def test_regular_and_paper_kinetic_energies_agree(model_n, rng):
             assert_close(m_xi, a_inv.T @ hess @ a_inv, 1e-9, "M_xi vs A^-T d2KE/dqd2 A^-1")
 
 
+def test_inverse_dynamics_is_the_euler_lagrange_operator_of_the_energies(model_n, rng):
+    # inverse_dynamics_xi never forms M (dynamics.euler_lagrange: point forces through one
+    # backward pass).  Against d/dt dT/dxid - dT/dxi + dV/dxi + J^T f by automatic
+    # differentiation of the scalar energies T_xi and V_xi (T_xi is checked against the
+    # absolute-angular-velocity KE(q) above), without damping; at random states and at
+    # the straight pose.  Then with damping: against M_xi a + bias_xi, which is what
+    # forward_dynamics_xi inverts.
+    f, nq, nx, p = model_n.functions, model_n.nq, model_n.nx, model_n.p
+    xi, xid, acc = (ca.SX.sym(k, nq) for k in ("xi", "xid", "a"))
+    ps = ca.SX.sym("p", p.size)
+    ke = f["kinetic_energy_xi"](xi, xid, ps)
+    mom = ca.gradient(ke, xid)
+    lagrange = ca.jtimes(mom, xid, acc) + ca.jtimes(mom, xi, xid) - ca.gradient(ke, xi) \
+        + ca.gradient(f["potential_energy_xi"](xi, ps), xi)
+    el = ca.Function("el", [xi, xid, acc, ps], [lagrange])
+    robot = model_n.robot
+    undamped = dataclasses.replace(robot, sections=tuple(
+        dataclasses.replace(s, damping_bend=0.0, damping_plane=0.0) for s in robot.sections))
+    p0 = undamped.to_vector()
+    for q in random_configs(rng, model_n.n_sections, count=3):
+        x, _ = _xi_state(model_n, q, np.zeros(nq))
+        v, a, fe = rng.normal(size=nq), rng.normal(size=nq), rng.normal(size=nx) * 0.1
+        jt_f = np.array(f["jacobian_xi"](x, p0)).T @ fe
+        tau = np.array(f["inverse_dynamics_xi"](x, v, a, fe, p0)).ravel()
+        expect = np.array(el(x, v, a, p0)).ravel() + jt_f
+        assert_close(tau, expect, EXACT, "ID_xi vs Euler-Lagrange of T_xi, V_xi")
+    damped = dataclasses.replace(robot, sections=tuple(
+        dataclasses.replace(s, damping_bend=1e-4, damping_plane=2e-4) for s in robot.sections))
+    p1 = damped.to_vector()
+    for q in random_configs(rng, model_n.n_sections, count=3):
+        x, _ = _xi_state(model_n, q, np.zeros(nq))
+        v, a, fe = rng.normal(size=nq), rng.normal(size=nq), rng.normal(size=nx) * 0.1
+        m_a = np.array(f["mass_matrix_xi"](x, p1)) @ a
+        expect = m_a + np.array(f["bias_xi"](x, v, fe, p1)).ravel()
+        tau = np.array(f["inverse_dynamics_xi"](x, v, a, fe, p1)).ravel()
+        assert_close(tau, expect, EXACT, "ID_xi vs M_xi a + bias_xi")
+        acc_fd = np.array(f["forward_dynamics_xi"](x, v, tau, fe, p1)).ravel()
+        assert_close(acc_fd, a, 1e-9, "FD_xi(ID_xi(a)) vs a")
+
+
 def test_regular_coriolis_gravity(model_n, rng):
     # In xi, at random states and exactly at the straight pose: C_xi is the Christoffel
     # matrix of finite-difference dM_xi/dxi, C_xi xid its product, G_xi = dV_xi/dxi, and
