@@ -362,7 +362,7 @@ def _id_newton(implicit: ca.Function, ns: int) -> ca.Function:
     x_s = ca.vertcat(a_s, z_s)
     r_s = _id_residual(implicit, nq, t_s, s_s, a_s, z_s, hg_s, u_s, p_s)
     ins = [t_s, s_s, u_s, p_s, hg_s]
-    return _cheaper([ca.Function("rhs_newton_id", ins, ca.cse(ca.substitute(
+    return cheapest([ca.Function("rhs_newton_id", ins, ca.cse(ca.substitute(
         [r_s, householder_inverse(w_s)], [a_s, z_s], [ca.DM.zeros(nq), s_s[2 * nq:]])),
         ["t", "s", "u", "P", "hg"], ["r", "w_inv"]) for w_s in _jacobians(r_s, x_s)])
 
@@ -406,12 +406,13 @@ def _jacobians(expr: ca.SX, x: ca.SX) -> tuple[ca.SX, ca.SX]:
     return ca.jtimes(expr, x, eye), ca.jtimes(expr, x, eye, True).T
 
 
-def _cheaper(candidates: list[ca.Function]) -> ca.Function:
-    """The candidate with the fewest SX instructions.
+def cheapest(candidates: list[ca.Function]) -> ca.Function:
+    """The candidate (equal functions, written differently) with the fewest SX instructions.
 
-    Which AD mode gives the shorter code depends on the controller: reverse mode is
-    8 % shorter for B impedance_force's Newton function, forward mode 15 % shorter
-    for B admittance's (BENCHMARKS.md, "Where the step's time goes").
+    Which form gives the shorter code depends on the controller: reverse mode is 8 %
+    shorter for B impedance_force's Newton function, forward mode 15 % shorter for
+    B admittance's (BENCHMARKS.md, "Where the step's time goes"); the loop's residual
+    likewise (:func:`contirobot_casadi.loop.build_loop`).
     """
     return min(candidates, key=lambda f: f.n_instructions())
 

@@ -23,6 +23,7 @@ import numpy as np
 from .allocation import TensionAllocation, n_tendons, tendon_groups, tendon_matrix
 from .controllers import ControlContext, Controller
 from .environment import Environment
+from .integrators import cheapest
 from .model import Model, as_vector
 
 
@@ -315,29 +316,41 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     # The same loop in second-order (inverse-dynamics) form, for implicit steps that solve
     # for the acceleration a without M^-1 (integrators, "sdirk3_id"): r = M a + bias - tau.
     acc = ca.SX.sym("a", nq)
-    idyn = model.functions["inverse_dynamics_xi"]
+    m_xi, bias = model.functions["mass_matrix_xi"], model.functions["bias_xi"]
+    euler_lagrange = model.functions["inverse_dynamics_xi"]
+
+    def idyn(q_, qd_, a_, f_, p_):  # noqa: ANN001, ANN202
+        # Two forms of M a + bias: the Euler-Lagrange operator never forms M (15 % shorter
+        # alone); M a + bias shares M, C qd and G with a computed-torque controller.
+        return [euler_lagrange(q_, qd_, a_, f_, p_),
+                ca.mtimes(m_xi(q_, p_), a_) + bias(q_, qd_, f_, p_)]
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
     x_p = f_fun(sp[:nq], p)
     f_p = environment.force(x_p, t, env_p)
     qdd_p = fd(sp[:nq], sp[nq:], tau_p, f_p, p)
-    r_p = idyn(sp[:nq], sp[nq:], acc, f_p, p) - tau_p
+
     def fn(name, ins, outs, names_in, names_out):  # noqa: ANN001
         # cse merges what the controller and the dynamics both compute (G, J, M):
         # a quarter to a half fewer instructions.
         return ca.Function(name, ins, [ca.cse(o) for o in outs], names_in, names_out)
+
+    def shortest(name, ins, forms, names_in, names_out):  # noqa: ANN001
+        return cheapest([fn(name, ins, [r], names_in, names_out) for r in forms])
 
     fns = {
         "rhs": fn("rhs", [t, s, empty, prm], [ca.vertcat(xid, xidd, zdot)],
                   ["t", "s", "u", "P"], ["sdot"]),
         "plant": fn("plant", [t, sp, u_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
                     ["t", "s", "u", "P"], ["sdot"]),
-        "implicit": fn("implicit", [t, s, empty, prm, acc],
-                       [ca.vertcat(idyn(xi, xid, acc, f_ext, p) - tau_app, zdot)],
-                       ["t", "s", "u", "P", "a"], ["r"]),
-        "plant_implicit": fn("plant_implicit", [t, sp, u_in, prm, acc], [r_p],
+        "implicit": shortest("implicit", [t, s, empty, prm, acc],
+                             [ca.vertcat(r - tau_app, zdot)
+                              for r in idyn(xi, xid, acc, f_ext, p)],
                              ["t", "s", "u", "P", "a"], ["r"]),
+        "plant_implicit": shortest("plant_implicit", [t, sp, u_in, prm, acc],
+                                   [r - tau_p for r in idyn(sp[:nq], sp[nq:], acc, f_p, p)],
+                                   ["t", "s", "u", "P", "a"], ["r"]),
         "control": fn("control", [t, s, prm], [held, zdot], ["t", "s", "P"],
                       ["tau" if allocation is None else "f", "zdot"]),
         "outputs": fn("outputs", [t, s, prm], [x, x_d, f_ext, tau_app, *extra],

@@ -109,3 +109,27 @@ def test_tendon_actuation_adds_bounds_to_p_and_tensions_to_the_outputs(loop_b):
     out_w = [np.array(o).ravel() for o in f["outputs"](0.0, s, wide)]
     assert_close(out_w[3], out_w[5], EXACT, "unbounded rods realise the command")
     assert_close(out_w[5], tau_c, EXACT, "the command does not depend on the bounds")
+
+
+@pytest.mark.parametrize("experiment,controller", [
+    ("A", "compliance"), ("A", "impedance"), ("B", "impedance_force"), ("B", "admittance")])
+def test_implicit_residual_vanishes_at_the_forward_dynamics(experiment, controller):
+    # The loop's second-order residual r(a) = M a + bias - tau (in whichever form
+    # build_loop found shorter) is zero at the right-hand side's acceleration M^-1 (tau -
+    # bias), at a bent, moving, pressing state; and r is affine in a with slope M.
+    _, loop, _, run = setup(experiment, controller)
+    f, nq = loop.functions, loop.model.nq
+    rng = np.random.default_rng(3)
+    s = loop.initial_state(rng.uniform(-0.6, 0.6, nq), rng.normal(size=nq) * 0.5)
+    s[2 * nq:] = rng.normal(size=s.size - 2 * nq) * 1e-2
+    prm, t = run["params"], 3.0
+    sdot = np.array(f["rhs"](t, s, 0.0, prm)).ravel()
+    r = np.array(f["implicit"](t, s, 0.0, prm, sdot[nq:2 * nq])).ravel()
+    r0 = np.array(f["implicit"](t, s, 0.0, prm, np.zeros(nq))).ravel()
+    assert_close(r[:nq], np.zeros(nq), EXACT, "r(M^-1 (tau - bias))", scale=np.abs(r0[:nq]).max())
+    if s.size > 2 * nq:  # the controller's rows are its zdot
+        assert_close(r[nq:], sdot[2 * nq:], EXACT, "controller rows: zdot")
+    m = np.array(loop.model.functions["mass_matrix_xi"](s[:nq], prm[:loop.model.np]))
+    e = np.eye(nq)[1]
+    r1 = np.array(f["implicit"](t, s, 0.0, prm, e)).ravel()
+    assert_close(r1[:nq] - r0[:nq], m @ e, EXACT, "dr/da = M")
