@@ -55,8 +55,8 @@ import numpy as np
 
 from . import codegen
 from .embedded import param_layout
-from .integrators import SECOND_ORDER, step_function
-from .loop import ClosedLoop
+from .integrators import SECOND_ORDER, cheapest, step_function
+from .loop import ClosedLoop, inverse_dynamics_forms
 
 #: FMU kinds: FMI 2.0 co-simulation and FMI 3.0 model exchange.
 KINDS = ("cs", "me")
@@ -175,10 +175,11 @@ def disturbed_implicit(loop: ClosedLoop) -> ca.Function:
     prm = ca.SX.sym("P", fns["rhs"].sparsity_in(3))
     tau, zdot = fns["control"](t, s, prm)
     f_net = fns["outputs"](t, s, prm)[2] - ca.vertcat(ca.SX.zeros(nx - 3), f_dist)
-    r = model.functions["inverse_dynamics_xi"](s[:nq], s[nq:2 * nq], a, f_net,
-                                               prm[:model.np]) - tau
-    return ca.Function("implicit_dist", [t, s, f_dist, prm, a], [ca.cse(ca.vertcat(r, zdot))],
-                       ["t", "s", "u", "P", "a"], ["r"])
+    return cheapest([ca.Function("implicit_dist", [t, s, f_dist, prm, a],
+                                 [ca.cse(ca.vertcat(r - tau, zdot))], ["t", "s", "u", "P", "a"],
+                                 ["r"])
+                     for r in inverse_dynamics_forms(model, s[:nq], s[nq:2 * nq], a, f_net,
+                                                     prm[:model.np])])
 
 
 def disturbed_step(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int = 2

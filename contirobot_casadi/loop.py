@@ -13,6 +13,7 @@ the dynamics are analytic at the straight pose: its state is ``s = [xi; xid; z]`
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -231,6 +232,21 @@ def _structure(controller: Controller, environment: Environment, nx: int) -> tup
 _LOOPS: dict = {}
 
 
+def inverse_dynamics_forms(model: Model, xi: ca.SX, xid: ca.SX, xidd: ca.SX, f_ext: ca.SX,
+                           p: ca.SX) -> list[ca.SX]:
+    """``M(xi) xidd + bias(xi, xid, f_ext)`` (2n,) [N m], written two ways.
+
+    The model's ``inverse_dynamics_xi`` never forms ``M`` (the Euler-Lagrange operator,
+    15 % shorter on its own); ``M xidd + bias_xi`` shares ``M``, ``C xid`` and ``G`` with a
+    computed-torque controller that forms them anyway.  Which is shorter depends on the
+    rest of the function: build the function both ways and keep the shorter
+    (:func:`integrators.cheapest`).
+    """
+    fns = model.functions
+    return [fns["inverse_dynamics_xi"](xi, xid, xidd, f_ext, p),
+            ca.mtimes(fns["mass_matrix_xi"](xi, p), xidd) + fns["bias_xi"](xi, xid, f_ext, p)]
+
+
 def build_loop(model: Model, controller: Controller, environment: Environment,
                reference: Reference, allocation: TensionAllocation | None = None
                ) -> ClosedLoop:
@@ -316,14 +332,7 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     # The same loop in second-order (inverse-dynamics) form, for implicit steps that solve
     # for the acceleration a without M^-1 (integrators, "sdirk3_id"): r = M a + bias - tau.
     acc = ca.SX.sym("a", nq)
-    m_xi, bias = model.functions["mass_matrix_xi"], model.functions["bias_xi"]
-    euler_lagrange = model.functions["inverse_dynamics_xi"]
-
-    def idyn(q_, qd_, a_, f_, p_):  # noqa: ANN001, ANN202
-        # Two forms of M a + bias: the Euler-Lagrange operator never forms M (15 % shorter
-        # alone); M a + bias shares M, C qd and G with a computed-torque controller.
-        return [euler_lagrange(q_, qd_, a_, f_, p_),
-                ca.mtimes(m_xi(q_, p_), a_) + bias(q_, qd_, f_, p_)]
+    idyn = functools.partial(inverse_dynamics_forms, model)
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
@@ -362,4 +371,4 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
                       reference=reference, functions=fns, allocation=allocation)
 
 
-__all__ = ["Reference", "ClosedLoop", "build_loop"]
+__all__ = ["Reference", "ClosedLoop", "build_loop", "inverse_dynamics_forms"]
