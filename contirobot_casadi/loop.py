@@ -13,6 +13,7 @@ the dynamics are analytic at the straight pose: its state is ``s = [xi; xid; z]`
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -23,6 +24,7 @@ import numpy as np
 from .allocation import TensionAllocation, n_tendons, tendon_groups, tendon_matrix
 from .controllers import ControlContext, Controller
 from .environment import Environment
+from .integrators import cheapest
 from .model import Model, as_vector
 
 
@@ -230,6 +232,21 @@ def _structure(controller: Controller, environment: Environment, nx: int) -> tup
 _LOOPS: dict = {}
 
 
+def inverse_dynamics_forms(model: Model, xi: ca.SX, xid: ca.SX, xidd: ca.SX, f_ext: ca.SX,
+                           p: ca.SX) -> list[ca.SX]:
+    """``M(xi) xidd + bias(xi, xid, f_ext)`` (2n,) [N m], written two ways.
+
+    The model's ``inverse_dynamics_xi`` never forms ``M`` (the Euler-Lagrange operator,
+    15 % shorter on its own); ``M xidd + bias_xi`` shares ``M``, ``C xid`` and ``G`` with a
+    computed-torque controller that forms them anyway.  Which is shorter depends on the
+    rest of the function: build the function both ways and keep the shorter
+    (:func:`integrators.cheapest`).
+    """
+    fns = model.functions
+    return [fns["inverse_dynamics_xi"](xi, xid, xidd, f_ext, p),
+            ca.mtimes(fns["mass_matrix_xi"](xi, p), xidd) + fns["bias_xi"](xi, xid, f_ext, p)]
+
+
 def build_loop(model: Model, controller: Controller, environment: Environment,
                reference: Reference, allocation: TensionAllocation | None = None
                ) -> ClosedLoop:
@@ -315,29 +332,34 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     # The same loop in second-order (inverse-dynamics) form, for implicit steps that solve
     # for the acceleration a without M^-1 (integrators, "sdirk3_id"): r = M a + bias - tau.
     acc = ca.SX.sym("a", nq)
-    idyn = model.functions["inverse_dynamics_xi"]
+    idyn = functools.partial(inverse_dynamics_forms, model)
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
     x_p = f_fun(sp[:nq], p)
     f_p = environment.force(x_p, t, env_p)
     qdd_p = fd(sp[:nq], sp[nq:], tau_p, f_p, p)
-    r_p = idyn(sp[:nq], sp[nq:], acc, f_p, p) - tau_p
+
     def fn(name, ins, outs, names_in, names_out):  # noqa: ANN001
         # cse merges what the controller and the dynamics both compute (G, J, M):
         # a quarter to a half fewer instructions.
         return ca.Function(name, ins, [ca.cse(o) for o in outs], names_in, names_out)
+
+    def shortest(name, ins, forms, names_in, names_out):  # noqa: ANN001
+        return cheapest([fn(name, ins, [r], names_in, names_out) for r in forms])
 
     fns = {
         "rhs": fn("rhs", [t, s, empty, prm], [ca.vertcat(xid, xidd, zdot)],
                   ["t", "s", "u", "P"], ["sdot"]),
         "plant": fn("plant", [t, sp, u_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
                     ["t", "s", "u", "P"], ["sdot"]),
-        "implicit": fn("implicit", [t, s, empty, prm, acc],
-                       [ca.vertcat(idyn(xi, xid, acc, f_ext, p) - tau_app, zdot)],
-                       ["t", "s", "u", "P", "a"], ["r"]),
-        "plant_implicit": fn("plant_implicit", [t, sp, u_in, prm, acc], [r_p],
+        "implicit": shortest("implicit", [t, s, empty, prm, acc],
+                             [ca.vertcat(r - tau_app, zdot)
+                              for r in idyn(xi, xid, acc, f_ext, p)],
                              ["t", "s", "u", "P", "a"], ["r"]),
+        "plant_implicit": shortest("plant_implicit", [t, sp, u_in, prm, acc],
+                                   [r - tau_p for r in idyn(sp[:nq], sp[nq:], acc, f_p, p)],
+                                   ["t", "s", "u", "P", "a"], ["r"]),
         "control": fn("control", [t, s, prm], [held, zdot], ["t", "s", "P"],
                       ["tau" if allocation is None else "f", "zdot"]),
         "outputs": fn("outputs", [t, s, prm], [x, x_d, f_ext, tau_app, *extra],
@@ -349,4 +371,4 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
                       reference=reference, functions=fns, allocation=allocation)
 
 
-__all__ = ["Reference", "ClosedLoop", "build_loop"]
+__all__ = ["Reference", "ClosedLoop", "build_loop", "inverse_dynamics_forms"]
