@@ -29,7 +29,7 @@ from .integrators import REUSABLE
 from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams, param_names
-from .simulation import (ClosedLoop, Reference, SimOptions, SimResult,
+from .simulation import (RATE_BOUND, ClosedLoop, Reference, SimOptions, SimResult,
                          build_loop, compile_loop, simulate)
 
 _D = math.radians
@@ -142,7 +142,7 @@ PAPER_RUNS = {"A": ("compliance", "impedance"), "B": ("impedance_force", "admitt
 
 _OPTION_KEYS = {f.name for f in dataclasses.fields(SimOptions)}
 #: Settings of a run that are neither gains nor integrator options.
-RUN_SETTINGS = ("duration", "q0", "compiled", "progress", "build_dir")
+RUN_SETTINGS = ("duration", "q0", "compiled", "progress", "build_dir", "rate_bound")
 #: Tension bounds of tendon actuation [N]: fields of the run's TensionAllocation.
 TENSION_KEYS = ("f_min", "f_max")
 #: What ``wall.<field>`` and ``walls[i].<field>`` may set.
@@ -365,8 +365,9 @@ def override_options(base: SimOptions, opts: Mapping[str, object]) -> SimOptions
     given another method without a Newton matrix (rk4, esdirk3) or a ``control_rate``
     and no ``newton_reuse``, the run takes 1.  Under sampled-data control one Newton
     iteration with a kept matrix misses fast dynamics: B admittance at 1 kHz and dt =
-    1e-4 s diverges at 0.02 s with a fresh matrix (as at dt = 1e-5 s), not at all with
-    newton_reuse = 4 or 8 (BENCHMARKS.md, third pass).  Asked for, it is used.
+    1e-4 s diverges at 0.02 s with a fresh matrix (as at dt = 1e-5 s); with
+    newton_reuse = 4 or 8 it stays below the state bound and is reported by the rate
+    bound only (BENCHMARKS.md, third pass).  Asked for, it is used.
     """
     opts = dict(opts)
     if "newton_reuse" not in opts and (
@@ -392,7 +393,8 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
         ``h_max``; ``actuation="tendons"`` with the tension bounds
         ``f_min``, ``f_max`` [N], one number or one per tendon, or
         ``allocation=TensionAllocation(...)``), run settings (``duration`` [s],
-        ``q0`` [rad], ``compiled``, ``progress``), walls (``wall.stiffness`` [N/m]
+        ``q0`` [rad], ``compiled``, ``progress``, ``rate_bound`` [rad/s]: :func:`simulate`'s
+        divergence bound on the bending rates), walls (``wall.stiffness`` [N/m]
         sets every wall's; ``wall.position`` [m] or ``wall.positions`` for an
         experiment with one wall; ``walls[i].<field>`` for wall ``i``), and the
         robot's runtime parameters (``sections[i].<field>``, ``gravity[k]``, or a
@@ -420,7 +422,8 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
         cl = dataclasses.replace(cl, loop=loop)
     s0 = loop.initial_state(q0)  # type: ignore[arg-type]
     res = simulate(cl, duration, s0, run["params"],  # type: ignore[arg-type]
-                   progress=run.get("progress", False))  # type: ignore[arg-type]
+                   progress=run.get("progress", False),  # type: ignore[arg-type]
+                   rate_bound=run.get("rate_bound", RATE_BOUND))  # type: ignore[arg-type]
     res.metrics = compute_metrics(res, exp)
     res.meta.update({"experiment": exp.name,
                      "gains": {k: v.tolist() for k, v in

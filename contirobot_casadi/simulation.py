@@ -48,9 +48,58 @@ def _progress(label: str, frac: float, t0: float, stream=sys.stderr) -> None:  #
 #: compute at ~15 us a step): a longer run is almost surely a unit mistake.
 MAX_STEPS = 10 ** 8
 
+#: Default ``rate_bound`` of :func:`simulate` [rad/s]: a section whose curvature vector
+#: ``xi_i = theta_i (cos Phi_i, sin Phi_i)`` changes faster than this counts as
+#: diverged.  (docs/MODEL.md, "Divergence": the measured margins)
+RATE_BOUND = 2e3
+
+
+def _check_bound(name: str, value: object) -> float:
+    """``value`` as a float > 0 (``inf``: no bound), else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not value > 0:  # (nan > 0 is False)
+        raise ValueError(f"{name} must be a number > 0 (inf: no bound), got {value!r}")
+    return float(value)
+
+
+def _first_divergence(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_bound: float,
+                      rate_bound: float) -> tuple[int, str, str] | None:
+    """The first logged sample that counts as diverged: ``(index, bound, what)``, or None.
+
+    ``ts_log`` (n, 1 + ns) rows ``[t; xi; xid; z]``, ``y_log`` (n, ny) the outputs.
+    ``bound`` is ``"non-finite"`` or the bounds crossed (``"rate_bound"``,
+    ``"state_bound"`` or both, joined by "and"); ``what`` says by what, and when.  A
+    section's rate is ``|xid_i|`` [rad/s], the 2-norm of the rates of its two regular
+    coordinates, ``sqrt(thetad_i^2 + (theta_i Phid_i)^2)``: the same in every bending
+    plane, unlike an entry of the paper's ``qd`` (``phid_i`` is unbounded near straight).
+    """
+    finite = np.isfinite(ts_log).all(axis=1) & np.isfinite(y_log).all(axis=1)
+    with np.errstate(invalid="ignore"):  # nan compares False: the finite check has it
+        state = np.abs(ts_log[:, 1:]).max(axis=1, initial=0.0)
+        xid = ts_log[:, 1 + nq:1 + 2 * nq]
+        rates = np.hypot(xid[:, 0::2], xid[:, 1::2])
+        bad = ~finite | (state > state_bound) | (rates.max(axis=1, initial=0.0) > rate_bound)
+    if not bad.any():
+        return None
+    i = int(np.argmax(bad))
+    t = f"at t = {ts_log[i, 0]:.6g} s"
+    if not finite[i]:
+        return i, "non-finite", f"the sample {t} is not finite"
+    crossed, what = [], []
+    if rates[i].max(initial=0.0) > rate_bound:
+        j = int(np.argmax(rates[i]))
+        crossed.append("rate_bound")
+        what.append(f"section {j + 1} bent at |xid_{j + 1}| = {rates[i, j]:.3g} rad/s "
+                    f"(> rate_bound = {rate_bound:g} rad/s)")
+    if state[i] > state_bound:
+        crossed.append("state_bound")
+        what.append(f"a state entry reached {state[i]:.3g} (> state_bound = {state_bound:g})")
+    return i, " and ".join(crossed), " and ".join(what) + f" {t}"
+
 
 def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarray | None = None,
-             *, progress: bool | str = False, state_bound: float = 1e6) -> SimResult:
+             *, progress: bool | str = False, state_bound: float = 1e6,
+             rate_bound: float = RATE_BOUND) -> SimResult:
     """Run a compiled loop from ``s0`` to ``t_final``.
 
     Parameters
@@ -65,15 +114,31 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     progress : bool or str
         Print a progress bar to stderr (a string is its label).
     state_bound : float
-        A state entry beyond this magnitude counts as divergence.
+        A state entry beyond this magnitude counts as divergence (the C drivers stop
+        there too).
+    rate_bound : float
+        [rad/s] (> 0; ``inf``: none): a section whose bending rate ``|xid_i|`` (the
+        2-norm of its regular coordinates' rates, ``sqrt(thetad_i^2 + (theta_i
+        Phid_i)^2)``) exceeds this counts as divergence.  Unlike ``state_bound`` it
+        does not depend on how much an integrator damps a runaway.  The default
+        (:data:`RATE_BOUND`) is far above any physical run of the paper's robot and
+        below any runaway seen (docs/MODEL.md, "Divergence").
+
+    Both bounds, and non-finite values, are checked at every log sample (after each
+    compiled chunk, on every path: fixed-step, adaptive, compiled or not); the result
+    ends at the last sample before the first that fails.
 
     Raises
     ------
     SimulationDiverged
-        With the time, the last finite state and the partial result.
+        With the time, the last finite state and the partial result; the message says
+        which bound was crossed (``state_bound``, ``rate_bound`` or a non-finite value).
+    ValueError
+        For a bad ``t_final``, ``params``, ``s0`` or ``rate_bound``.
     """
     if not (isinstance(t_final, (int, float)) and np.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be > 0, got {t_final!r}")
+    rate_bound = _check_bound("rate_bound", rate_bound)
     if not cl.options.adaptive and t_final / cl.options.dt > MAX_STEPS:
         raise ValueError(f"t_final = {t_final!r} s is more than the {MAX_STEPS:.0e} steps a run "
                          f"may take: at most {MAX_STEPS * cl.options.dt:g} s at dt = "
@@ -119,23 +184,23 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                 dataclasses.replace(settings, max_steps=float(max(left, 1))), breaks)
             for key, v in st.items():
                 stats[key] = stats.get(key, 0) + v
-            if st["status"] in (2, 3):
-                too_small = (t_reached, "step size too small" if st["status"] == 2 else
-                             f"more than the {MAX_STEPS:.0e} steps a run may take")
-                ts_rows.append(ts_log.T)
-                y_rows.append(y_log.T)
-                failure = ts_log.shape[1]
-                break
+            stopped = st["status"] in (2, 3)
         else:
             ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound)
+            stopped = False
         ts_log, y_log = np.asarray(ts_log).T, np.asarray(y_log).T
-        bad = ~np.isfinite(ts_log).all(axis=1) | (np.abs(ts_log[:, 1:]).max(axis=1) > state_bound) \
-            | ~np.isfinite(y_log).all(axis=1)
-        if bad.any():
-            first = int(np.argmax(bad))
-            ts_rows.append(ts_log[:first])
-            y_rows.append(y_log[:first])
-            failure = first
+        crossed = _first_divergence(ts_log, y_log, loop.model.nq, state_bound, rate_bound)
+        if crossed is not None:
+            failure = crossed[0]
+            ts_rows.append(ts_log[:failure])
+            y_rows.append(y_log[:failure])
+            break
+        if stopped:  # adaptive, not diverged: the step size or the step count gave out
+            too_small = (t_reached, "step size too small" if st["status"] == 2 else
+                         f"more than the {MAX_STEPS:.0e} steps a run may take")
+            ts_rows.append(ts_log)
+            y_rows.append(y_log)
+            failure = ts_log.shape[0]
             break
         ts_rows.append(ts_log)
         y_rows.append(y_log)
@@ -180,16 +245,20 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                 f"{opt.atol:g}); last sample at t = {result.t[-1]:.6g} s, q = "
                 f"{np.array2string(q_last, precision=4)}; try looser rtol/atol",
                 float(result.t[-1]), np.concatenate([q_last, qd_last, result.z[-1]]), result)
+        _, bound, what = crossed
         raise SimulationDiverged(
             f"simulation diverged after t = {result.t[-1]:.6g} s ({loop.controller.kind}, "
-            + (f"{opt.method}, rtol = {opt.rtol:g}): " if opt.adaptive else
-               f"{opt.method}, dt = {opt.dt:g} s): ") + "last finite state q = "
+            + (f"{opt.method}, rtol = {opt.rtol:g}" if opt.adaptive else
+               f"{opt.method}, dt = {opt.dt:g} s") + f"; {bound}): {what}; last finite state q = "
             f"{np.array2string(q_last, precision=4)}, qd = "
             f"{np.array2string(qd_last, precision=4)}; "
             + ("try a smaller dt or the sdirk3 integrator" if opt.method == "rk4"
                else "try a tighter rtol" if opt.adaptive
                else "try newton_reuse = 1, a smaller dt or more newton_iters" if opt.split
-               else "try a smaller dt or more newton_iters"), float(result.t[-1]),
+               else "try a smaller dt or more newton_iters")
+            # no step size tames a closed loop that is itself unstable
+            + ("; or the closed loop itself is unstable (gains, control rate)"
+               if "rate_bound" in bound else ""), float(result.t[-1]),
             np.concatenate([q_last, qd_last, result.z[-1]]), result)
     return result
 
@@ -198,5 +267,5 @@ __all__ = ["Reference", "ClosedLoop", "build_loop", "SimOptions", "CompiledLoop"
            "TensionAllocation",
            "chunk_function", "compile_loop", "library_key", "build_announced", "LIBRARY_NAME",
            "SimResult",
-           "SimulationDiverged", "simulate",
+           "SimulationDiverged", "simulate", "RATE_BOUND",
            "switch_segments", "cvodes_integrators", "run_integrators", "reference_solution"]

@@ -60,11 +60,15 @@ def test_diverging_run_exit_code(capsys):
     assert "diverged after t =" in capsys.readouterr().err
 
 
-def test_diverging_run_saves_its_partial_result(tmp_path, capsys):
-    # sampled control at 1 kHz drives admittance unstable after a while (test_simulation)
+@pytest.mark.parametrize("integrator", [[], ["--integrator", "sdirk3_id"],
+                                        ["--integrator", "sdirk2_id"]])
+def test_diverging_run_saves_its_partial_result(integrator, tmp_path, capsys):
+    # sampled control at 1 kHz drives admittance unstable (test_simulation); sdirk2_id
+    # damps the runaway below the state bound, not below the bound on the bending rates
     assert main(["simulate", "-e", "B", "-c", "admittance", "--dt", "1e-4", "--duration", "1",
-                 "--control-rate", "1000", "--out", str(tmp_path)]) == 3
+                 "--control-rate", "1000", "--out", str(tmp_path), *integrator]) == 3
     err = capsys.readouterr().err
+    assert "rate_bound" in err and "rad/s" in err
     t_div = float(err.split("diverged after t = ")[1].split(" s")[0])
     res = SimResult.load_npz(tmp_path / "B_admittance.npz")
     assert res.meta["status"] == "diverged" and res.t[-1] == pytest.approx(t_div, abs=1e-12)

@@ -6,7 +6,7 @@ import pytest
 from tolerances import SIM_FORCE, SIM_POSITION
 
 from contirobot_casadi.experiments import PAPER_RUNS, run_experiment, setup
-from contirobot_casadi.simulation import (MAX_STEPS, SimResult, SimulationDiverged,
+from contirobot_casadi.simulation import (MAX_STEPS, SimOptions, SimResult, SimulationDiverged,
                                           compile_loop, reference_solution, simulate)
 
 ALL_RUNS = [(e, c) for e, cs in PAPER_RUNS.items() for c in cs]
@@ -98,6 +98,9 @@ def test_simulate_checks_its_inputs():
     for t_final in (1e308, 1e300, 1.01 * MAX_STEPS * opt.dt):
         with pytest.raises(ValueError, match="steps a run may take"):
             simulate(cl, t_final, loop.initial_state(e.q0))
+    for bad in (0.0, -1.0, np.nan, -np.inf, "1e3", None, True):
+        with pytest.raises(ValueError, match="rate_bound must be a number > 0"):
+            simulate(cl, 0.1, loop.initial_state(e.q0), rate_bound=bad)
 
 
 def test_loop_construction_errors():
@@ -314,3 +317,57 @@ def test_a_run_diverging_with_a_kept_matrix_suggests_a_fresh_one():
     cl = compile_loop(loop, opt)
     with pytest.raises(SimulationDiverged, match="try newton_reuse = 1, a smaller dt"):
         simulate(cl, 0.1, loop.initial_state(e.q0), state_bound=1e-9)
+
+
+def _bending_rates(res: SimResult) -> np.ndarray:
+    """Each section's ``|xid_i|`` (N, n) [rad/s], from the paper's (theta, phi).
+
+    ``xi_i = theta_i (cos Phi_i, sin Phi_i)`` with ``Phi_i = phi_1 + ... + phi_i``, so
+    ``|xid_i| = sqrt(thetad_i^2 + (theta_i Phid_i)^2)``: a second derivation of what
+    simulate bounds in the loop's own coordinates.
+    """
+    big_phid = np.cumsum(res.qd[:, 1::2], axis=1)
+    return np.hypot(res.qd[:, 0::2], res.q[:, 0::2] * big_phid)
+
+
+@pytest.mark.parametrize("path", ["compiled", "virtual machine", "esdirk3"])
+def test_the_rate_bound_ends_a_run_before_the_first_sample_past_it(path):
+    # logged every step: from rest, the bending rates rise over the first samples
+    e, loop, opt, _ = setup("B", "impedance_force", log_dt=5e-4)
+    if path == "esdirk3":
+        opt = SimOptions(method="esdirk3", dt=opt.dt, log_dt=opt.log_dt, rtol=1e-2, atol=1e-4)
+    cl = compile_loop(loop, opt, compiled=path != "virtual machine")
+    s0 = loop.initial_state(e.q0)
+    full = simulate(cl, 0.02, s0, rate_bound=np.inf)
+    rates = _bending_rates(full).max(axis=1)
+    bound = 0.5 * rates.max()
+    first = int(np.argmax(rates > bound))
+    assert rates[0] == 0 and 1 < first < len(rates) - 1
+    with pytest.raises(SimulationDiverged, match=r"; rate_bound\): section [12] bent at") as info:
+        simulate(cl, 0.02, s0, rate_bound=bound)
+    part = info.value.partial
+    assert info.value.time == full.t[first - 1] and len(part.t) == first
+    assert np.array_equal(part.x, full.x[:first]) and np.array_equal(part.q, full.q[:first])
+    assert f"at t = {full.t[first]:.6g} s" in str(info.value)
+
+
+@pytest.mark.parametrize("method", ["sdirk2_id", "euler"])
+def test_a_sampled_runaway_diverges_whatever_the_integrators_damping(method):
+    # B admittance held at 1 kHz is a violently unstable sampled loop (the inner
+    # compliance loop's fastest mode is a few thousand 1/s).  sdirk2_id and euler damp
+    # the runaway enough to keep every state entry below state_bound, but a section
+    # bent through more than a full turn within 0.1 s is no physical run.
+    e, loop, opt, _ = setup("B", "admittance", method=method, dt=1e-4, control_rate=1000.0)
+    cl = compile_loop(loop, opt)
+    s0 = loop.initial_state(e.q0)
+    unbounded = simulate(cl, 0.1, s0, rate_bound=np.inf)
+    assert np.abs(unbounded.q[:, 0::2]).max() > 2 * np.pi
+    with pytest.raises(SimulationDiverged, match=r"; rate_bound\): section [12] bent at") as info:
+        simulate(cl, 0.1, s0)
+    assert info.value.time <= 0.02 and "the closed loop itself is unstable" in str(info.value)
+    # the last sample kept is below the bound, the next (the unbounded run's) above it
+    from contirobot_casadi.simulation import RATE_BOUND
+
+    n = len(info.value.partial.t)
+    assert _bending_rates(info.value.partial).max() <= RATE_BOUND
+    assert _bending_rates(unbounded)[n].max() > RATE_BOUND
