@@ -30,7 +30,7 @@ from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams, param_names
 from .simulation import (RATE_BOUND, ClosedLoop, Reference, SimOptions, SimResult,
-                         build_loop, compile_loop, simulate)
+                         _check_bound, build_loop, compile_loop, simulate)
 
 _D = math.radians
 
@@ -314,6 +314,8 @@ def setup(name: str, controller: str | Controller, **overrides: object
                          f"{sorted(CONTROLLERS)}")
     ctrl, opts, run, wall_changes, robot_changes = _split_overrides(ctrl, overrides,
                                                                     base.n_sections)
+    if "rate_bound" in run:  # checked now: a sweep's bad point fails before any run
+        run["rate_bound"] = _check_bound("rate_bound", run["rate_bound"])
     bounds = {k: opts.pop(k) for k in TENSION_KEYS if k in opts}
     if bounds:
         if "allocation" in opts:

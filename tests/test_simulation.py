@@ -101,6 +101,9 @@ def test_simulate_checks_its_inputs():
     for bad in (0.0, -1.0, np.nan, -np.inf, "1e3", None, True):
         with pytest.raises(ValueError, match="rate_bound must be a number > 0"):
             simulate(cl, 0.1, loop.initial_state(e.q0), rate_bound=bad)
+    # a run setting of the experiments, checked before anything is built or run
+    with pytest.raises(ValueError, match="rate_bound must be a number > 0"):
+        setup("B", "admittance", rate_bound=-1.0)
 
 
 def test_loop_construction_errors():
