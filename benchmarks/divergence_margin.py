@@ -1,6 +1,6 @@
 """The bending rates of legitimate runs and of a runaway: the margin behind ``RATE_BOUND``.
 
-    python benchmarks/divergence_margin.py runaway | paper | sections [N ...]
+    python benchmarks/divergence_margin.py runaway | paper | sections [N ...] [vm]
     python benchmarks/divergence_margin.py study A|B K[,K...] [fine] [c=CTRL[,CTRL...]]
 
 Every run goes without the rate bound (``rate_bound = inf``; the state bound 1e6 stays)
@@ -20,7 +20,9 @@ exceeded 1e2, 1e3 and 1e4 rad/s.
     those controllers only.
 ``sections``
     ``N`` uniform sections (default 6 8): compliance from 1 deg to a target of 20 deg
-    per section, no wall, sdirk3 at dt = 1e-3 s, 3 s, logged every step.
+    per section, no wall, sdirk3 at dt = 1e-3 s, 3 s, logged every step.  ``vm``: on
+    the CasADi virtual machine, 1 s (the 6-section library took 26 min to compile on a
+    busy 2-core machine; the virtual machine's 8-section loop was built in 8.5 min).
 """
 from __future__ import annotations
 
@@ -97,14 +99,16 @@ def main(argv: list[str]) -> int:
         from contirobot_casadi.simulation import (Reference, SimOptions, build_loop,
                                                   compile_loop, simulate)
 
-        for n in [int(a) for a in argv[1:]] or [6, 8]:
+        vm = "vm" in argv[1:]
+        for n in [int(a) for a in argv[1:] if a != "vm"] or [6, 8]:
             q_ref = np.zeros(2 * n)
             q_ref[0::2] = np.radians(20.0)
             loop = build_loop(build_model(RobotParams.uniform(n)), Compliance(), Environment(),
                               Reference(q_start=tuple(q_ref)))
             s0 = loop.initial_state(np.radians(1.0) * np.ones(2 * n))
-            cl = compile_loop(loop, SimOptions(dt=1e-3, log_dt=1e-3))
-            report(f"{n} sections, compliance 1 -> 20 deg", lambda: simulate(cl, 3.0, s0, **inf))
+            cl = compile_loop(loop, SimOptions(dt=1e-3, log_dt=1e-3), compiled=not vm)
+            report(f"{n} sections, compliance 1 -> 20 deg", lambda: simulate(
+                cl, 1.0 if vm else 3.0, s0, **inf))
     else:
         print(__doc__)
         return 2
