@@ -1,9 +1,10 @@
 """Per-step cost of the compiled closed loop against the number of sections (issue #12, target 2).
 
-    python benchmarks/step_scaling.py [N ...] [reuse=K]    (default 1 2 3 4)
+    python benchmarks/step_scaling.py [N ...] [reuse=K] [method=M]    (default 1 2 3 4)
 
 For n uniform sections: the compliance loop (default gains, no wall, a fixed target at
-20 deg per section), the experiments' integrator (sdirk3_id, one Newton iteration) at
+20 deg per section), the experiments' integrator (``method=``, default experiment A's:
+sdirk2_id, one Newton iteration) at
 dt = 5e-3 s, built without the model's other functions; callgrind on ``step_profile.c``
 (difference of 400 and 200 steps, one log sample per 10 steps) gives instructions per
 step, and ``step_profile`` alone the wall-clock median per step (4000 steps, 5 repeats).
@@ -32,22 +33,26 @@ def main(argv: list[str]) -> int:
     from contirobot_casadi.environment import Environment
     from contirobot_casadi.loop import Reference, build_loop
 
+    from contirobot_casadi.experiments import experiment
+
     reuse = [int(a.split("=")[1]) for a in argv if a.startswith("reuse=")]
     k = reuse[0] if reuse else None
-    sections = [int(a) for a in argv if not a.startswith("reuse=")] or [1, 2, 3, 4]
+    methods = [a.split("=")[1] for a in argv if a.startswith("method=")]
+    method = methods[0] if methods else experiment("A").options.method
+    sections = [int(a) for a in argv if "=" not in a] or [1, 2, 3, 4]
     extra = [] if k is None else [str(k)]
     tmp = Path(tempfile.mkdtemp(prefix="step_scaling_"))
     exe = tmp / "step_profile"
     subprocess.run(["cc", "-O2", "-std=c99", str(HERE / "step_profile.c"), "-o", str(exe),
                     "-ldl"], check=True)
-    print("sections  Ir/step  us/step  Newton-function Ir")
+    print(f"{method}, newton_reuse = {k or 1}\nsections  Ir/step  us/step  Newton-function Ir")
     for n in sections:
         model = build_model(RobotParams.uniform(n))
         q0 = np.zeros(2 * n)
         q0[0::2] = np.radians(20.0)
         loop = build_loop(model, Compliance(), Environment(), Reference(q_start=tuple(q0)))
         s0 = loop.initial_state(np.radians(1.0) * np.ones(2 * n))
-        code = embedded.generate("contirobot", loop=loop, method="sdirk3_id", newton_iters=1,
+        code = embedded.generate("contirobot", loop=loop, method=method, newton_iters=1,
                                  initial_state=s0, split=k is not None)
         lib = codegen.build(code).library
         prof = []

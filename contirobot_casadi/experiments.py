@@ -107,12 +107,12 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
                          "impedance": Impedance(Kd=50.0, Dd=150.0, Md=10.0),
                          "position": PositionControl()},
             force_component=3, force_target=None, phases=(50.0,),
-            # SDIRK3 on the inverse-dynamics residual with one Newton iteration per stage:
-            # as accurate here as two on the first-order form, at half the cost; its Newton
-            # matrix kept over 8 steps (and refreshed at contacts): the four paper runs'
-            # errors as with a fresh one, 1.6x faster (BENCHMARKS.md, "Where the step's
-            # time goes").
-            options=SimOptions(dt=5e-3, method="sdirk3_id", newton_iters=1, newton_reuse=8,
+            # The two-stage L-stable SDIRK2 on the inverse-dynamics residual, one Newton
+            # iteration per stage, its Newton matrix kept over 8 steps (and refreshed at
+            # contacts): the four paper runs within a quarter of the accuracy limits
+            # (1e-4 m, 1e-3 N) at two residuals a step where SDIRK3 takes three, 1.4x
+            # faster than sdirk3_id (BENCHMARKS.md, "Where the step's time goes").
+            options=SimOptions(dt=5e-3, method="sdirk2_id", newton_iters=1, newton_reuse=8,
                                log_dt=0.05),
             paper={"compliance": {"note": "lower force, no spike; smaller error before 50 s"},
                    "impedance": {"note": "force spike; smaller error after 50 s"}})
@@ -130,7 +130,7 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
                                                   inner=Compliance(Kp=1.0, Kv=8.0)),
                          "position": PositionControl()},
             force_component=3, force_target=0.5,
-            options=SimOptions(dt=5e-4, method="sdirk3_id", newton_iters=1, newton_reuse=8,
+            options=SimOptions(dt=5e-4, method="sdirk2_id", newton_iters=1, newton_reuse=8,
                                log_dt=0.01),
             paper={"impedance_force": {"overshoot_pct": 0.0, "settling_time_s": 1.1244},
                    "admittance": {"overshoot_pct": 5.3, "settling_time_s": 7.2339}})

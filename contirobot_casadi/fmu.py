@@ -832,7 +832,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "name (default: the paper's two-section robot)")
     p.add_argument("--kind", choices=KINDS, default="cs",
                    help="cs: FMI 2.0 co-simulation (default); me: FMI 3.0 model exchange")
-    p.add_argument("--integrator", choices=["sdirk3", "rk4", "euler"],
+    p.add_argument("--integrator", choices=["sdirk2_id", "sdirk3_id", "sdirk3", "rk4", "euler"],
                    help="co-simulation: the loop's integrator (default: the experiment's)")
     p.add_argument("--step-size", dest="step_size", type=float,
                    help="co-simulation: start value of step_size [s], the largest "

@@ -61,10 +61,11 @@ def test_diverging_run_exit_code(capsys):
 
 
 @pytest.mark.parametrize("integrator", [[], ["--integrator", "sdirk3_id"],
-                                        ["--integrator", "sdirk2_id"]])
+                                        ["--integrator", "sdirk3"]])
 def test_diverging_run_saves_its_partial_result(integrator, tmp_path, capsys):
-    # sampled control at 1 kHz drives admittance unstable (test_simulation); sdirk2_id
-    # damps the runaway below the state bound, not below the bound on the bending rates
+    # sampled control at 1 kHz drives admittance unstable (test_simulation); the default
+    # sdirk2_id damps the runaway below the state bound, not below the bound on the
+    # bending rates
     assert main(["simulate", "-e", "B", "-c", "admittance", "--dt", "1e-4", "--duration", "1",
                  "--control-rate", "1000", "--out", str(tmp_path), *integrator]) == 3
     err = capsys.readouterr().err
@@ -356,8 +357,8 @@ def test_help_states_the_experiments_defaults():
     assert (a.options.log_dt, b.options.log_dt) == (0.05, 0.01) and "A 0.05, B 0.01" in text
     assert a.options.newton_iters == b.options.newton_iters == 1 \
         and "(default: the experiment's, 1)" in text
-    assert a.options.method == b.options.method == "sdirk3_id" \
-        and "(default: the experiment's, sdirk3_id)" in text
+    assert a.options.method == b.options.method == "sdirk2_id" \
+        and "(default: the experiment's, sdirk2_id)" in text
 
 
 # ----------------------------------------------------------------------- statics

@@ -379,7 +379,7 @@ def test_run_experiment_announces_with_progress_only(monkeypatch, capfd):
     monkeypatch.setattr(experiments, "_COMPILED", {})
     run_experiment("B", "impedance_force", duration=0.02, progress=True)
     first = capfd.readouterr().err.splitlines()[0]
-    assert re.fullmatch(r"compiling the closed loop for impedance_force/B \(sdirk3_id, "
+    assert re.fullmatch(r"compiling the closed loop for impedance_force/B \(sdirk2_id, "
                         r"split Newton\) "
                         r"\(once; cached in .+\)", first), first
 
