@@ -62,8 +62,7 @@ DESCRIPTIONS = {
     "potential_energy": "potential energy, elastic plus gravitational [J]",
     "forward_dynamics": "qdd = M^-1 (tau - C qd - G - D qd - J^T f_ext) [rad/s^2]",
     "inverse_dynamics": "tau = M qdd + C qd + G + D qd + J^T f_ext [N m]",
-    "bias": "h = C qd + G + D qd + J^T f_ext, the inverse dynamics at qdd = 0 [N m]",
-    "bias_xi": "h = C xid + G + D xid + J^T f_ext in xi [N m]",
+    "bias_xi": "h = C xid + G + D xid + J^T f_ext in xi, the inverse dynamics at xidd = 0 [N m]",
     "statics": "static equilibrium q [rad] for tensions f_tendon [N], tip force F_tip [N] and "
                "moment M_tip [N m] (applied to the tip, base frame) from the guess q0; "
                "accept q where max|residual| <= 1e-9 scale [N m] (Newton reports no failure)",

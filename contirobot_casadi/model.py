@@ -625,7 +625,6 @@ class _Expressions:
             _function("kinetic_energy", {"q": q, "qd": qd, "p": p}, {"T": ke}),
             _function("forward_dynamics",
                       {"q": q, "qd": qd, "tau": tau, "f_ext": f_ext, "p": p}, {"qdd": qdd_fd}),
-            _function("bias", {"q": q, "qd": qd, "f_ext": f_ext, "p": p}, {"h": bias}),
             _function("inverse_dynamics",
                       {"q": q, "qd": qd, "qdd": qdd, "f_ext": f_ext, "p": p},
                       {"tau": ca.mtimes(m, qdd) + bias}),
@@ -655,7 +654,7 @@ FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
                 "tendon_jacobian_xi", "tendon_to_tau_xi"),
     "energy": ("potential_energy", "potential_energy_xi"),
     "dynamics": ("mass_matrix", "coriolis_matrix", "coriolis", "gravity", "kinetic_energy",
-                 "forward_dynamics", "bias", "inverse_dynamics", "mass_matrix_xi",
+                 "forward_dynamics", "inverse_dynamics", "mass_matrix_xi",
                  "coriolis_matrix_xi", "coriolis_xi", "gravity_xi", "kinetic_energy_xi",
                  "forward_dynamics_xi", "bias_xi", "inverse_dynamics_xi"),
     # Built from the kinematics, tendon and energy groups (statics.py), not the dynamics.
