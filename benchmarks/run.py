@@ -1,11 +1,14 @@
 #!/usr/bin/env python3
 """Run the full benchmark suite and write BENCHMARKS.md from its JSON results.
 
-    python benchmarks/run.py            # full run (a few minutes), writes BENCHMARKS.md
+    python benchmarks/run.py            # full run, slow benchmarks included; writes BENCHMARKS.md
     python benchmarks/run.py --report   # only rewrite BENCHMARKS.md from benchmarks/results.json
 
-Every comparison is taken side by side in the same run; medians and ratios are
-reported, never an absolute time from another run.
+Every comparison in a generated table is taken side by side in the same run; medians and
+ratios are reported, never an absolute time from another run.  The hand-written parts
+(measurements outside the suite, and the prose on a generated table) live in the
+benchmarks/*.md files listed in HAND_SECTIONS and are copied in verbatim, each after the
+generated section it follows: edit those files, not BENCHMARKS.md.
 """
 from __future__ import annotations
 
@@ -20,8 +23,26 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results.json"
-#: Hand-measured sections (callgrind runs outside the pytest suite), copied into the report.
-HAND_SECTIONS = (HERE / "fd_cost.md", HERE / "step_cost.md")
+#: Hand-written parts of BENCHMARKS.md, copied in verbatim: (generated section it follows,
+#: file under benchmarks/), in the report's order.  Measurements taken outside the pytest
+#: suite (callgrind, alternated scripts) and the prose that discusses a generated table; edit
+#: these files, never BENCHMARKS.md, which run.py rewrites.  Every benchmarks/*.md must be
+#: listed here (report() refuses otherwise, so that no hand text is dropped silently).
+HAND_SECTIONS = (
+    ("3", "end_to_end.md"),      # after §3's table: its second pass and target 1
+    ("3b", "sampled.md"),        # after §3b's table: target 3, the subset run
+    ("3b", "step_scaling.md"),   # §3c per-step cost against the number of sections
+    ("3b", "paper_time.md"),     # §3d `contirobot paper` from a warm cache
+    ("3b", "adaptive.md"),       # §3e adaptive ESDIRK: its sweep, levers, contact events
+    ("4", "fd_cost.md"),         # forward dynamics cost after the rotary-inertia fix
+    ("4", "step_cost.md"),       # where the step's time goes: third, second, first pass
+    ("4", "notes.md"),           # ## Notes, last
+)
+#: The methods of §3's table, in its order; the ours_* rows get a ratio to cvodes_jit.
+END_TO_END = ("ours_sdirk3", "ours_esdirk3", "ours_esdirk3_states", "cvodes", "cvodes_jit",
+              "solve_ivp_BDF", "solve_ivp_Radau", "solve_ivp_LSODA", "python_loop_sdirk3")
+#: extra_info keys shown in the settings columns, in this order.
+SETTINGS = ("dt", "newton_iters", "newton_reuse", "rtol", "atol", "tol")
 
 
 def run_suite() -> None:
@@ -40,7 +61,47 @@ def _ms(s: float) -> str:
     return f"{s * 1e3:.1f} ms"
 
 
+def _ratio(r: float) -> str:
+    """A ratio with two significant digits below 10 (0.44×, 1.8×), one decimal above."""
+    return f"{r:.2f}×" if r < 1 else f"{r:.1f}×"
+
+
+def _settings(e: dict) -> str:
+    """The settings column: the keys of SETTINGS in extra_info (newton_reuse only if > 1)."""
+    return ", ".join(f"{k} = {e[k]}" for k in SETTINGS
+                     if k in e and not (k == "newton_reuse" and e[k] == 1))
+
+
+def _missing(heading: str) -> list[str]:
+    """A generated section whose results are not in this run: its heading and a line."""
+    return ["", heading, "", "*Not in this run's results (`benchmarks/results.json`).*"]
+
+
+def hand_sections(key: str) -> list[str]:
+    """The hand-written files that follow generated section ``key``, each after a blank line."""
+    out = []
+    for after, name in HAND_SECTIONS:
+        if after == key:
+            out += ["", (HERE / name).read_text().strip()]
+    return out
+
+
+def check_hand_sections() -> None:
+    """Every listed file exists and every benchmarks/*.md is listed (else ValueError)."""
+    listed = {name for _, name in HAND_SECTIONS}
+    for name in sorted(listed):
+        if not (HERE / name).is_file():
+            raise ValueError(f"HAND_SECTIONS: benchmarks/{name} does not exist")
+    extra = sorted(p.name for p in HERE.glob("*.md") if p.name not in listed)
+    if extra:
+        raise ValueError(f"benchmarks/{extra[0]} is not in run.py's HAND_SECTIONS, so the "
+                         "report would drop it")
+
+
 def report(data: dict) -> str:
+    """BENCHMARKS.md from pytest-benchmark's JSON ``data``: the generated sections, each
+    followed by its hand-written files (HAND_SECTIONS)."""
+    check_hand_sections()
     bench = data["benchmarks"]
 
     def find(**kw):
@@ -59,10 +120,8 @@ def report(data: dict) -> str:
              f"commit {data.get('commit_info', {}).get('id', '')[:10]}.", ""]
 
     # 1. functions
-    lines += ["## 1. Per-function cost (default two-section robot)", "",
-              "| function | SX instr. | C loop | ctypes direct | ctypes unchecked | "
-              "casadi.external | CasADi VM | VM / direct | direct − C |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    head = "## 1. Per-function cost (default two-section robot)"
+    rows = []
     for fn in ["fk", "jacobian", "jacobian_dot", "mass_matrix", "coriolis_matrix", "gravity",
                "forward_dynamics", "inverse_dynamics"]:
         row = {p: find(function=fn, path=p) for p in
@@ -71,10 +130,17 @@ def report(data: dict) -> str:
             continue
         c_s = row["c_harness"]["extra_info"]["c_ns_per_call"] * 1e-9
         m = {p: row[p]["stats"]["median"] for p in row if p != "c_harness"}
-        lines.append(f"| {fn} | {row['ctypes']['extra_info']['sx_instructions']} | {_us(c_s)} | "
-                     f"{_us(m['ctypes'])} | {_us(m['ctypes_unchecked'])} | "
-                     f"{_us(m['casadi_external'])} | {_us(m['casadi_vm'])} | "
-                     f"{m['casadi_vm'] / m['ctypes']:.1f}× | {_us(m['ctypes_unchecked'] - c_s)} |")
+        rows.append(f"| {fn} | {row['ctypes']['extra_info']['sx_instructions']} | {_us(c_s)} | "
+                    f"{_us(m['ctypes'])} | {_us(m['ctypes_unchecked'])} | "
+                    f"{_us(m['casadi_external'])} | {_us(m['casadi_vm'])} | "
+                    f"{m['casadi_vm'] / m['ctypes']:.1f}× | {_us(m['ctypes_unchecked'] - c_s)} |")
+    if rows:
+        lines += [head, "",
+                  "| function | SX instr. | C loop | ctypes direct | ctypes unchecked | "
+                  "casadi.external | CasADi VM | VM / direct | direct − C |",
+                  "|---|---|---|---|---|---|---|---|---|"] + rows
+    else:
+        lines += _missing(head)[1:]
     fd_c = find(function="forward_dynamics", path="c_harness")
     fd_u = find(function="forward_dynamics", path="ctypes_unchecked")
     if fd_c and fd_u:
@@ -88,11 +154,13 @@ def report(data: dict) -> str:
                   "unchecked path — the checked one also validates sizes and finiteness). "
                   "The C loop and the Python paths are separate measurements, so their "
                   "difference carries the machine's noise."]
+    lines += hand_sections("1")
     # 2. scaling
+    head = "## 2. Scaling with the number of sections"
     rows = sorted((b for b in bench if b["extra_info"].get("sections")),
                   key=lambda b: b["extra_info"]["sections"])
     if rows:
-        lines += ["", "## 2. Scaling with the number of sections", "",
+        lines += ["", head, "",
                   "| sections | FD SX instr. | FD C loop | M C loop | symbolic build | "
                   "compile | generated C |", "|---|---|---|---|---|---|---|"]
         for b in rows:
@@ -106,60 +174,92 @@ def report(data: dict) -> str:
             slope = math.log(z["fd_ns"] / a["fd_ns"]) / math.log(z["sections"] / a["sections"])
             lines += ["", f"Per-call cost of the forward dynamics grows as n^{slope:.2f} from "
                       f"{a['sections']} to {z['sections']} sections (target: no faster than n²)."]
+    else:
+        lines += _missing(head)
+    lines += hand_sections("2")
     # 3. experiments
-    lines += ["", "## 3. End-to-end experiments at 1e-4 m tip accuracy", "",
-              "Accuracy: max tip-position error over the run against CVODES at 1e-10, "
-              "asserted by each benchmark. CVODES uses the loosest tolerance decade that reaches "
-              "it; scipy's solve_ivp gets the compiled right-hand side and Jacobian through "
-              "ctypes.", "",
-              "Ratio: the method's median over ours (above 1: ours is faster).", "",
-              "| experiment | method | settings | tip error | median | ratio to ours |",
-              "|---|---|---|---|---|---|"]
-    for exp in ("A", "B"):
-        ours = find(experiment=exp, method="ours_sdirk3")
-        if not ours:
-            continue
-        for meth in ("ours_sdirk3", "cvodes", "cvodes_jit", "solve_ivp_BDF",
-                     "solve_ivp_Radau", "solve_ivp_LSODA", "python_loop_sdirk3"):
-            b = find(experiment=exp, method=meth)
-            if b and b["extra_info"].get("sampled"):
-                continue
-            if not b:
-                continue
-            e = b["extra_info"]
-            sett = ", ".join(f"{k} = {e[k]}" for k in ("dt", "newton_iters", "tol") if k in e)
-            lines.append(f"| {exp} | {meth} | {sett} | {e['tip_error_m']:.1e} m | "
-                         f"{_ms(b['stats']['median'])} | "
-                         f"{b['stats']['median'] / ours['stats']['median']:.1f}× |")
+    lines += end_to_end_table(bench, find)
+    lines += hand_sections("3")
     # 3b. sampled-data control
     lines += sampled_table(bench)
+    lines += hand_sections("3b")
     # 4. build
+    head = "## 4. Building the default robot's library"
     fresh, cached = find(kind="fresh"), find(kind="cached")
     if fresh and cached:
-        lines += ["", "## 4. Building the default robot's library", "",
+        lines += ["", head, "",
                   "| build | median |", "|---|---|",
                   f"| fresh: compile the 16 generated files in parallel on {os.cpu_count()} cores, "
                   f"link (generation not included) | "
                   f"{fresh['stats']['median']:.2f} s |",
                   f"| cached | {_ms(cached['stats']['median'])} |"]
-    lines += [part for f in HAND_SECTIONS if f.exists() for part in ("", f.read_text().strip())]
-    lines += ["", "## Notes", "", NOTES]
+    else:
+        lines += _missing(head)
+    lines += hand_sections("4")
     return "\n".join(lines) + "\n"
+
+
+def end_to_end_table(bench: list, find) -> list[str]:  # noqa: ANN001
+    """§3: every method of END_TO_END per experiment, its ratio to ours_sdirk3 and, for
+    ours, cvodes_jit's median over its own (issue #12's target 1: at least 2)."""
+    head = "## 3. End-to-end experiments at 1e-4 m tip accuracy"
+    lines = ["", head, "",
+             "Accuracy: max tip-position error over the run against CVODES at 1e-10, "
+             "asserted by each benchmark. CVODES uses the loosest tolerance decade that reaches "
+             "it; scipy's solve_ivp gets the compiled right-hand side and Jacobian through "
+             "ctypes. ours_esdirk3 is the adaptive compiled loop through `simulate()` (the "
+             "whole `SimResult`, outputs at every log sample, as ours_sdirk3); "
+             "ours_esdirk3_states is its C driver returning the states alone, as the CVODES "
+             "rows do.", "",
+             "Ratio to ours: the method's median over ours_sdirk3's (above 1: ours_sdirk3 is "
+             "faster). cvodes_jit / row: cvodes_jit's median over the row's, for our rows "
+             "(target 1 of issue #12: at least 2 at the same accuracy).", "",
+             "| experiment | method | settings | tip error | median | ratio to ours | "
+             "cvodes_jit / row |", "|---|---|---|---|---|---|---|"]
+    target, n_rows = [], 0
+    for exp in ("A", "B"):
+        ours, jit = find(experiment=exp, method="ours_sdirk3"), find(experiment=exp,
+                                                                     method="cvodes_jit")
+        got = []
+        for meth in END_TO_END:
+            b = find(experiment=exp, method=meth)
+            if not b or b["extra_info"].get("sampled"):
+                continue
+            e, med = b["extra_info"], b["stats"]["median"]
+            to_ours = _ratio(med / ours["stats"]["median"]) if ours else ""
+            to_jit = ""
+            if jit and meth.startswith("ours"):
+                to_jit = _ratio(jit["stats"]["median"] / med)
+                got.append(f"{meth} {to_jit}")
+            lines.append(f"| {exp} | {meth} | {_settings(e)} | {e['tip_error_m']:.1e} m | "
+                         f"{_ms(med)} | {to_ours} | {to_jit} |")
+            n_rows += 1
+        if got:
+            target.append(f"{exp}: " + ", ".join(got))
+    if not n_rows:
+        return _missing(head)
+    if target:
+        lines += ["", "Target 1 in this run (cvodes_jit's median over ours; ≥ 2× is met): "
+                  + "; ".join(target) + "."]
+    return lines
 
 
 def sampled_table(bench: list) -> list[str]:
     """Target 3: our sampled-data loop against CVODES restarted at every control tick."""
+    head = ("## 3b. Sampled-data control at 1 kHz (zero-order hold), 1e-4 m tip accuracy "
+            "(issue #12, target 3)")
     rows = [b for b in bench if b["extra_info"].get("sampled")]
     if not rows:
-        return []
-    lines = ["", "## 3b. Sampled-data control at 1 kHz (zero-order hold), 1e-4 m tip accuracy",
-             "", "`benchmarks/test_bench_sampled.py` (`-m slow`). The controller runs every "
-             "1 ms, its torque held and its state advanced by forward Euler at the ticks. "
-             "CVODES with `jit` is restarted at every tick (a discrete controller with a "
-             "variable-step solver); accuracy: max tip error against the same sampled-data "
-             "loop with CVODES at 1e-9, asserted by each benchmark. Ratio: the row's median "
-             "over ours (CVODES is timed at two tolerance decades: a restarted CVODES is "
-             "not faster at the looser one).", "",
+        return _missing(head)
+    lines = ["", head, "",
+             "`python -m pytest benchmarks/test_bench_sampled.py -m slow -o addopts= "
+             "--benchmark-enable`", "(one run; ours: median of 3 rounds, CVODES: one round "
+             "each). The", "controller runs every 1 ms, its torque held and its state advanced "
+             "by forward Euler at the", "ticks (`SimOptions.control_rate`). CVODES with `jit` "
+             "is restarted at every tick from the", "held torque (a discrete controller with a "
+             "variable-step solver), the ticks folded into one", "CasADi function per 0.1 s so "
+             "that no Python runs between them. Accuracy: max tip error", "against the same "
+             "sampled-data loop with CVODES at 1e-9, asserted by each benchmark.", "",
              "| experiment | controller | method | settings | tip error | median | "
              "ratio to ours |", "|---|---|---|---|---|---|---|"]
     keys = sorted({(b["extra_info"]["experiment"], b["extra_info"]["controller"]) for b in rows})
@@ -170,52 +270,10 @@ def sampled_table(bench: list) -> list[str]:
         for b in sorted(mine, key=lambda b: (not b["extra_info"]["method"].startswith("ours"),
                                              b["extra_info"].get("tol", 0))):
             e = b["extra_info"]
-            sett = ", ".join(f"{k} = {e[k]}" for k in ("dt", "newton_iters", "tol") if k in e)
-            ratio = (f"{b['stats']['median'] / ours['stats']['median']:.1f}×" if ours else "")
-            lines.append(f"| {exp} | {ctrl} | {e['method']} | {sett} | "
-                         f"{e['tip_error_m']:.1e} m | {_ms(b['stats']['median'])} | {ratio} |")
+            ratio = _ratio(b["stats"]["median"] / ours["stats"]["median"]) if ours else ""
+            lines.append(f"| {exp} | {ctrl} | {e['method']} | {_settings(e)} | "
+                         f"{e['tip_error_m']:.1e} m | {b['stats']['median']:.2f} s | {ratio} |")
     return lines
-
-
-NOTES = """- **Forward dynamics in C (target 1.5 µs).** callgrind on the C loop counted about 17k
-  machine instructions per call before the rotary-inertia fix (19.3k after it, see the
-  forward dynamics cost section): the generated arithmetic (Jacobians of 22 sample points —
-  6 Gauss points and 5 disks per section — and their second directional derivatives for
-  C qd) and one `sincos` per point. Three changes, each measured side by side, brought it from
-  2.8 µs: one `sincos` of u/2 per point instead of separate sine and cosine calls; a shorter
-  series branch (|u| < 0.2, 6 terms); and letting GCC inline CasADi's helper functions
-  (`-fno-semantic-interposition -finline-small-functions`: at -O1 in position-independent
-  code GCC called `casadi_sq` and `casadi_fabs` ~60 times per evaluation; −15 %). -O2, -O3
-  and -march=native change it by less than the noise at up to 2.5× the compile time. The
-  figure above sits close to the target, so a noisy run can land on either side of it.
-- **Python path (target ≤ 2 µs added):** the unchecked ctypes path copies inputs into
-  preallocated buffers (0.2 µs each) and returns views; ctypes itself costs ~0.6 µs. The
-  checked path also validates sizes and finiteness (a few µs).
-- **End-to-end at 1e-4 m: mixed, and below target.** CVODES and scipy's solvers are adaptive:
-  at this loose accuracy they take a few hundred steps where the fixed step takes 2000, and
-  their per-step price is small once the right-hand side is compiled (scipy's LSODA with our
-  compiled callbacks is the fastest in B). The compiled fixed-step loop beats CasADi's
-  CVODES in experiment A only where CVODES evaluates on the virtual machine; the targets (2×
-  faster than CVODES, 50× faster than solve_ivp) are not met. What bounds ours: about 15 µs
-  per SDIRK3 step, which by instruction count is the closed-loop Jacobian (≈ 42k SX
-  instructions, rebuilt every step) and three stage evaluations (≈ 12k each). Reusing
-  the Newton matrix over several steps, as CVODES does, was tried and dropped: in A at
-  dt = 0.05 s, two steps per matrix cost 40 % less but missed the accuracy (2.1e-4 m), and at
-  dt = 0.025 s with four steps per matrix the run was slower than the baseline: the closed
-  loop's stiff modes change too fast along the path for a stale matrix and one Newton
-  iteration. The fixed step also cannot stretch over the smooth stretches between contacts.
-- **Scaling (target: no faster than n²).** Summing J_k^T J_k point by point is O(n³): a
-  point of section i has 2i nonzero Jacobian columns. From three sections on, M, C qd and G
-  use the composite formulation instead (everything beyond a joint's section moves rigidly
-  with its twist, so the distal points enter through their moments, as in the
-  composite-rigid-body and recursive Newton–Euler algorithms): 4.7× faster at eight
-  sections. Two sections keep the point-by-point sums, which are 5–15 % faster there.
-- **For one-off runs at loose accuracy, use CVODES with `jit`** (CasADi compiles its
-  right-hand side): it is the fastest here, 4–12× faster than our fixed step.
-- What the fixed-step loop is for: a deterministic cost per simulated second (real-time and
-  hardware-in-the-loop use, sampled-data control), and sweeps whose steps are fixed by the
-  control rate; there, 5e-3 s steps stay stable where explicit RK4 needs 8e-5 s.
-- Instruction counts: `valgrind --tool=callgrind codegen/examples/bench LIB contirobot forward_dynamics 2000`."""
 
 
 def main() -> int:
