@@ -114,7 +114,9 @@ def report(data: dict) -> str:
     lines = ["# Benchmarks", "",
              "Written by `python benchmarks/run.py` from one run of the suite "
              f"(`benchmarks/`, pytest-benchmark {data.get('version', '')}); all figures of a table "
-             "were taken side by side in that run. Times are medians.", "",
+             "were taken side by side in that run. Times are medians. The parts kept in "
+             "`benchmarks/*.md` (`run.py`'s HAND_SECTIONS) are copied in as written: each "
+             "says how it was measured.", "",
              f"Machine: {mach.get('cpu', {}).get('brand_raw', platform.processor())}, "
              f"{os.cpu_count()} cores, Python {mach.get('python_version', '')}; "
              f"commit {data.get('commit_info', {}).get('id', '')[:10]}.", ""]
@@ -160,13 +162,18 @@ def report(data: dict) -> str:
     rows = sorted((b for b in bench if b["extra_info"].get("sections")),
                   key=lambda b: b["extra_info"]["sections"])
     if rows:
+        # derive_generate_s: build_model and generate_model (the model derives its functions
+        # on first use); results before it recorded symbolic_s, build_model alone
+        key = ("derive_generate_s" if all("derive_generate_s" in b["extra_info"] for b in rows)
+               else "symbolic_s")
         lines += ["", head, "",
-                  "| sections | FD SX instr. | FD C loop | M C loop | symbolic build | "
+                  "| sections | FD SX instr. | FD C loop | M C loop | "
+                  f"{'derive + generate C' if key == 'derive_generate_s' else 'symbolic build'} | "
                   "compile | generated C |", "|---|---|---|---|---|---|---|"]
         for b in rows:
             e = b["extra_info"]
             lines.append(f"| {e['sections']} | {e['fd_instructions']} | {e['fd_ns'] / 1e3:.2f} µs"
-                         f" | {e['m_ns'] / 1e3:.2f} µs | {e['symbolic_s']:.2f} s | "
+                         f" | {e['m_ns'] / 1e3:.2f} µs | {e[key]:.2f} s | "
                          f"{e['build_s']:.1f} s | {e['code_bytes'] / 1e6:.2f} MB |")
         if len(rows) >= 2:
             import math
@@ -187,9 +194,11 @@ def report(data: dict) -> str:
     head = "## 4. Building the default robot's library"
     fresh, cached = find(kind="fresh"), find(kind="cached")
     if fresh and cached:
+        files = f"{fresh['extra_info']['files']} " if "files" in fresh["extra_info"] else ""
         lines += ["", head, "",
                   "| build | median |", "|---|---|",
-                  f"| fresh: compile the 16 generated files in parallel on {os.cpu_count()} cores, "
+                  f"| fresh: compile the {files}generated files in parallel on "
+                  f"{os.cpu_count()} cores, "
                   f"link (generation not included) | "
                   f"{fresh['stats']['median']:.2f} s |",
                   f"| cached | {_ms(cached['stats']['median'])} |"]
@@ -239,7 +248,7 @@ def end_to_end_table(bench: list, find) -> list[str]:  # noqa: ANN001
     if not n_rows:
         return _missing(head)
     if target:
-        lines += ["", "Target 1 in this run (cvodes_jit's median over ours; ≥ 2× is met): "
+        lines += ["", "Target 1 (cvodes_jit's median over ours at least 2×), in this run: "
                   + "; ".join(target) + "."]
     return lines
 
@@ -263,16 +272,30 @@ def sampled_table(bench: list) -> list[str]:
              "| experiment | controller | method | settings | tip error | median | "
              "ratio to ours |", "|---|---|---|---|---|---|---|"]
     keys = sorted({(b["extra_info"]["experiment"], b["extra_info"]["controller"]) for b in rows})
+    target = []
     for exp, ctrl in keys:
         mine = [b for b in rows if b["extra_info"]["experiment"] == exp
                 and b["extra_info"]["controller"] == ctrl]
         ours = next((b for b in mine if b["extra_info"]["method"] == "ours_sdirk3"), None)
         for b in sorted(mine, key=lambda b: (not b["extra_info"]["method"].startswith("ours"),
-                                             b["extra_info"].get("tol", 0))):
+                                             -b["extra_info"].get("tol", 0))):
             e = b["extra_info"]
             ratio = _ratio(b["stats"]["median"] / ours["stats"]["median"]) if ours else ""
             lines.append(f"| {exp} | {ctrl} | {e['method']} | {_settings(e)} | "
                          f"{e['tip_error_m']:.1e} m | {b['stats']['median']:.2f} s | {ratio} |")
+        # target 3: the faster of the restarted CVODES rows over each of ours
+        cv = [b["stats"]["median"] for b in mine
+              if not b["extra_info"]["method"].startswith("ours")]
+        if cv:
+            got = [f"{b['extra_info']['method']}"
+                   + (f" (newton_reuse = {b['extra_info']['newton_reuse']})"
+                      if b["extra_info"].get("newton_reuse", 1) != 1 else "")
+                   + f" {_ratio(min(cv) / b['stats']['median'])}"
+                   for b in mine if b["extra_info"]["method"].startswith("ours")]
+            target.append(f"{exp} {ctrl}: " + ", ".join(got))
+    if target:
+        lines += ["", "Target 3 (the faster restarted CVODES's median over ours at least 10×), "
+                  "in this run: " + "; ".join(target) + "."]
     return lines
 
 

@@ -14,7 +14,7 @@ def test_build_fresh(benchmark, model2, tmp_path):
 
     res = benchmark.pedantic(codegen.build, setup=setup, rounds=2, iterations=1)
     benchmark.group = "build"
-    benchmark.extra_info.update(kind="fresh")
+    benchmark.extra_info.update(kind="fresh", files=len(code.sources))
     assert res is None or not res.cached
 
 

@@ -17,13 +17,15 @@ def test_scaling(benchmark, c_bench, tmp_path, n):
     def run():
         t0 = time.perf_counter()
         model = build_model(RobotParams.uniform(n))
-        t1 = time.perf_counter()
+        # the model derives its functions on first use, so generating the C is what derives
+        # them: timed together (build_model alone takes milliseconds)
         code = codegen.generate_model(model)
+        t1 = time.perf_counter()
         # A timed run compiles afresh (build_s is a figure); with --benchmark-disable (the
         # test suite) the compile cache serves, so a run after the first compiles nothing.
         fresh = not benchmark.disabled
         res = codegen.build(code, tmp_path / f"n{n}" if fresh else None, force=fresh)
-        info.update(symbolic_s=t1 - t0, build_s=res.seconds,
+        info.update(derive_generate_s=t1 - t0, build_s=res.seconds,
                     code_bytes=sum(len(s) for s in code.sources.values()),
                     fd_instructions=model.functions["forward_dynamics"].n_instructions(),
                     fd_ns=c_ns_per_call(c_bench, res.library, "forward_dynamics", 20000),
