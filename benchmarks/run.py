@@ -35,7 +35,7 @@ HAND_SECTIONS = (
     ("3b", "paper_time.md"),     # §3d `contirobot paper` from a warm cache
     ("3b", "adaptive.md"),       # §3e adaptive ESDIRK: its sweep, levers, contact events
     ("4", "fd_cost.md"),         # forward dynamics cost after the rotary-inertia fix
-    ("4", "step_cost.md"),       # where the step's time goes: third, second, first pass
+    ("4", "step_cost.md"),       # where the step's time goes: fourth, third, second, first pass
     ("4", "notes.md"),           # ## Notes, last
 )
 #: The methods of §3's table, in its order; the ours_* rows get a ratio to cvodes_jit.
