@@ -35,9 +35,13 @@ from .options import SimOptions
 class CompiledLoop:
     """A closed loop's compiled chunk function and how it was built.
 
-    ``chunk(ts0, P, h, n_log=None, state_bound=inf) -> (ts_log, y_log)``
+    ``chunk(ts0, P, h, n_log=None, state_bound=inf, newton_reuse=None) -> (ts_log, y_log)``
     advances ``n_log`` log samples (default ``options.chunk``) from
     ``ts0 = [t; s]``; compiled, it stops after the first diverged sample.
+    ``newton_reuse`` (None: ``options.newton_reuse``) is the steps one Newton matrix
+    serves in this call; with the split step (``options.newton_reuse > 1``) any value
+    >= 1 runs on the same library or virtual-machine function (1: a fresh matrix every
+    step, what :func:`~contirobot_casadi.simulation.simulate` falls back to).
     With an adaptive method ``chunk`` is None and ``adaptive`` the driver
     (:class:`~contirobot_casadi.drivers.AdaptiveRunner`); compiled with a fixed step,
     ``driver`` is the :class:`~contirobot_casadi.drivers.LoopRunner` ``chunk`` calls.
@@ -51,7 +55,8 @@ class CompiledLoop:
     driver: LoopRunner | None = None
 
 
-def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
+def chunk_function(loop: ClosedLoop, options: SimOptions, *,
+                   reuse_input: bool = False) -> ca.Function:
     """``chunk(ts, P, h) -> (ts_log (1+ns, chunk), y_log (ny, chunk))``: many log samples.
 
     Each log sample advances ``ticks_per_log`` ticks; a tick is one integrator
@@ -61,10 +66,13 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
     :mod:`contirobot_casadi.embedded` instead, whose counts are run-time inputs.
     With ``newton_reuse > 1`` the Newton matrix and its age ride along with the
     state, refreshed on the chunk's first step and every ``newton_reuse`` steps
-    (plant sub-steps) after it, as the driver does in each call.
+    (plant sub-steps) after it, as the driver does in each call.  ``reuse_input``
+    (split step only): ``newton_reuse`` is a fourth input, ``chunk(ts, P, h,
+    newton_reuse)``, instead of ``options.newton_reuse`` built in (one function for
+    every K, as the driver's argument).
     """
     if options.split:
-        return _split_chunk_function(loop, options)
+        return _split_chunk_function(loop, options, reuse_input)
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
     prm = ca.MX.sym("P", fns["rhs"].sparsity_in(3))
@@ -87,9 +95,10 @@ def chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
 
 
 def _chunk_of_ticks(loop: ClosedLoop, options: SimOptions, tick_f: ca.Function,
-                    n_carry: int) -> ca.Function:
+                    n_carry: int, reuse: bool = False) -> ca.Function:
     """The chunk of :func:`chunk_function` from one tick on a carried vector whose first
-    ``1 + ns`` entries are ``[t; s]`` (the rest: what else a tick hands to the next)."""
+    ``1 + ns`` entries are ``[t; s]`` (the rest: what else a tick hands to the next).
+    ``reuse``: the carry's last entry is ``newton_reuse``, the chunk's fourth input."""
     ns = loop.ns
     prm = ca.MX.sym("P", loop.functions["rhs"].sparsity_in(3))
     h = ca.MX.sym("h")
@@ -100,19 +109,26 @@ def _chunk_of_ticks(loop: ClosedLoop, options: SimOptions, tick_f: ca.Function,
     sample = ca.Function("sample", [ts_b, prm, h], [nxt, ca.vertcat(*outs)])
     acc = sample.mapaccum("acc", options.chunk)
     ts0 = ca.MX.sym("ts0", ns + 1)
-    start = ca.vertcat(ts0, ca.MX.zeros(n_carry - ns - 1))  # age 0: a fresh matrix first
+    k = ca.MX.sym("newton_reuse")
+    # age 0: a fresh matrix first
+    start = ca.vertcat(ts0, ca.MX.zeros(n_carry - ns - 1 - reuse), *([k] if reuse else []))
     ts_log, y_log = acc(start, ca.repmat(prm, 1, options.chunk),
                         ca.repmat(h, 1, options.chunk))
-    return ca.Function("chunk", [ts0, prm, h], [ts_log[:ns + 1, :], y_log],
-                       ["ts0", "P", "h"], ["ts_log", "y_log"])
+    return ca.Function("chunk", [ts0, prm, h, *([k] if reuse else [])],
+                       [ts_log[:ns + 1, :], y_log],
+                       ["ts0", "P", "h", *(["newton_reuse"] if reuse else [])],
+                       ["ts_log", "y_log"])
 
 
-def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
+def _split_chunk_function(loop: ClosedLoop, options: SimOptions,
+                          reuse_input: bool = False) -> ca.Function:
     """:func:`chunk_function` with the Newton matrix kept over ``newton_reuse`` steps, as
     ``runtime/loop_reuse.c`` keeps it: the carried vector is ``[t; s; vec(W^-1); contact;
-    age]``, the matrix and the contact code at its point evaluated (a conditional, so only
-    then) when ``age`` is 0; ``age`` counts steps modulo ``newton_reuse`` and is set to 0
-    by a step that ends in another contact state (:func:`embedded.contact_code`)."""
+    age; newton_reuse]``, the matrix and the contact code at its point evaluated (a
+    conditional, so only then) when ``age`` is 0; ``age`` counts steps modulo
+    ``newton_reuse`` and is set to 0 by a step that ends in another contact state
+    (:func:`embedded.contact_code`).  ``newton_reuse`` rides along unchanged: the chunk's
+    fourth input with ``reuse_input``, else ``options.newton_reuse`` put in."""
     fns = loop.functions
     ns, nq = loop.ns, loop.model.nq
     sampled = options.control_rate is not None
@@ -125,15 +141,15 @@ def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
     n = rhs.size1_in(1)  # the stepped state: s, or the plant's [xi; xid]
     prm, h = ca.MX.sym("P", rhs.sparsity_in(3)), ca.MX.sym("h")
     u = ca.MX.sym("u", rhs.sparsity_in(2))
-    c = ca.MX.sym("c", n + 1 + n_w + 2)  # [t; x; vec(W^-1); contact; age]
-    ts, kept, age = c[:n + 1], c[n + 1:n + 1 + n_w + 1], c[-1]
+    c = ca.MX.sym("c", n + 1 + n_w + 3)  # [t; x; vec(W^-1); contact; age; newton_reuse]
+    ts, kept, age, k_reuse = c[:n + 1], c[n + 1:n + 1 + n_w + 1], c[-2], c[-1]
     fresh = ca.vertcat(ca.vec(newton(ts, u, prm, h)), contact(ts[0], ts[1:1 + nq], prm))
     kept = ca.if_else(age == 0, fresh, kept, True)
     nxt = stages(ts, u, prm, h, ca.reshape(kept[:n_w], newton.size_out(0)))
     changed = contact(nxt[0], nxt[1:1 + nq], prm) != kept[n_w]
-    age_next = ca.if_else(changed, 0.0, ca.fmod(age + 1, options.newton_reuse))
-    sub = ca.Function("substep", [c, u, prm, h], [ca.vertcat(nxt, kept, age_next)])
-    carry = ca.MX.sym("carry", ns + 1 + n_w + 2)
+    age_next = ca.if_else(changed, 0.0, ca.fmod(age + 1, k_reuse))
+    sub = ca.Function("substep", [c, u, prm, h], [ca.vertcat(nxt, kept, age_next, k_reuse)])
+    carry = ca.MX.sym("carry", ns + 1 + n_w + 3)
     cts, rest = carry[:ns + 1], carry[ns + 1:]
     if sampled:
         tau, zdot = fns["control"](cts[0], cts[1:], prm)
@@ -145,7 +161,13 @@ def _split_chunk_function(loop: ClosedLoop, options: SimOptions) -> ca.Function:
         tick = sub(carry, ca.MX(0.0), prm, h)
     tick_f = ca.Function("tick", [carry, ca.MX.sym("u", 1), prm, h], [tick],
                          ["ts", "u", "P", "h"], ["ts_next"])
-    return _chunk_of_ticks(loop, options, tick_f, ns + 1 + n_w + 2)
+    chunk = _chunk_of_ticks(loop, options, tick_f, ns + 1 + n_w + 3, reuse=True)
+    if reuse_input:
+        return chunk
+    ts0, prm0, h0 = (ca.MX.sym(chunk.name_in(i), chunk.sparsity_in(i)) for i in range(3))
+    return ca.Function("chunk", [ts0, prm0, h0],
+                       chunk(ts0, prm0, h0, float(options.newton_reuse)),
+                       ["ts0", "P", "h"], ["ts_log", "y_log"])
 
 
 #: Loop libraries by structure: (loop structure, method, Newton iterations,
@@ -239,10 +261,11 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
                 return CompiledLoop(loop, options, None, res, runner)
             return CompiledLoop(loop, options, _driver_chunk(runner, options), res,
                                 driver=runner)
-    fn = chunk_function(loop, options)
+    fn = chunk_function(loop, options, reuse_input=True)
 
-    def vm(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001
-        return [np.array(o) for o in fn.call([ts0, prm, h])]
+    def vm(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None):  # noqa: ANN001
+        k = _reuse_argument(options, newton_reuse)
+        return [np.array(o) for o in fn.call([ts0, prm, h, *([k] if options.split else [])])]
 
     return CompiledLoop(loop, options, vm, None)
 
@@ -271,11 +294,26 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
     return runner, res
 
 
-def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list[np.ndarray]]:
-    substeps, per_log, reuse = options.substeps, options.ticks_per_log, options.newton_reuse
+def _reuse_argument(options: SimOptions, newton_reuse: int | None) -> int:
+    """A chunk's ``newton_reuse`` argument checked: None is ``options.newton_reuse``; a
+    library without the split step (``options.newton_reuse`` 1) runs only 1."""
+    if newton_reuse is None:
+        return options.newton_reuse
+    if isinstance(newton_reuse, bool) or not isinstance(newton_reuse, (int, np.integer)) \
+            or newton_reuse < 1:
+        raise ValueError(f"newton_reuse must be an integer >= 1, got {newton_reuse!r}")
+    if newton_reuse > 1 and not options.split:
+        raise ValueError(f"newton_reuse = {newton_reuse} needs a loop built with the split "
+                         "step (SimOptions.newton_reuse > 1)")
+    return int(newton_reuse)
 
-    def chunk(ts0, prm, h, n_log=None, state_bound=np.inf):  # noqa: ANN001
+
+def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list[np.ndarray]]:
+    substeps, per_log = options.substeps, options.ticks_per_log
+
+    def chunk(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None):  # noqa: ANN001
         n = options.chunk if n_log is None else n_log
-        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, reuse))
+        k = _reuse_argument(options, newton_reuse)
+        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, k))
 
     return chunk

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+import warnings
 
 import numpy as np
 
@@ -128,11 +129,23 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     compiled chunk, on every path: fixed-step, adaptive, compiled or not); the result
     ends at the last sample before the first that fails.
 
+    A kept Newton matrix (``SimOptions.newton_reuse`` > 1) can make a step unstable that
+    a fresh one keeps stable.  So with it a diverged chunk is not yet a divergence: as
+    CVODES refreshes a stale Jacobian when its Newton iteration fails, the chunk is redone
+    from its start state with a fresh matrix every step (``newton_reuse`` = 1, on the same
+    library or virtual-machine function: no rebuild), its samples from the first attempt
+    dropped, and the rest of the run steps with a fresh matrix too.  A RuntimeWarning
+    (once per run) names the time, and ``result.meta["newton_reuse_fallback_s"]`` is the
+    time [s] the fallback started from (None: no fallback; always None with
+    ``newton_reuse`` = 1 or an adaptive method, whose driver keeps its own Jacobian).
+    Only a divergence with a fresh matrix is raised.
+
     Raises
     ------
     SimulationDiverged
         With the time, the last finite state and the partial result; the message says
-        which bound was crossed (``state_bound``, ``rate_bound`` or a non-finite value).
+        which bound was crossed (``state_bound``, ``rate_bound`` or a non-finite value),
+        and, after a fallback, that the fresh-matrix retry diverged too.
     ValueError
         For a bad ``t_final``, ``params``, ``s0`` or ``rate_bound``.
     """
@@ -173,7 +186,9 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
         breaks = sorted({ts_ for w in loop.environment.walls for ts_ in w.switch_times
                          if 0 < ts_ < n_logs * opt.log_dt})
         h = opt.dt
-    for k in range(n_chunks):
+    fallback = None  # the time [s] a kept matrix's run fell back to a fresh one
+    k = 0
+    while k < n_chunks:
         n_k = min(opt.chunk, n_logs - k * opt.chunk)
         if opt.adaptive:
             # the step attempts left of the run's MAX_STEPS
@@ -186,10 +201,21 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                 stats[key] = stats.get(key, 0) + v
             stopped = st["status"] in (2, 3)
         else:
-            ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound)
+            # (the argument only after a fallback: a run without one calls as ever)
+            ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound,
+                                     **({} if fallback is None else {"newton_reuse": 1}))
             stopped = False
         ts_log, y_log = np.asarray(ts_log).T, np.asarray(y_log).T
         crossed = _first_divergence(ts_log, y_log, loop.model.nq, state_bound, rate_bound)
+        if crossed is not None and opt.split and fallback is None:
+            # Perhaps the kept matrix, not the loop or the step: redo this chunk from its
+            # start with a fresh matrix every step, its samples dropped.
+            fallback = float(ts[0])
+            warnings.warn(f"newton_reuse = {opt.newton_reuse} diverged ({crossed[1]}) at t = "
+                          f"{ts_log[crossed[0], 0]:.6g} s; running on from t = {fallback:.6g}"
+                          " s with a fresh Newton matrix every step (newton_reuse = 1)",
+                          RuntimeWarning, stacklevel=2)
+            continue
         if crossed is not None:
             failure = crossed[0]
             ts_rows.append(ts_log[:failure])
@@ -207,13 +233,14 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
         ts = ts_log[-1]
         if progress:
             _progress(label, (k + 1) / n_chunks, t_start)
+        k += 1
     wall = time.perf_counter() - t_start
     tsa = np.vstack(ts_rows)[: n_logs + 1]
     ya = np.vstack(y_rows)[: n_logs + 1]
     result = result_from_log(loop, tsa, ya)
     result.meta.update({"controller": loop.controller.kind, "method": opt.method,
                         "dt": opt.dt, "newton_iters": opt.newton_iters,
-                        "newton_reuse": opt.newton_reuse,
+                        "newton_reuse": opt.newton_reuse, "newton_reuse_fallback_s": fallback,
                         "control_rate": opt.control_rate, "log_dt": opt.log_dt,
                         "wall_time_s": wall, "compiled": cl.build is not None,
                         "steps": int(round(result.t[-1] / opt.dt)),
@@ -254,7 +281,9 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             f"{np.array2string(qd_last, precision=4)}; "
             + ("try a smaller dt or the sdirk3 integrator" if opt.method == "rk4"
                else "try a tighter rtol" if opt.adaptive
-               else "try newton_reuse = 1, a smaller dt or more newton_iters" if opt.split
+               else f"the fresh-matrix retry (newton_reuse = 1 from t = {fallback:.6g} s, "
+                    f"after newton_reuse = {opt.newton_reuse} diverged) also diverged: not "
+                    "the kept matrix; try a smaller dt or more newton_iters" if opt.split
                else "try a smaller dt or more newton_iters")
             # no step size tames a closed loop that is itself unstable
             + ("; or the closed loop itself is unstable (gains, control rate)"
