@@ -48,8 +48,14 @@ class SimOptions:
         saves the matrix's cost but converges more slowly, so the error grows with it
         at few ``newton_iters``, and it can make a step unstable that a fresh matrix
         keeps stable (the compliance loop at dt = 5e-3 s, one iteration: six sections
-        diverge at K >= 4, eight at K >= 2; two are stable at K = 8 up to dt = 0.5 s).  The driver also refreshes the matrix after a step that makes or
-        breaks a wall contact (BENCHMARKS.md, third pass).
+        diverge at K >= 4, eight at K >= 2; two are stable at K = 8 up to dt = 0.5 s).
+        So :func:`~contirobot_casadi.simulation.simulate` does not report such a run
+        diverged: it redoes the diverged chunk from its start with a fresh matrix every
+        step (K = 1 on the same library, no rebuild) and runs the rest so, with a
+        RuntimeWarning and the time in ``meta["newton_reuse_fallback_s"]``; only a
+        divergence with a fresh matrix too is raised.  The driver also refreshes the
+        matrix after a step that makes or breaks a wall contact (BENCHMARKS.md, third
+        pass).
     log_dt : float
         Sampling interval of the result [s], a multiple of ``dt`` (and of the
         control period in sampled mode); any interval with an adaptive method, whose

@@ -205,7 +205,8 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound,
                                      **({} if fallback is None else {"newton_reuse": 1}))
             stopped = False
-        ts_log, y_log = np.asarray(ts_log).T, np.asarray(y_log).T
+        # (the virtual machine's chunk is always opt.chunk samples: none past t_final)
+        ts_log, y_log = np.asarray(ts_log).T[:n_k], np.asarray(y_log).T[:n_k]
         crossed = _first_divergence(ts_log, y_log, loop.model.nq, state_bound, rate_bound)
         if crossed is not None and opt.split and fallback is None:
             # Perhaps the kept matrix, not the loop or the step: redo this chunk from its

@@ -1,11 +1,14 @@
 """The compiled fixed-step loop against CVODES, divergence, options, results."""
 import dataclasses
+import functools
+import warnings
 
 import numpy as np
 import pytest
-from tolerances import SIM_FORCE, SIM_POSITION
+from tolerances import EXACT, SIM_FORCE, SIM_POSITION, assert_close
 
 from contirobot_casadi.experiments import PAPER_RUNS, run_experiment, setup
+from contirobot_casadi.results import result_from_log
 from contirobot_casadi.simulation import (MAX_STEPS, SimOptions, SimResult, SimulationDiverged,
                                           compile_loop, reference_solution, simulate)
 
@@ -313,13 +316,220 @@ def test_the_experiments_keep_the_newton_matrix_in_continuous_control_only():
         assert override_options(base, {"method": "sdirk3"}).newton_reuse == 8
 
 
-def test_a_run_diverging_with_a_kept_matrix_suggests_a_fresh_one():
-    # (a state bound below the initial state's: "diverged" on the first sample)
+def test_a_run_diverging_with_a_fresh_matrix_too_says_so():
+    # (a state bound below the initial state's: "diverged" on the first sample, whatever
+    # the matrix)
     e, loop, opt, _ = setup("B", "impedance_force")
     assert opt.newton_reuse == 8
     cl = compile_loop(loop, opt)
-    with pytest.raises(SimulationDiverged, match="try newton_reuse = 1, a smaller dt"):
+    with pytest.warns(RuntimeWarning, match="newton_reuse = 8 diverged"), \
+            pytest.raises(SimulationDiverged, match=r"the fresh-matrix retry \(newton_reuse = 1 "
+                          r"from t = 0 s, after newton_reuse = 8 diverged\) also diverged: not "
+                          "the kept matrix; try a smaller dt") as info:
         simulate(cl, 0.1, loop.initial_state(e.q0), state_bound=1e-9)
+    assert info.value.partial.meta["newton_reuse_fallback_s"] == 0.0
+
+
+@functools.lru_cache(maxsize=None)
+def _compliance_loop(n: int):  # noqa: ANN202
+    """The compliance loop of ``n`` uniform sections as benchmarks/step_scaling.py builds it
+    (default gains, no wall, a fixed target at 20 deg per section, from 1 deg): its loop
+    and initial state."""
+    from contirobot_casadi import RobotParams, build_model
+    from contirobot_casadi.controllers import Compliance
+    from contirobot_casadi.environment import Environment
+    from contirobot_casadi.loop import Reference, build_loop
+
+    q0 = np.zeros(2 * n)
+    q0[0::2] = np.radians(20.0)
+    loop = build_loop(build_model(RobotParams.uniform(n)), Compliance(), Environment(),
+                      Reference(q_start=tuple(q0)))
+    return loop, loop.initial_state(np.radians(1.0) * np.ones(2 * n))
+
+
+def _chained(cl, ts0, prm, n_chunks, n_log, **kw):  # noqa: ANN001, ANN202
+    """``n_chunks`` calls of ``cl.chunk`` of ``n_log`` samples each, chained as simulate
+    chains them (each call refreshes the matrix on its first step): ``(ts_log (N, 1 + ns),
+    y_log (N, ny))``, the start ``ts0`` not in it."""
+    ts, rows, ys = np.asarray(ts0, dtype=float), [], []
+    for _ in range(n_chunks):
+        # (the virtual machine's chunk is always options.chunk samples long)
+        ts_log, y_log = (np.asarray(a).T[:n_log] for a in
+                         cl.chunk(ts, prm, cl.options.dt, n_log, np.inf, **kw))
+        rows.append(ts_log)
+        ys.append(y_log)
+        ts = ts_log[-1]
+    return np.vstack(rows), np.vstack(ys)
+
+
+def _assert_same_run(res, rows, loop, chained, rel=None, what=""):  # noqa: ANN001, ANN202
+    """The samples ``rows`` (a slice) of ``res`` (SimResult) are the ``chained`` log:
+    exactly (``rel`` None: the outputs the log holds as the driver wrote them) or to
+    ``rel``.  Not in (theta, phi): phi is ill-conditioned near a straight section (here
+    every section bends in one plane, xi's second entries ~1e-26), and its branch is
+    chosen from the previous row; the curvature vectors xi are neither."""
+    ref = result_from_log(loop, *chained)
+    assert np.array_equal(res.t[rows], ref.t), what
+    for k in ("x", "x_d", "f_ext"):
+        if rel is None:
+            assert np.array_equal(getattr(res, k)[rows], getattr(ref, k)), (what, k)
+        else:
+            assert_close(getattr(res, k)[rows], getattr(ref, k), rel, f"{what} {k}")
+    assert_close(_xi(res)[rows], _xi(ref), EXACT if rel is None else rel, f"{what} xi")
+    if res.z.size:
+        assert_close(res.z[rows], ref.z, EXACT if rel is None else rel, f"{what} z")
+
+
+def _xi(res):  # noqa: ANN001, ANN202
+    """The curvature vectors ``xi_i = theta_i (cos Phi_i, sin Phi_i)``, ``Phi_i = phi_1 +
+    ... + phi_i`` (N, nq) of a result (which logs the paper's ``(theta, phi)``)."""
+    theta, big_phi = res.q[:, 0::2], np.cumsum(res.q[:, 1::2], axis=1)
+    xi = np.empty_like(res.q)
+    xi[:, 0::2], xi[:, 1::2] = theta * np.cos(big_phi), theta * np.sin(big_phi)
+    return xi
+
+
+def _max_rate(ts_log: np.ndarray, nq: int) -> np.ndarray:
+    """Each row's largest section bending rate ``|xid_i|`` [rad/s] from ``[t; xi; xid; z]``."""
+    xid = ts_log[:, 1 + nq:1 + 2 * nq]
+    return np.hypot(xid[:, 0::2], xid[:, 1::2]).max(axis=1)
+
+
+# 4 sections: the cheapest loop found whose step a kept matrix destabilises (2 and 3
+# sections ran 2 s at K = 2 ... 1000 and dt = 1e-3 ... 0.3 s; 4 fall at K = 32, dt =
+# 1e-2 s); 6 sections at the experiments' K = 8 (benchmarks/step_scaling.py), slow to build.
+DESTABILISED = [pytest.param(4, 1e-2, 32, True, id="4 sections, K = 32"),
+                pytest.param(4, 1e-2, 32, False, id="4 sections, K = 32, virtual machine",
+                             marks=pytest.mark.slow),
+                pytest.param(6, 5e-3, 8, True, id="6 sections, K = 8", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("n,dt,k,compiled", DESTABILISED)
+def test_a_kept_matrix_that_destabilises_the_step_falls_back_to_a_fresh_one(n, dt, k, compiled):
+    from contirobot_casadi.simulation import RATE_BOUND
+
+    loop, s0 = _compliance_loop(n)
+    opt = SimOptions(dt=dt, method="sdirk3_id", newton_iters=1, newton_reuse=k, log_dt=1e-2)
+    cl = compile_loop(loop, opt, compiled=compiled)
+    one = compile_loop(loop, dataclasses.replace(opt, newton_reuse=1))
+    assert (cl.build is not None) == compiled and not one.driver.split  # K = 1: the fused step
+    prm, ts0, t_final = loop.param_vector(), np.concatenate([[0.0], s0]), 1.0
+    n_logs = int(round(t_final / opt.log_dt))
+    # The kept matrix alone runs away within 0.2 s (the driver called directly) ...
+    kept = _chained(cl, ts0, prm, 1, n_logs)[0]
+    assert not (np.isfinite(kept).all() and _max_rate(kept, loop.model.nq).max() < RATE_BOUND)
+    # ... a fresh one, in the other library, does not
+    fresh = simulate(one, t_final, s0)
+    assert fresh.meta["newton_reuse_fallback_s"] is None
+    with pytest.warns(RuntimeWarning) as caught:
+        res = simulate(cl, t_final, s0)
+    said = [str(w.message) for w in caught if "newton_reuse" in str(w.message)]
+    assert len(said) == 1 and "\n" not in said[0], said
+    assert said[0].startswith(f"newton_reuse = {k} diverged (rate_bound) at t = ")
+    assert "running on from t = 0 s with a fresh Newton matrix every step" in said[0]
+    # The run diverged in its first chunk (250 samples): all of it stepped with a fresh
+    # matrix, the split library's W^-1 then the stages, which is the one-function step
+    # up to round-off (test_newton_reuse_driver_refreshes_the_matrix_every_k_steps): a
+    # stable loop carries that round-off, it does not grow it.
+    assert res.meta["newton_reuse_fallback_s"] == 0.0 and res.meta["newton_reuse"] == k
+    assert np.array_equal(res.t, fresh.t) and len(res.t) == n_logs + 1
+    assert_close(_xi(res), _xi(fresh), EXACT, "xi")
+    assert_close(res.x, fresh.x, EXACT, "x")
+
+
+def test_the_fallback_drops_the_diverged_chunks_samples_and_redoes_it_from_its_start():
+    # Chunks of 30 steps, a matrix kept over 64 (so over a whole chunk: each call of the
+    # driver starts with a fresh one): the first chunk runs, the kept matrix diverges in
+    # the second (at 0.48 s), which is redone from its start with a fresh matrix, as are
+    # all after it.
+    n, dt, k = 4, 1e-2, 64
+    loop, s0 = _compliance_loop(n)
+    opt = SimOptions(dt=dt, method="sdirk3_id", newton_iters=1, newton_reuse=k, log_dt=1e-2,
+                     chunk=30)
+    cl, one = compile_loop(loop, opt), compile_loop(loop, dataclasses.replace(opt, newton_reuse=1))
+    prm, ts0, n_logs = loop.param_vector(), np.concatenate([[0.0], s0]), 120
+    with pytest.warns(RuntimeWarning, match=f"newton_reuse = {k} diverged"):
+        res = simulate(cl, n_logs * opt.log_dt, s0)
+    t_fb = res.meta["newton_reuse_fallback_s"]
+    j = int(round(t_fb / opt.log_dt))  # the fallback chunk's start sample
+    assert t_fb > 0 and j % opt.chunk == 0, t_fb  # on a chunk's start, not at 0
+    # every sample once: none of the diverged attempt's kept, none lost
+    assert len(res.t) == n_logs + 1
+    assert np.allclose(res.t, opt.log_dt * np.arange(n_logs + 1), rtol=0, atol=1e-12)
+    # before the fallback: the kept matrix's run, exactly (the chunks chained by hand)
+    kept = _chained(cl, ts0, prm, j // opt.chunk, opt.chunk)
+    _assert_same_run(res, slice(1, j + 1), loop, kept, what="before the fallback")
+    # the next chunk with the kept matrix diverges (what the fallback saw) ...
+    start = kept[0][-1]
+    nxt = _chained(cl, start, prm, 1, opt.chunk)[0]
+    from contirobot_casadi.simulation import RATE_BOUND
+
+    assert not (np.isfinite(nxt).all() and _max_rate(nxt, loop.model.nq).max() < RATE_BOUND)
+    # ... and from there on the run is the one-function library's fresh-matrix steps from
+    # that chunk's start state, to round-off
+    rest = _chained(one, start, prm, (n_logs - j) // opt.chunk, opt.chunk)
+    _assert_same_run(res, slice(j + 1, None), loop, rest, EXACT, "after the fallback")
+
+
+@pytest.mark.parametrize("kw", [{}, {"control_rate": 1000.0, "dt": 5e-4}],
+                         ids=["continuous", "sampled"])
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "virtual machine"])
+def test_a_kept_matrix_loops_chunk_runs_any_newton_reuse_per_call(kw, compiled):
+    # The split library (or VM function) takes K per call: K = 1 is the one-function
+    # library's step to round-off, no K the built one, exactly.
+    e, loop, opt, _ = setup("B", "impedance_force", newton_reuse=8, **kw)
+    cl = compile_loop(loop, opt, compiled=compiled)
+    one = compile_loop(loop, dataclasses.replace(opt, newton_reuse=1))
+    ts0, prm = np.concatenate([[0.0], loop.initial_state(e.q0)]), loop.param_vector()
+    n = opt.chunk
+    ref = _chained(one, ts0, prm, 1, n)[0]
+    assert_close(_chained(cl, ts0, prm, 1, n, newton_reuse=1)[0], ref, EXACT, "K = 1")
+    assert np.array_equal(_chained(cl, ts0, prm, 1, n)[0],
+                          _chained(cl, ts0, prm, 1, n, newton_reuse=8)[0])
+    assert np.abs(_chained(cl, ts0, prm, 1, n, newton_reuse=3)[0] - ref).max() > 1e-12
+    with pytest.raises(ValueError, match="newton_reuse must be an integer >= 1, got 0"):
+        cl.chunk(ts0, prm, opt.dt, n, np.inf, newton_reuse=0)
+    with pytest.raises(ValueError, match="newton_reuse = 2 needs a loop built with the split"):
+        compile_loop(loop, dataclasses.replace(opt, newton_reuse=1), compiled=compiled).chunk(
+            ts0, prm, opt.dt, n, np.inf, newton_reuse=2)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "virtual machine"])
+def test_a_run_that_never_diverges_is_unchanged_by_the_fallback(compiled):
+    # B impedance_force at the experiments' K = 8: no warning, no fallback, and the
+    # samples are the kept matrix's chunks chained by hand, bit for bit.
+    e, loop, opt, _ = setup("B", "impedance_force")
+    assert opt.newton_reuse == 8
+    cl = compile_loop(loop, opt, compiled=compiled)
+    s0 = loop.initial_state(e.q0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = simulate(cl, 0.3, s0)
+    assert res.meta["newton_reuse_fallback_s"] is None
+    n_logs = len(res.t) - 1
+    kept = _chained(cl, np.concatenate([[0.0], s0]), loop.param_vector(), 1, n_logs)
+    _assert_same_run(res, slice(1, None), loop, kept)
+    fresh = simulate(compile_loop(loop, dataclasses.replace(opt, newton_reuse=1)), 0.3, s0)
+    assert np.abs(res.q - fresh.q).max() > 0  # the matrix really was kept
+
+
+def test_a_truly_unstable_loop_is_still_reported_diverged():
+    # B admittance held at 1 kHz (test_a_sampled_runaway_diverges_whatever_the_integrators_
+    # damping) with K = 8 asked for: the fallback's fresh matrix diverges too, at the time
+    # the fresh-matrix library's run does, with its partial result.
+    kw = dict(dt=1e-4, control_rate=1000.0)
+    e, loop, opt, _ = setup("B", "admittance", newton_reuse=8, **kw)
+    s0 = loop.initial_state(e.q0)
+    with pytest.warns(RuntimeWarning, match="newton_reuse = 8 diverged"), \
+            pytest.raises(SimulationDiverged, match="the fresh-matrix retry") as info:
+        simulate(compile_loop(loop, opt), 0.1, s0)
+    with pytest.raises(SimulationDiverged) as fresh:
+        simulate(compile_loop(loop, dataclasses.replace(opt, newton_reuse=1)), 0.1, s0)
+    assert "fresh-matrix" not in str(fresh.value)
+    part, ref = info.value.partial, fresh.value.partial
+    assert part.meta["newton_reuse_fallback_s"] == 0.0 and info.value.time <= 0.02
+    assert info.value.time == fresh.value.time and np.array_equal(part.t, ref.t)
+    assert_close(part.q, ref.q, EXACT, "q")
 
 
 def _bending_rates(res: SimResult) -> np.ndarray:
