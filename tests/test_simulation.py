@@ -398,7 +398,8 @@ def _max_rate(ts_log: np.ndarray, nq: int) -> np.ndarray:
 # 4 sections: the cheapest loop found whose step a kept matrix destabilises (2 and 3
 # sections ran 2 s at K = 2 ... 1000 and dt = 1e-3 ... 0.3 s; 4 fall at K = 32, dt =
 # 1e-2 s); 6 sections at the experiments' K = 8 (benchmarks/step_scaling.py), slow to build.
-DESTABILISED = [pytest.param(4, 1e-2, 32, True, id="4 sections, K = 32"),
+# (building the 4-section model and loop takes ~15 s, the run a few ms: all slow)
+DESTABILISED = [pytest.param(4, 1e-2, 32, True, id="4 sections, K = 32", marks=pytest.mark.slow),
                 pytest.param(4, 1e-2, 32, False, id="4 sections, K = 32, virtual machine",
                              marks=pytest.mark.slow),
                 pytest.param(6, 5e-3, 8, True, id="6 sections, K = 8", marks=pytest.mark.slow)]
@@ -437,6 +438,7 @@ def test_a_kept_matrix_that_destabilises_the_step_falls_back_to_a_fresh_one(n, d
     assert_close(res.x, fresh.x, EXACT, "x")
 
 
+@pytest.mark.slow
 def test_the_fallback_drops_the_diverged_chunks_samples_and_redoes_it_from_its_start():
     # Chunks of 30 steps, a matrix kept over 64 (so over a whole chunk: each call of the
     # driver starts with a fresh one): the first chunk runs, the kept matrix diverges in
@@ -469,6 +471,35 @@ def test_the_fallback_drops_the_diverged_chunks_samples_and_redoes_it_from_its_s
     # that chunk's start state, to round-off
     rest = _chained(one, start, prm, (n_logs - j) // opt.chunk, opt.chunk)
     _assert_same_run(res, slice(j + 1, None), loop, rest, EXACT, "after the fallback")
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "virtual machine"])
+def test_a_bound_only_the_kept_matrix_crosses_is_a_fallback_not_a_divergence(compiled):
+    # The fallback's mechanics on a cheap loop: B impedance_force at the experiments'
+    # K = 8 bends a little faster than with a fresh matrix (by ~6e-6 of 2.56 rad/s), so a
+    # rate bound between the two maxima is crossed by the kept matrix's run only.  The
+    # run falls back in its first chunk and is then the fresh-matrix run throughout:
+    # the one-function library's, to round-off (~1e-15 of the rates: far inside the gap).
+    e, loop, opt, _ = setup("B", "impedance_force", duration=0.1)
+    assert opt.newton_reuse == 8 and opt.control_rate is None
+    s0, t_final = loop.initial_state(e.q0), 0.1
+    cl = compile_loop(loop, opt, compiled=compiled)
+    fresh = simulate(compile_loop(loop, dataclasses.replace(opt, newton_reuse=1)), t_final, s0,
+                     rate_bound=np.inf)
+    kept = simulate(cl, t_final, s0, rate_bound=np.inf)
+    top_fresh, top_kept = (_bending_rates(r).max() for r in (fresh, kept))
+    assert top_kept - top_fresh > 1e-9 * top_kept  # a gap far above round-off
+    bound = 0.5 * (top_fresh + top_kept)
+    with pytest.warns(RuntimeWarning) as caught:
+        res = simulate(cl, t_final, s0, rate_bound=bound)
+    said = [str(w.message) for w in caught if "newton_reuse" in str(w.message)]
+    assert said == [f"newton_reuse = 8 diverged (rate_bound) at t = {kept.t[1]:.6g} s; running "
+                    "on from t = 0 s with a fresh Newton matrix every step (newton_reuse = 1)"]
+    assert res.meta["newton_reuse_fallback_s"] == 0.0 and len(res.t) == len(fresh.t)
+    assert np.array_equal(res.t, fresh.t)
+    for what in ("x", "f_ext"):
+        assert_close(getattr(res, what), getattr(fresh, what), EXACT, what)
+    assert_close(_xi(res), _xi(fresh), EXACT, "xi")
 
 
 @pytest.mark.parametrize("kw", [{}, {"control_rate": 1000.0, "dt": 5e-4}],
@@ -545,8 +576,9 @@ def _bending_rates(res: SimResult) -> np.ndarray:
 
 @pytest.mark.parametrize("path", ["compiled", "virtual machine", "esdirk3"])
 def test_the_rate_bound_ends_a_run_before_the_first_sample_past_it(path):
-    # logged every step: from rest, the bending rates rise over the first samples
-    e, loop, opt, _ = setup("B", "impedance_force", log_dt=5e-4)
+    # logged every step: from rest, the bending rates rise over the first samples (with a
+    # fresh matrix: a kept one's run would fall back to it, and no longer be ``full``)
+    e, loop, opt, _ = setup("B", "impedance_force", log_dt=5e-4, newton_reuse=1)
     if path == "esdirk3":
         opt = SimOptions(method="esdirk3", dt=opt.dt, log_dt=opt.log_dt, rtol=1e-2, atol=1e-4)
     cl = compile_loop(loop, opt, compiled=path != "virtual machine")
