@@ -5,7 +5,6 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,11 @@ from contirobot_casadi import experiments
 from contirobot_casadi.cli import controllers_markdown, main
 from contirobot_casadi.controllers import CONTROLLERS, Controller
 from contirobot_casadi.results import SimResult, read_manifest
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11: the package depends on tomli there
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,7 +41,8 @@ def test_simulate_writes_results(tmp_path, capsys):
                  "-g", "Dd=40", "--out", str(tmp_path)])
     assert code == 0
     out = capsys.readouterr().out
-    assert '"peak_force_N"' in out and "steps of sdirk3" in out
+    assert '"peak_force_N"' in out and \
+        f"steps of {experiments.experiment('B').options.method}" in out
     for suffix in (".npz", ".csv", "_metrics.json", ".png", "_manifest.json"):
         assert (tmp_path / f"B_impedance_force{suffix}").is_file()
 
