@@ -47,8 +47,9 @@ class SimOptions:
         ``euler``; it
         saves the matrix's cost but converges more slowly, so the error grows with it
         at few ``newton_iters``, and it can make a step unstable that a fresh matrix
-        keeps stable (the compliance loop at dt = 5e-3 s, one iteration: six sections
-        diverge at K >= 4, eight at K >= 2; two are stable at K = 8 up to dt = 0.5 s).
+        keeps stable (the compliance loop at dt = 5e-3 s, one iteration, sdirk3_id: six
+        sections diverge at K >= 4, eight at K >= 2; sdirk2_id: six run at K <= 8, eight
+        diverge at K = 2 and 8; two are stable at K = 8 up to dt = 0.5 s).
         So :func:`~contirobot_casadi.simulation.simulate` does not report such a run
         diverged: it redoes the diverged chunk from its start with a fresh matrix every
         step (K = 1 on the same library, no rebuild) and runs the rest so, with a

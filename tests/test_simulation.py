@@ -397,12 +397,12 @@ def _max_rate(ts_log: np.ndarray, nq: int) -> np.ndarray:
 
 # 4 sections: the cheapest loop found whose step a kept matrix destabilises (2 and 3
 # sections ran 2 s at K = 2 ... 1000 and dt = 1e-3 ... 0.3 s; 4 fall at K = 32, dt =
-# 1e-2 s); 6 sections at the experiments' K = 8 (benchmarks/step_scaling.py), slow to build.
+# 1e-2 s).  Six sections at sdirk3_id's K = 8, dt = 5e-3 s (benchmarks/step_scaling.py) fall
+# back the same way, but their library takes minutes to compile: not in the suite.
 # (building the 4-section model and loop takes ~15 s, the run a few ms: all slow)
 DESTABILISED = [pytest.param(4, 1e-2, 32, True, id="4 sections, K = 32", marks=pytest.mark.slow),
                 pytest.param(4, 1e-2, 32, False, id="4 sections, K = 32, virtual machine",
-                             marks=pytest.mark.slow),
-                pytest.param(6, 5e-3, 8, True, id="6 sections, K = 8", marks=pytest.mark.slow)]
+                             marks=pytest.mark.slow)]
 
 
 @pytest.mark.parametrize("n,dt,k,compiled", DESTABILISED)
