@@ -24,8 +24,10 @@ CVODES_TOL = {"A": 1e-3, "B": 1e-3}   # the loosest decade that reaches ACCURACY
 #: esdirk3, the adaptive compiled loop (test_ours_adaptive): the loosest rtol decade that
 #: reaches ACCURACY, atol = rtol / 100, from a sweep (adaptive_sweep.py); its first step
 #: is the experiment's dt.
-#: Per experiment, the decade that both of its controllers meet (A impedance misses at 1e-2).
-OURS_ADAPTIVE = {"A": {"rtol": 1e-3, "atol": 1e-5}, "B": {"rtol": 1e-2, "atol": 1e-4}}
+#: Per loop the suite runs (RUNS), as CVODES gets its own loosest decade (CVODES_TOL):
+#: A compliance 8.4e-5 m at 1e-2, B impedance_force 5.5e-5 m at 1e-1 (BENCHMARKS.md §3e;
+#: A impedance, not run here, misses at 1e-2).
+OURS_ADAPTIVE = {"A": {"rtol": 1e-2, "atol": 1e-4}, "B": {"rtol": 1e-1, "atol": 1e-3}}
 SOLVE_IVP_TOL = {"A": 1e-2, "B": 1e-2}  # likewise (rtol; atol = rtol / 100)
 RUNS = {"A": "compliance", "B": "impedance_force"}
 LOG_DT = {"A": 0.1, "B": 0.02}
