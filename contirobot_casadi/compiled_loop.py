@@ -25,7 +25,7 @@ import numpy as np
 
 from . import codegen, embedded
 from .compiled import load_build
-from .drivers import AdaptiveRunner, LoopRunner
+from .drivers import AdaptiveRunner, LoopRunner, check_newton_reuse
 from .integrators import multistep, split_step_functions, step_function
 from .loop import ClosedLoop, build_loop
 from .options import SimOptions
@@ -264,7 +264,8 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
     fn = chunk_function(loop, options, reuse_input=True)
 
     def vm(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None):  # noqa: ANN001
-        k = _reuse_argument(options, newton_reuse)
+        k = check_newton_reuse(options.newton_reuse if newton_reuse is None else newton_reuse,
+                               options.split)
         return [np.array(o) for o in fn.call([ts0, prm, h, *([k] if options.split else [])])]
 
     return CompiledLoop(loop, options, vm, None)
@@ -294,26 +295,12 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
     return runner, res
 
 
-def _reuse_argument(options: SimOptions, newton_reuse: int | None) -> int:
-    """A chunk's ``newton_reuse`` argument checked: None is ``options.newton_reuse``; a
-    library without the split step (``options.newton_reuse`` 1) runs only 1."""
-    if newton_reuse is None:
-        return options.newton_reuse
-    if isinstance(newton_reuse, bool) or not isinstance(newton_reuse, (int, np.integer)) \
-            or newton_reuse < 1:
-        raise ValueError(f"newton_reuse must be an integer >= 1, got {newton_reuse!r}")
-    if newton_reuse > 1 and not options.split:
-        raise ValueError(f"newton_reuse = {newton_reuse} needs a loop built with the split "
-                         "step (SimOptions.newton_reuse > 1)")
-    return int(newton_reuse)
-
-
 def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list[np.ndarray]]:
     substeps, per_log = options.substeps, options.ticks_per_log
 
     def chunk(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None):  # noqa: ANN001
         n = options.chunk if n_log is None else n_log
-        k = _reuse_argument(options, newton_reuse)
-        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, k))
+        k = options.newton_reuse if newton_reuse is None else newton_reuse
+        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, k))  # checks k
 
     return chunk

@@ -29,6 +29,18 @@ _DPTR = ctypes.POINTER(ctypes.c_double)
 _INT = ctypes.c_longlong
 
 
+def check_newton_reuse(newton_reuse: object, split: bool) -> int:
+    """A run-time ``newton_reuse`` (steps per Newton matrix) as an int >= 1, else a
+    ValueError naming it; above 1 only for a loop built with the split step."""
+    if isinstance(newton_reuse, bool) or not isinstance(newton_reuse, (int, np.integer)) \
+            or newton_reuse < 1:
+        raise ValueError(f"newton_reuse must be an integer >= 1, got {newton_reuse!r}")
+    if newton_reuse > 1 and not split:
+        raise ValueError(f"newton_reuse = {newton_reuse} needs a loop built with the split "
+                         "step (SimOptions.newton_reuse > 1)")
+    return int(newton_reuse)
+
+
 class LoopRunner:
     """The driver ``<name>_loop_run`` of a built library, called through ctypes.
 
@@ -72,12 +84,7 @@ class LoopRunner:
         ``newton_reuse``: the steps (plant sub-steps) one Newton matrix serves, counted
         from this call's first step; > 1 needs a split library.
         """
-        if isinstance(newton_reuse, bool) or not isinstance(newton_reuse, (int, np.integer)) \
-                or newton_reuse < 1:
-            raise ValueError(f"newton_reuse must be an integer >= 1, got {newton_reuse!r}")
-        if newton_reuse > 1 and not self.split:
-            raise ValueError(f"newton_reuse = {newton_reuse} needs a library built with the "
-                             "split step (SimOptions.newton_reuse > 1)")
+        newton_reuse = check_newton_reuse(newton_reuse, self.split)
         ts0 = np.ascontiguousarray(ts0, dtype=float)
         params = np.ascontiguousarray(params, dtype=float)
         ts_log = np.empty((n_log, self.ns + 1))
@@ -223,4 +230,5 @@ class AdaptiveRunner:
                 info)
 
 
-__all__ = ["ADAPTIVE_OPTS", "ADAPTIVE_STATS", "AdaptiveRunner", "AdaptiveSettings", "LoopRunner"]
+__all__ = ["ADAPTIVE_OPTS", "ADAPTIVE_STATS", "AdaptiveRunner", "AdaptiveSettings", "LoopRunner",
+           "check_newton_reuse"]

@@ -13,7 +13,6 @@ the dynamics are analytic at the straight pose: its state is ``s = [xi; xid; z]`
 
 from __future__ import annotations
 
-import functools
 import hashlib
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -332,7 +331,6 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     # The same loop in second-order (inverse-dynamics) form, for implicit steps that solve
     # for the acceleration a without M^-1 (integrators, "sdirk3_id"): r = M a + bias - tau.
     acc = ca.SX.sym("a", nq)
-    idyn = functools.partial(inverse_dynamics_forms, model)
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
@@ -355,10 +353,11 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
                     ["t", "s", "u", "P"], ["sdot"]),
         "implicit": shortest("implicit", [t, s, empty, prm, acc],
                              [ca.vertcat(r - tau_app, zdot)
-                              for r in idyn(xi, xid, acc, f_ext, p)],
+                              for r in inverse_dynamics_forms(model, xi, xid, acc, f_ext, p)],
                              ["t", "s", "u", "P", "a"], ["r"]),
         "plant_implicit": shortest("plant_implicit", [t, sp, u_in, prm, acc],
-                                   [r - tau_p for r in idyn(sp[:nq], sp[nq:], acc, f_p, p)],
+                                   [r - tau_p for r in inverse_dynamics_forms(
+                                       model, sp[:nq], sp[nq:], acc, f_p, p)],
                                    ["t", "s", "u", "P", "a"], ["r"]),
         "control": fn("control", [t, s, prm], [held, zdot], ["t", "s", "P"],
                       ["tau" if allocation is None else "f", "zdot"]),
