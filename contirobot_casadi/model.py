@@ -547,11 +547,17 @@ class _Expressions:
         return self.c_qd_xi + self.g_xi + self.dissipative_xi
 
     @cached_property
-    def inverse_dynamics_xi(self) -> ca.SX:
-        """``M xidd + bias`` in xi (2n,) without forming ``M`` (:func:`dynamics.euler_lagrange`):
-        15 % fewer instructions than the product with ``M`` at two sections, O(n)."""
+    def euler_lagrange_xi(self) -> ca.SX:
+        """``M xidd + C xid + G`` in xi (2n,) without forming ``M`` (:func:`dynamics.euler_lagrange`):
+        15 % fewer instructions than the product with ``M`` at two sections, O(n).  What a
+        computed-torque law needs (no damping, no contact force)."""
         return dyn.euler_lagrange(self.xi, self.xid, self.xidd, self.pv, self.samples,
-                                  self.lumped) + self.dissipative_xi
+                                  self.lumped)
+
+    @cached_property
+    def inverse_dynamics_xi(self) -> ca.SX:
+        """``M xidd + bias`` in xi (2n,): :attr:`euler_lagrange_xi` plus the dissipative terms."""
+        return self.euler_lagrange_xi + self.dissipative_xi
 
     # ------------------------------------------------------------ function groups
     def kinematics_functions(self) -> list[ca.Function]:
@@ -639,6 +645,10 @@ class _Expressions:
                       {"xidd": fd_xi}),
             _function("bias_xi", {"xi": xi, "xid": xid, "f_ext": f_ext, "p": p},
                       {"h": bias_xi}),
+            _function("dissipative_xi", {"xi": xi, "xid": xid, "f_ext": f_ext, "p": p},
+                      {"h_d": self.dissipative_xi}),
+            _function("euler_lagrange_xi", {"xi": xi, "xid": xid, "xidd": xidd, "p": p},
+                      {"tau": self.euler_lagrange_xi}),
             _function("inverse_dynamics_xi",
                       {"xi": xi, "xid": xid, "xidd": xidd, "f_ext": f_ext, "p": p},
                       {"tau": self.inverse_dynamics_xi}),
@@ -656,7 +666,7 @@ FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
     "dynamics": ("mass_matrix", "coriolis_matrix", "coriolis", "gravity", "kinetic_energy",
                  "forward_dynamics", "inverse_dynamics", "mass_matrix_xi",
                  "coriolis_matrix_xi", "coriolis_xi", "gravity_xi", "kinetic_energy_xi",
-                 "forward_dynamics_xi", "bias_xi", "inverse_dynamics_xi"),
+                 "forward_dynamics_xi", "bias_xi", "dissipative_xi", "euler_lagrange_xi", "inverse_dynamics_xi"),
     # Built from the kinematics, tendon and energy groups (statics.py), not the dynamics.
     "statics": ("statics", "statics_residual"),
 }

@@ -329,6 +329,51 @@ def test_inverse_dynamics_is_the_euler_lagrange_operator_of_the_energies(model_n
         assert_close(acc_fd, a, 1e-9, "FD_xi(ID_xi(a)) vs a")
 
 
+def test_euler_lagrange_and_dissipative_parts_of_the_inverse_dynamics(model_n, rng):
+    # inverse_dynamics_xi = euler_lagrange_xi + dissipative_xi.  euler_lagrange_xi (what a
+    # computed-torque law needs) against the Euler-Lagrange equations of the scalar
+    # energies T_xi, V_xi by automatic differentiation, with the robot damped (it has no
+    # damping term, so the damping must not show); dissipative_xi against the gradient of
+    # the Rayleigh function 1/2 sum (d_bend thetad^2 + d_plane (theta Phid)^2) written here
+    # in xi (thetad = e_r . xid, theta Phid = e_t . xid) plus J^T f.  Random states, a
+    # section exactly straight and the straight pose.
+    f, nq, nx, n = model_n.functions, model_n.nq, model_n.nx, model_n.n_sections
+    xi, xid, acc = (ca.SX.sym(k, nq) for k in ("xi", "xid", "a"))
+    ps = ca.SX.sym("p", model_n.np)
+    ke = f["kinetic_energy_xi"](xi, xid, ps)
+    mom = ca.gradient(ke, xid)
+    lagrange = ca.jtimes(mom, xid, acc) + ca.jtimes(mom, xi, xid) - ca.gradient(ke, xi) \
+        + ca.gradient(f["potential_energy_xi"](xi, ps), xi)
+    el = ca.Function("el", [xi, xid, acc, ps], [lagrange])
+    d_bend, d_plane = 3e-4, 1e-4
+    damped = dataclasses.replace(model_n.robot, sections=tuple(
+        dataclasses.replace(s, damping_bend=d_bend, damping_plane=d_plane)
+        for s in model_n.robot.sections))
+    p1 = damped.to_vector()
+    assert f["euler_lagrange_xi"].name_in() == ["xi", "xid", "xidd", "p"]
+    for q in random_configs(rng, n, count=3):
+        x, _ = _xi_state(model_n, q, np.zeros(nq))
+        v, a, fe = rng.normal(size=nq), rng.normal(size=nq), rng.normal(size=nx) * 0.1
+        tau_el = np.array(f["euler_lagrange_xi"](x, v, a, p1)).ravel()
+        assert_close(tau_el, np.array(el(x, v, a, p1)).ravel(), EXACT,
+                     "EL_xi vs Euler-Lagrange of T_xi, V_xi")
+        rayleigh = np.zeros(nq)
+        for i in range(n):
+            xy, vi = x[2 * i:2 * i + 2], v[2 * i:2 * i + 2]
+            theta = np.hypot(*xy)
+            if theta == 0.0:  # no bending plane: the mean of the two rates
+                rayleigh[2 * i:2 * i + 2] = 0.5 * (d_bend + d_plane) * vi
+                continue
+            e_r = xy / theta
+            e_t = np.array([-e_r[1], e_r[0]])
+            rayleigh[2 * i:2 * i + 2] = d_bend * e_r * (e_r @ vi) + d_plane * e_t * (e_t @ vi)
+        jt_f = np.array(f["jacobian_xi"](x, p1)).T @ fe
+        diss = np.array(f["dissipative_xi"](x, v, fe, p1)).ravel()
+        assert_close(diss, rayleigh + jt_f, EXACT, "dissipative_xi vs dR/dxid + J^T f")
+        tau = np.array(f["inverse_dynamics_xi"](x, v, a, fe, p1)).ravel()
+        assert_close(tau, tau_el + diss, EXACT, "ID_xi = EL_xi + dissipative_xi")
+
+
 def test_regular_coriolis_gravity(model_n, rng):
     # In xi, at random states and exactly at the straight pose: C_xi is the Christoffel
     # matrix of finite-difference dM_xi/dxi, C_xi xid its product, G_xi = dV_xi/dxi, and

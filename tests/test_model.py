@@ -23,6 +23,8 @@ INPUTS = {"fk": ["q", "p"], "jacobian": ["q", "p"], "jacobian_dot": ["q", "qd", 
           "potential_energy_xi": ["xi", "p"],
           "forward_dynamics_xi": ["xi", "xid", "tau", "f_ext", "p"],
           "inverse_dynamics_xi": ["xi", "xid", "xidd", "f_ext", "p"],
+          "euler_lagrange_xi": ["xi", "xid", "xidd", "p"],
+          "dissipative_xi": ["xi", "xid", "f_ext", "p"],
           "statics": ["f_tendon", "F_tip", "M_tip", "q0", "p"],
           "statics_residual": ["q", "f_tendon", "F_tip", "M_tip", "p"]}
 
