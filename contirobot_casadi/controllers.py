@@ -53,6 +53,17 @@ class ControlContext:
         Desired task-space position [m].
     coordinates : {"paper", "regular"}
         Whether ``q`` is the paper's ``(theta, phi)`` or the regular ``xi``.
+    inverse_dynamics_form : {"euler_lagrange", "mass_matrix", "deferred"}
+        How :meth:`inverse_dynamics` is written in the regular coordinates: the model's
+        ``euler_lagrange_xi`` (never forms ``M``), or ``M a + C_qd + G``, which shares ``M``
+        with a function that forms it anyway (the forward dynamics); the same values, and
+        :func:`~contirobot_casadi.loop.build_loop` builds each loop function both ways and
+        keeps the shorter.  ``"deferred"``: a fresh symbol ``w`` (2n,) stands for it, so
+        that the loop can see what the law adds to the inverse dynamics and cancel
+        ``C_qd + G`` against the plant's (``loop.build_loop``).  In the paper's
+        coordinates it is always ``M a + C_qd + G``.
+    inverse_dynamics_calls : list of (SX, SX)
+        ``(w, a)`` of every call of :meth:`inverse_dynamics` so far, ``w`` its result.
     """
 
     model: Model
@@ -65,6 +76,23 @@ class ControlContext:
     walls: list
     x_d: ca.SX
     coordinates: str = "paper"
+    inverse_dynamics_form: str = "euler_lagrange"
+    inverse_dynamics_calls: list = field(default_factory=list, init=False)
+
+    def __post_init__(self) -> None:
+        if self.coordinates not in ("paper", "regular"):
+            raise ValueError(f"coordinates must be 'paper' or 'regular', got "
+                             f"{self.coordinates!r}")
+        if self.inverse_dynamics_form not in ("euler_lagrange", "mass_matrix", "deferred"):
+            raise ValueError(f"inverse_dynamics_form must be 'euler_lagrange', "
+                             f"'mass_matrix' or 'deferred', got "
+                             f"{self.inverse_dynamics_form!r}")
+
+    @property
+    def used_inverse_dynamics(self) -> bool:
+        """Whether the law has called :meth:`inverse_dynamics` (a loop whose law does not
+        is built one way only)."""
+        return bool(self.inverse_dynamics_calls)
 
     def _f(self, name: str, *args: ca.SX) -> ca.SX:
         if self.coordinates == "regular":
@@ -105,6 +133,20 @@ class ControlContext:
     def G(self) -> ca.SX:  # noqa: N802
         """Gravity and elasticity G(q) (2n,)."""
         return self._f("gravity", self.q)
+
+    def inverse_dynamics(self, a: ca.SX) -> ca.SX:
+        """``M a + C_qd + G`` (2n,) [N m]: the generalised force that gives the
+        acceleration ``a`` (2n,) [rad/s^2] in :attr:`coordinates`, without damping or
+        contact force, written as :attr:`inverse_dynamics_form` says."""
+        form = self.inverse_dynamics_form if self.coordinates == "regular" else "mass_matrix"
+        if form == "euler_lagrange":
+            out = self.model.functions["euler_lagrange_xi"](self.q, self.qd, a, self.p)
+        elif form == "mass_matrix":
+            out = ca.mtimes(self.M, a) + self.C_qd + self.G
+        else:
+            out = ca.SX.sym(f"w{len(self.inverse_dynamics_calls)}", self.q.numel())
+        self.inverse_dynamics_calls.append((out, a))
+        return out
 
     def wall(self, component: int) -> tuple[ca.SX, ca.SX]:
         """``(k_e, x_e)`` of the wall on ``component`` (``ValueError`` if none)."""
@@ -252,7 +294,7 @@ class Impedance(Controller):
         x_ref = self.reference(ctx, g, x_ref)
         a = (-g["Dd"] * ctx.xdot + g["Kd"] * (x_ref - ctx.x) - ctx.f_ext) / g["Md"]
         gamma = ctx.pinv_solve(a - ctx.Jdot_qd, g["pinv_damping"])
-        tau = ca.mtimes(ctx.M, gamma) + ctx.C_qd + ctx.G + ca.mtimes(ctx.J.T, ctx.f_ext)
+        tau = ctx.inverse_dynamics(gamma) + ca.mtimes(ctx.J.T, ctx.f_ext)
         return tau, ca.SX.zeros(0)
 
 
@@ -320,7 +362,7 @@ class PositionControl(Controller):
     def law(self, ctx, g, x_ref):
         a = g["Kp"] * (x_ref - ctx.x) - g["Kv"] * ctx.xdot
         gamma = ctx.pinv_solve(a - ctx.Jdot_qd, g["pinv_damping"])
-        return ca.mtimes(ctx.M, gamma) + ctx.C_qd + ctx.G, ca.SX.zeros(0)
+        return ctx.inverse_dynamics(gamma), ca.SX.zeros(0)
 
 
 @dataclass(frozen=True)

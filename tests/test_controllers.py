@@ -105,3 +105,107 @@ def test_force_controller_needs_a_wall_on_its_component():
     with pytest.raises(ValueError, match="component = 7, but the task space has 6"):
         build_loop(default_model(), ImpedanceForce(component=7), Environment(),
                    Reference(q_start=np.zeros(4)))
+
+
+def _law(model, controller, form, coordinates="regular"):
+    """The controller's tau as a Function of (q, qd, f_ext, x_ref, wall k_e, x_e, gains, w),
+    its ControlContext in ``form``; ``w`` is the deferred inverse dynamics' symbol."""
+    import casadi as ca
+
+    from contirobot_casadi.controllers import ControlContext
+
+    nq, nx = model.nq, model.nx
+    q, qd, f, x_ref = (ca.SX.sym(k, m) for k, m in
+                       (("q", nq), ("qd", nq), ("f", nx), ("x_ref", nx)))
+    k_e, x_e = ca.SX.sym("k_e"), ca.SX.sym("x_e")
+    gains = controller.gains(nx)
+    g = {k: ca.SX.sym(k, v.size) for k, v in gains.items()}
+    comp = getattr(controller, "component", None)
+    ctx = ControlContext(model=model, t=ca.SX.sym("t"), q=q, qd=qd, z=ca.SX.sym("z", 0),
+                         p=ca.SX(model.p), f_ext=f, x_d=x_ref, coordinates=coordinates,
+                         walls=[] if comp is None else [(comp, k_e, x_e, True)],
+                         inverse_dynamics_form=form)
+    tau, _ = controller.law(ctx, g, x_ref)
+    calls = ctx.inverse_dynamics_calls
+    w = calls[0][0] if form == "deferred" else ca.SX.sym("w", nq)
+    fun = ca.Function("tau", [q, qd, f, x_ref, k_e, x_e, *g.values(), w], [tau])
+
+    def call(xi, xid, f_ext, ref, ke, xe, w_value=np.zeros(nq)):  # noqa: B008 - read only
+        return np.array(fun(xi, xid, f_ext, ref, ke, xe, *gains.values(), w_value)).ravel()
+    return call
+
+
+def _impedance_tau(model, controller, xi, xid, f, x_ref, k_e, x_e):
+    """Paper eqs. 15-17 in xi with numpy: a, gamma = J^+ (a - Jdot xid) by damped least
+    squares, tau = M gamma + C xid + G + J^T f (no J^T f for position control)."""
+    fn, p, nx = model.functions, model.p, model.nx
+    g = controller.gains(nx)
+    x = np.array(fn["fk_xi"](xi, p)).ravel()
+    jac = np.array(fn["jacobian_xi"](xi, p))
+    jdot_qd = np.array(fn["jacobian_dot_xi"](xi, xid, p)) @ xid
+    if isinstance(controller, PositionControl):
+        a, jt_f = g["Kp"] * (x_ref - x) - g["Kv"] * (jac @ xid), 0.0
+    else:
+        ref = x_ref.copy()
+        if isinstance(controller, ImpedanceForce):
+            c, k_d = controller.component, g["Kd"][controller.component]
+            ref[c] = x_e + g["force"][0] / (k_d * k_e / (k_d + k_e))
+        a = (-g["Dd"] * (jac @ xid) + g["Kd"] * (ref - x) - f) / g["Md"]
+        jt_f = jac.T @ f
+    lam = g["pinv_damping"][0]
+    gamma = np.linalg.solve(jac.T @ jac + lam ** 2 * np.eye(model.nq), jac.T @ (a - jdot_qd))
+    return (np.array(fn["mass_matrix_xi"](xi, p)) @ gamma
+            + np.array(fn["coriolis_xi"](xi, xid, p)).ravel()
+            + np.array(fn["gravity_xi"](xi, p)).ravel() + jt_f)
+
+
+@pytest.mark.parametrize("controller", [Impedance(), ImpedanceForce(),
+                                        PositionControl(Kp=100.0, Kv=20.0)],
+                         ids=["impedance", "impedance_force", "position"])
+def test_inverse_dynamics_laws_in_every_form(controller):
+    # The computed-torque laws' M gamma + C xid + G written without M (euler_lagrange_xi)
+    # and with it give the tau of the paper's equations evaluated with numpy from M, C xid,
+    # G, J, Jdot; the deferred form is a symbol w with tau = w + J^T f.  Random bent moving
+    # pressing states, and near and at the straight pose.
+    model = default_model()
+    nq, nx = model.nq, model.nx
+    forms = {k: _law(model, controller, k) for k in ("euler_lagrange", "mass_matrix",
+                                                     "deferred")}
+    rng = np.random.default_rng(11)
+    poses = [rng.uniform(-1.2, 1.2, nq) for _ in range(4)] + [np.full(nq, 1e-7), np.zeros(nq)]
+    for xi in poses:
+        xid, f = rng.normal(size=nq), rng.normal(size=nx) * 0.2
+        x_ref = model.fk(rng.uniform(-0.5, 0.5, nq))
+        k_e, x_e = 1e3, 0.01
+        expect = _impedance_tau(model, controller, xi, xid, f, x_ref, k_e, x_e)
+        for form in ("euler_lagrange", "mass_matrix"):
+            assert_close(forms[form](xi, xid, f, x_ref, k_e, x_e), expect, 1e-10,
+                         f"{form} tau vs numpy at xi = {xi}")
+        w = rng.normal(size=nq)
+        jt_f = 0.0 if isinstance(controller, PositionControl) else \
+            np.array(model.functions["jacobian_xi"](xi, model.p)).T @ f
+        assert_close(forms["deferred"](xi, xid, f, x_ref, k_e, x_e, w), w + jt_f, 1e-12,
+                     "deferred tau = w + rest")
+
+
+def test_inverse_dynamics_in_the_paper_coordinates_forms_m():
+    # In (theta, phi) there is no Euler-Lagrange function: M a + C qd + G of the paper's
+    # functions, whichever form is asked for; an unknown form is an error.
+    import casadi as ca
+
+    from contirobot_casadi.controllers import ControlContext
+
+    model = default_model()
+    q, qd, a = (ca.SX.sym(k, model.nq) for k in ("q", "qd", "a"))
+    ctx = ControlContext(model=model, t=ca.SX.sym("t"), q=q, qd=qd, z=ca.SX.sym("z", 0),
+                         p=ca.SX(model.p), f_ext=ca.SX.zeros(model.nx), walls=[],
+                         x_d=ca.SX.zeros(model.nx), inverse_dynamics_form="euler_lagrange")
+    fun = ca.Function("id", [q, qd, a], [ctx.inverse_dynamics(a)])
+    assert ctx.used_inverse_dynamics
+    rng = np.random.default_rng(2)
+    qv, qdv, av = rng.uniform(0.2, 1.0, 4), rng.normal(size=4), rng.normal(size=4)
+    expect = model.inverse_dynamics(qv, qdv, av)  # no damping on the default robot
+    assert_close(np.array(fun(qv, qdv, av)).ravel(), expect, 1e-12, "paper ID")
+    with pytest.raises(ValueError, match="inverse_dynamics_form"):
+        ControlContext(model=model, t=ctx.t, q=q, qd=qd, z=ctx.z, p=ctx.p, f_ext=ctx.f_ext,
+                       walls=[], x_d=ctx.x_d, inverse_dynamics_form="rnea")
