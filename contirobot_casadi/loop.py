@@ -22,6 +22,7 @@ import numpy as np
 
 from .allocation import TensionAllocation, n_tendons, tendon_groups, tendon_matrix
 from .controllers import ControlContext, Controller
+from .dynamics import cholesky_solve
 from .environment import Environment
 from .integrators import cheapest
 from .model import Model, as_vector
@@ -237,13 +238,37 @@ def inverse_dynamics_forms(model: Model, xi: ca.SX, xid: ca.SX, xidd: ca.SX, f_e
 
     The model's ``inverse_dynamics_xi`` never forms ``M`` (the Euler-Lagrange operator,
     15 % shorter on its own); ``M xidd + bias_xi`` shares ``M``, ``C xid`` and ``G`` with a
-    computed-torque controller that forms them anyway.  Which is shorter depends on the
-    rest of the function: build the function both ways and keep the shorter
-    (:func:`integrators.cheapest`).
+    computed-torque law written with ``M`` (:class:`ControlContext`, tendon actuation:
+    with torque actuation :func:`build_loop` cancels them instead).  Which is shorter
+    depends on the rest of the function: build the function both ways and keep the
+    shorter (:func:`integrators.cheapest`).
     """
     fns = model.functions
     return [fns["inverse_dynamics_xi"](xi, xid, xidd, f_ext, p),
             ca.mtimes(fns["mass_matrix_xi"](xi, p), xidd) + fns["bias_xi"](xi, xid, f_ext, p)]
+
+
+def _split_law(tau: ca.SX, zdot: ca.SX, ctx: ControlContext) -> tuple[ca.SX, ca.SX] | None:
+    """``(gamma, rest)`` with ``tau = ID(gamma) + rest`` for a computed-torque law, else None.
+
+    ``tau``, ``zdot`` are the law evaluated in ``ctx``, whose ``inverse_dynamics_form`` is
+    ``"deferred"``: the inverse dynamics ``ID(gamma) = M gamma + C xid + G`` is a symbol
+    ``w``.  Where the law calls it once and its ``tau`` is ``w + rest`` (checked: the
+    Jacobian of ``tau`` in ``w`` is the constant identity, and neither ``zdot`` nor
+    ``gamma`` depend on ``w``), the loop's residual
+    ``M a + C xid + G + D xid + J^T f_ext - tau`` is exactly
+    ``M (a - gamma) + D xid + J^T f_ext - rest``: ``C xid + G`` cancel, and are never
+    computed.
+    """
+    calls = ctx.inverse_dynamics_calls
+    if len(calls) != 1:
+        return None
+    (w, gamma), nq = calls[0], tau.numel()
+    jac = ca.jacobian(tau, w)
+    if not (jac.is_constant() and np.array_equal(np.array(ca.DM(jac)), np.eye(nq))) \
+            or ca.depends_on(zdot, w) or ca.depends_on(gamma, w):
+        return None
+    return gamma, ca.substitute(tau, w, ca.SX.zeros(nq))
 
 
 def build_loop(model: Model, controller: Controller, environment: Environment,
@@ -304,16 +329,32 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     x_d = model.functions["fk"](q_path, p) + ref_p[2 * nq:]
     x = f_fun(xi, p)
     f_ext = environment.force(x, t, env_p)
-    ctx = ControlContext(model=model, t=t, q=xi, qd=xid, z=z, p=p, f_ext=f_ext,
-                         walls=environment.symbolic(env_p, t), x_d=x_d, coordinates="regular")
-    tau, zdot = controller.law(ctx, g_sym, x_d)
-    if zdot.numel() != nz:
-        raise ValueError(f"{type(controller).__name__}.law returned {zdot.numel()} state "
-                         f"derivatives for {nz} states")
+    walls = environment.symbolic(env_p, t)
+
+    def law(form: str) -> tuple[ca.SX, ca.SX, ControlContext]:
+        ctx = ControlContext(model=model, t=t, q=xi, qd=xid, z=z, p=p, f_ext=f_ext,
+                             walls=walls, x_d=x_d, coordinates="regular",
+                             inverse_dynamics_form=form)
+        tau, zdot = controller.law(ctx, g_sym, x_d)
+        if zdot.numel() != nz:
+            raise ValueError(f"{type(controller).__name__}.law returned {zdot.numel()} "
+                             f"state derivatives for {nz} states")
+        return tau, zdot, ctx
+
+    # A computed-torque law's M gamma + C xid + G (ControlContext.inverse_dynamics) is
+    # written without M (the model's euler_lagrange_xi): control and outputs form M nowhere
+    # else.  rhs and implicit form M anyway (the forward dynamics' Cholesky, the residual's
+    # M a): with torque actuation C xid + G cancel there exactly (_split_law); else (the
+    # allocation's clipping between tau and the plant) M gamma, sharing M, is one more
+    # candidate for the shortest (cheapest).  A law without inverse dynamics (compliance,
+    # admittance around it) is built once, as it always was.
+    tau, zdot, ctx = law("euler_lagrange")
+    uses_id = ctx.used_inverse_dynamics
+    split = _split_law(*law("deferred")) if uses_id and allocation is None else None
+    laws = [(tau, zdot)] + ([law("mass_matrix")[:2]] if uses_id and split is None else [])
     fd = model.functions["forward_dynamics_xi"]
     sp = ca.SX.sym("s_plant", 2 * nq)
     if allocation is None:
-        tau_app, held, extra = tau, tau, []
         u_in = ca.SX.sym("tau", nq)
         tau_p = u_in
     else:
@@ -322,15 +363,31 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         # actuators hold tensions), so the held force follows B(xi) between ticks.
         f_lo, f_hi = parts[-1][:nt], parts[-1][nt:]
         b_mat = tendon_matrix(model, xi, p)
-        _, f_t = allocation.law(b_mat, tau, f_lo, f_hi, tendon_groups(model))
-        tau_app = ca.mtimes(b_mat, f_t)
-        held, extra = f_t, [f_t, tau]
         u_in = ca.SX.sym("f", nt)
         tau_p = ca.mtimes(tendon_matrix(model, sp[:nq], p), u_in)
-    xidd = fd(xi, xid, tau_app, f_ext, p)
+
+    def applied(tau: ca.SX) -> tuple[ca.SX, ca.SX, list[ca.SX]]:
+        """``(tau applied, held input, extra outputs)`` of the controller's ``tau``."""
+        if allocation is None:
+            return tau, tau, []
+        _, f_t = allocation.law(b_mat, tau, f_lo, f_hi, tendon_groups(model))
+        return ca.mtimes(b_mat, f_t), f_t, [f_t, tau]
+
+    forms = [applied(tau_k) for tau_k, _ in laws]
+    tau_app, held, extra = forms[0]
     # The same loop in second-order (inverse-dynamics) form, for implicit steps that solve
     # for the acceleration a without M^-1 (integrators, "sdirk3_id"): r = M a + bias - tau.
     acc = ca.SX.sym("a", nq)
+    if split is None:
+        xidds = [fd(xi, xid, f[0], f_ext, p) for f in forms]
+        residuals = [r - f[0] for f in forms
+                     for r in inverse_dynamics_forms(model, xi, xid, acc, f_ext, p)]
+    else:
+        gamma, rest = split
+        m_xi = model.functions["mass_matrix_xi"](xi, p)
+        diss = model.functions["dissipative_xi"](xi, xid, f_ext, p)
+        xidds = [gamma + cholesky_solve(m_xi, rest - diss)]
+        residuals = [ca.mtimes(m_xi, acc - gamma) + diss - rest]
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)
@@ -343,17 +400,16 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         # a quarter to a half fewer instructions.
         return ca.Function(name, ins, [ca.cse(o) for o in outs], names_in, names_out)
 
-    def shortest(name, ins, forms, names_in, names_out):  # noqa: ANN001
-        return cheapest([fn(name, ins, [r], names_in, names_out) for r in forms])
+    def shortest(name, ins, candidates, names_in, names_out):  # noqa: ANN001
+        return cheapest([fn(name, ins, [r], names_in, names_out) for r in candidates])
 
     fns = {
-        "rhs": fn("rhs", [t, s, empty, prm], [ca.vertcat(xid, xidd, zdot)],
-                  ["t", "s", "u", "P"], ["sdot"]),
+        "rhs": shortest("rhs", [t, s, empty, prm], [ca.vertcat(xid, a, zdot) for a in xidds],
+                        ["t", "s", "u", "P"], ["sdot"]),
         "plant": fn("plant", [t, sp, u_in, prm], [ca.vertcat(sp[nq:], qdd_p)],
                     ["t", "s", "u", "P"], ["sdot"]),
         "implicit": shortest("implicit", [t, s, empty, prm, acc],
-                             [ca.vertcat(r - tau_app, zdot)
-                              for r in inverse_dynamics_forms(model, xi, xid, acc, f_ext, p)],
+                             [ca.vertcat(r, zdot) for r in residuals],
                              ["t", "s", "u", "P", "a"], ["r"]),
         "plant_implicit": shortest("plant_implicit", [t, sp, u_in, prm, acc],
                                    [r - tau_p for r in inverse_dynamics_forms(

@@ -133,3 +133,46 @@ def test_implicit_residual_vanishes_at_the_forward_dynamics(experiment, controll
     e = np.eye(nq)[1]
     r1 = np.array(f["implicit"](t, s, 0.0, prm, e)).ravel()
     assert_close(r1[:nq] - r0[:nq], m @ e, EXACT, "dr/da = M")
+
+
+@pytest.mark.parametrize("experiment,controller,tendons", [
+    ("A", "impedance", False), ("B", "impedance_force", False), ("B", "impedance_force", True)])
+def test_computed_torque_loops_equal_their_mass_matrix_form(experiment, controller, tendons,
+                                                            monkeypatch):
+    # build_loop writes a computed-torque law's M gamma + C xid + G without M, and with
+    # torque actuation cancels C xid + G against the plant's in rhs and implicit.  Every
+    # loop function against the loop built with the law's M gamma + C_qd + G as written
+    # in the paper (ControlContext.inverse_dynamics replaced, the loop cache emptied), at
+    # random bent, moving states, near straight and straight; none is longer.
+    from contirobot_casadi import loop as loop_mod
+    from contirobot_casadi.allocation import TensionAllocation
+    from contirobot_casadi.controllers import ControlContext
+
+    _, base, _, run = setup(experiment, controller)
+    alloc = TensionAllocation(f_min=0.0, f_max=3.0) if tendons else None
+    new = loop_mod.build_loop(base.model, base.controller, base.environment, base.reference,
+                              alloc)
+    monkeypatch.setattr(loop_mod, "_LOOPS", {})
+    monkeypatch.setattr(ControlContext, "inverse_dynamics",
+                        lambda ctx, a: ctx.M @ a + ctx.C_qd + ctx.G)
+    ref = loop_mod.build_loop(base.model, base.controller, base.environment, base.reference,
+                              alloc)
+    prm, nq = new.param_vector(), new.model.nq
+    prm[:run["params"].size] = run["params"]
+    rng = np.random.default_rng(8)
+    poses = [rng.uniform(-0.8, 0.8, nq) for _ in range(5)] + [np.full(nq, 1e-6), np.zeros(nq)]
+    for name in ("rhs", "implicit", "control", "outputs"):
+        f_new, f_ref = new.functions[name], ref.functions[name]
+        assert f_new.n_instructions() <= f_ref.n_instructions(), name
+        for q in poses:
+            s = new.initial_state(q, rng.normal(size=nq))
+            t = rng.uniform(0.0, 6.0)
+            args = {"t": t, "s": s, "u": 0.0, "P": prm, "a": rng.normal(size=nq) * 10}
+            call = [args[f_new.name_in(i)] for i in range(f_new.n_in())]
+            got = np.concatenate([np.array(o).ravel() for o in f_new.call(call)])
+            want = np.concatenate([np.array(o).ravel() for o in f_ref.call(call)])
+            assert_close(got, want, 1e-10, f"{name} at q = {q}")
+    if not tendons:  # C xid + G cancel: rhs and implicit lose a third of their length
+        for name in ("rhs", "implicit"):
+            assert new.functions[name].n_instructions() < \
+                0.8 * ref.functions[name].n_instructions(), name
