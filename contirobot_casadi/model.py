@@ -548,9 +548,10 @@ class _Expressions:
 
     @cached_property
     def euler_lagrange_xi(self) -> ca.SX:
-        """``M xidd + C xid + G`` in xi (2n,) without forming ``M`` (:func:`dynamics.euler_lagrange`):
-        15 % fewer instructions than the product with ``M`` at two sections, O(n).  What a
-        computed-torque law needs (no damping, no contact force)."""
+        """``M xidd + C xid + G`` in xi (2n,) without forming ``M``
+        (:func:`dynamics.euler_lagrange`): 15 % fewer instructions than the product with
+        ``M`` at two sections, O(n).  What a computed-torque law needs (no damping, no
+        contact force)."""
         return dyn.euler_lagrange(self.xi, self.xid, self.xidd, self.pv, self.samples,
                                   self.lumped)
 
@@ -666,7 +667,8 @@ FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
     "dynamics": ("mass_matrix", "coriolis_matrix", "coriolis", "gravity", "kinetic_energy",
                  "forward_dynamics", "inverse_dynamics", "mass_matrix_xi",
                  "coriolis_matrix_xi", "coriolis_xi", "gravity_xi", "kinetic_energy_xi",
-                 "forward_dynamics_xi", "bias_xi", "dissipative_xi", "euler_lagrange_xi", "inverse_dynamics_xi"),
+                 "forward_dynamics_xi", "bias_xi", "dissipative_xi", "euler_lagrange_xi",
+                 "inverse_dynamics_xi"),
     # Built from the kinematics, tendon and energy groups (statics.py), not the dynamics.
     "statics": ("statics", "statics_residual"),
 }
