@@ -258,7 +258,9 @@ def _split_law(tau: ca.SX, zdot: ca.SX, ctx: ControlContext) -> tuple[ca.SX, ca.
     ``gamma`` depend on ``w``), the loop's residual
     ``M a + C xid + G + D xid + J^T f_ext - tau`` is exactly
     ``M (a - gamma) + D xid + J^T f_ext - rest``: ``C xid + G`` cancel, and are never
-    computed.
+    computed.  Exact because the law's model is the plant's (``ctx`` has the loop's own
+    ``model`` and ``p``); a controller with a model of its own (a parameter estimate)
+    must not be split so.
     """
     calls = ctx.inverse_dynamics_calls
     if len(calls) != 1:
