@@ -25,7 +25,7 @@ import numpy as np
 
 from . import codegen, embedded
 from .compiled import load_build
-from .drivers import AdaptiveRunner, LoopRunner, check_newton_reuse
+from .drivers import AdaptiveRunner, LoopRunner, OutputsRunner, check_newton_reuse
 from .integrators import multistep, split_step_functions, step_function
 from .loop import ClosedLoop, build_loop
 from .options import SimOptions
@@ -35,9 +35,11 @@ from .options import SimOptions
 class CompiledLoop:
     """A closed loop's compiled chunk function and how it was built.
 
-    ``chunk(ts0, P, h, n_log=None, state_bound=inf, newton_reuse=None) -> (ts_log, y_log)``
-    advances ``n_log`` log samples (default ``options.chunk``) from
-    ``ts0 = [t; s]``; compiled, it stops after the first diverged sample.
+    ``chunk(ts0, P, h, n_log=None, state_bound=inf, newton_reuse=None, outputs=True) ->
+    (ts_log, y_log)`` advances ``n_log`` log samples (default ``options.chunk``) from
+    ``ts0 = [t; s]``; compiled, it stops after the first diverged sample, and with
+    ``outputs=False`` logs the states only (``y_log`` None; the virtual machine's
+    chunk computes them anyway).
     ``newton_reuse`` (None: ``options.newton_reuse``) is the steps one Newton matrix
     serves in this call; with the split step (``options.newton_reuse > 1``) any value
     >= 1 runs on the same library or virtual-machine function (1: a fresh matrix every
@@ -45,6 +47,9 @@ class CompiledLoop:
     With an adaptive method ``chunk`` is None and ``adaptive`` the driver
     (:class:`~contirobot_casadi.drivers.AdaptiveRunner`); compiled with a fixed step,
     ``driver`` is the :class:`~contirobot_casadi.drivers.LoopRunner` ``chunk`` calls.
+    ``outputs(ts_rows (n, 1+ns), P, task=False) -> (n, ny)`` evaluates the loop's
+    outputs at logged rows ``[t; s]`` (compiled: the library's ``loop_outputs_log``);
+    ``task=True``: ``(n, 3 nx)``, only ``[x; x_d; f_ext]``, without the torque.
     """
 
     loop: ClosedLoop
@@ -53,6 +58,7 @@ class CompiledLoop:
     build: codegen.BuildResult | None
     adaptive: AdaptiveRunner | None = None
     driver: LoopRunner | None = None
+    outputs: Callable[..., np.ndarray] | None = None
 
 
 def chunk_function(loop: ClosedLoop, options: SimOptions, *,
@@ -243,7 +249,7 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
         with _LIBRARIES_LOCK:
             entry = _LIBRARIES.get(key)
             if entry is not None:  # built earlier in this process: nothing built now
-                entry = (entry[0], dataclasses.replace(entry[1], cached=True, seconds=0.0))
+                entry = (*entry[:2], dataclasses.replace(entry[2], cached=True, seconds=0.0))
             else:
                 try:
                     entry = _build_library(loop, options, build_dir, announce)
@@ -256,23 +262,41 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
                 else:
                     _LIBRARIES[key] = entry
         if entry is not None:
-            runner, res = entry
+            runner, outputs, res = entry
             if isinstance(runner, AdaptiveRunner):
-                return CompiledLoop(loop, options, None, res, runner)
+                return CompiledLoop(loop, options, None, res, runner, outputs=outputs)
             return CompiledLoop(loop, options, _driver_chunk(runner, options), res,
-                                driver=runner)
+                                driver=runner, outputs=outputs)
     fn = chunk_function(loop, options, reuse_input=True)
 
-    def vm(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None):  # noqa: ANN001
+    def vm(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None,  # noqa: ANN001
+           outputs=True):  # noqa: ANN001 - the outputs come with the samples here
         k = check_newton_reuse(options.newton_reuse if newton_reuse is None else newton_reuse,
                                options.split)
         return [np.array(o) for o in fn.call([ts0, prm, h, *([k] if options.split else [])])]
 
-    return CompiledLoop(loop, options, vm, None)
+    return CompiledLoop(loop, options, vm, None, outputs=vm_outputs(loop))
+
+
+def vm_outputs(loop: ClosedLoop) -> Callable[..., np.ndarray]:
+    """``outputs(ts_rows (n, 1+ns), P, task=False) -> (n, ny | 3 nx)`` on CasADi's virtual
+    machine: :attr:`CompiledLoop.outputs` without a library."""
+    fns = {False: loop.functions["outputs"], True: embedded.task_outputs(loop)}
+
+    def outputs(ts_rows, prm, task=False):  # noqa: ANN001
+        ts_rows = np.atleast_2d(np.asarray(ts_rows, dtype=float))
+        if not ts_rows.shape[0]:
+            return np.empty((0, 3 * loop.model.nx if task else loop.n_outputs))
+        # map: one call over the rows as columns (P, one column, is broadcast)
+        out = fns[bool(task)].map(ts_rows.shape[0])(ts_rows[:, 0], ts_rows[:, 1:].T, prm)
+        return np.vstack([np.array(o) for o in out]).T
+
+    return outputs
 
 
 def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path | None,
-                   announce: bool | str) -> tuple[LoopRunner, codegen.BuildResult]:
+                   announce: bool | str
+                   ) -> tuple[LoopRunner | AdaptiveRunner, OutputsRunner, codegen.BuildResult]:
     sampled = options.control_rate is not None
     code = embedded.generate(LIBRARY_NAME, loop=loop, method=options.method,
                              newton_iters=options.newton_iters, sampled=sampled,
@@ -292,15 +316,17 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
         runner = AdaptiveRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs)
     else:
         runner = LoopRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs, split=options.split)
-    return runner, res
+    return runner, OutputsRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs, loop.model.nx), res
 
 
 def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list[np.ndarray]]:
     substeps, per_log = options.substeps, options.ticks_per_log
 
-    def chunk(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None):  # noqa: ANN001
+    def chunk(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None,  # noqa: ANN001
+              outputs=True):  # noqa: ANN001
         n = options.chunk if n_log is None else n_log
         k = options.newton_reuse if newton_reuse is None else newton_reuse
-        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, k))  # checks k
+        return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, k,  # checks k
+                           outputs))
 
     return chunk

@@ -1,8 +1,9 @@
 """Calling a built closed-loop library's C drivers from Python (ctypes).
 
 :mod:`contirobot_casadi.embedded` generates the drivers (``<name>_loop_run``, the fixed-step
-chunk driver, and ``<name>_loop_run_adaptive``, the adaptive ESDIRK one); this module calls
-them: :class:`LoopRunner`, :class:`AdaptiveRunner` and the adaptive driver's options,
+chunk driver, and ``<name>_loop_run_adaptive``, the adaptive ESDIRK one, each with
+``<name>_loop_outputs_log``); this module calls them: :class:`LoopRunner`,
+:class:`AdaptiveRunner`, :class:`OutputsRunner` and the adaptive driver's options,
 :class:`AdaptiveSettings`.  Every call allocates its own work arrays, so a runner may be
 shared between threads.
 """
@@ -41,6 +42,71 @@ def check_newton_reuse(newton_reuse: object, split: bool) -> int:
     return int(newton_reuse)
 
 
+def _work_sizes(lib: ctypes.CDLL, symbol: str) -> tuple[int, int, int, int]:
+    """``(n_arg, n_res, n_iw, n_w)`` of ``symbol`` (from ``<symbol>_work``), each >= 1."""
+    sizes = [_INT() for _ in range(4)]
+    getattr(lib, symbol + "_work")(*[ctypes.byref(s) for s in sizes])
+    return tuple(max(int(s.value), 1) for s in sizes)  # type: ignore[return-value]
+
+
+class OutputsRunner:
+    """``<name>_loop_outputs_log`` of a built loop library: the outputs of logged samples.
+
+    Like the drivers it calls ``loop_outputs`` (every output) or ``loop_task_outputs``
+    (``x, x_d, f_ext``: without the controller's torque, the one costly output) in C,
+    for many samples in one call.  Every call allocates its own arrays: shareable
+    between threads.
+
+    Parameters
+    ----------
+    lib : ctypes.CDLL
+    name : str
+        The library's symbol prefix.
+    ns, ny, nx : int
+        State, output and task-space sizes.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, name: str, ns: int, ny: int, nx: int) -> None:
+        self.symbol = f"{name}_loop_outputs_log"
+        fn = getattr(lib, self.symbol)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [_INT, _DPTR, _DPTR, _INT, _DPTR, ctypes.POINTER(_DPTR),
+                       ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _DPTR]
+        self._fn = fn
+        self._sizes = _work_sizes(lib, self.symbol)
+        n_out = getattr(lib, f"{name}_loop_outputs_n_out")
+        n_out.restype = _INT
+        sp = getattr(lib, f"{name}_loop_outputs_sparsity_out")
+        sp.restype, sp.argtypes = ctypes.POINTER(_INT), [_INT]
+        # each output is a dense column (its sparsity starts nrow, ncol): consecutive in y
+        blocks = [int(sp(j)[0]) * int(sp(j)[1]) for j in range(int(n_out()))]
+        if sum(blocks) != ny or blocks[:3] != [nx] * 3:
+            raise RuntimeError(f"loop_outputs has blocks {blocks}, expected {ny} entries "
+                               f"starting with x, x_d, f_ext of {nx}")
+        self.ns, self.ny, self.nx = ns, ny, nx
+
+    def __call__(self, ts_log: np.ndarray, params: np.ndarray, task: bool = False
+                 ) -> np.ndarray:
+        """The outputs at the rows ``[t; s]`` of ``ts_log`` (n, 1+ns): (n, ny), or with
+        ``task`` (n, 3 nx), the rows ``[x; x_d; f_ext]``."""
+        ts_log = np.ascontiguousarray(np.atleast_2d(ts_log), dtype=float)
+        if ts_log.shape[1] != self.ns + 1:
+            raise ValueError(f"ts_log must have {self.ns + 1} columns [t; s], got "
+                             f"{ts_log.shape[1]}")
+        params = np.ascontiguousarray(params, dtype=float)
+        n = ts_log.shape[0]
+        y = np.empty((n, 3 * self.nx if task else self.ny))
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
+        iw, w = (_INT * n_iw)(), np.empty(n_w)
+        rc = self._fn(n, ts_log.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR),
+                      int(bool(task)), y.ctypes.data_as(_DPTR), arg, res, iw,
+                      w.ctypes.data_as(_DPTR))
+        if rc:
+            raise RuntimeError(f"{self.symbol} returned an error ({rc})")
+        return y
+
+
 class LoopRunner:
     """The driver ``<name>_loop_run`` of a built library, called through ctypes.
 
@@ -71,35 +137,36 @@ class LoopRunner:
                        + [_DPTR, _DPTR, ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR),
                           ctypes.POINTER(_INT), _DPTR])
         self._fn = fn
-        sizes = [_INT() for _ in range(4)]
-        getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
-        self._sizes = tuple(max(int(s.value), 1) for s in sizes)
+        self._sizes = _work_sizes(lib, self.symbol)
         self.ns, self.ny = ns, ny
 
     def __call__(self, ts0: np.ndarray, params: np.ndarray, h: float, substeps: int,
                  ticks_per_log: int, n_log: int, state_bound: float = np.inf,
-                 newton_reuse: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                 newton_reuse: int = 1, outputs: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
         """``(ts_log (1+ns, n), y_log (ny, n))``, ``n <= n_log`` (fewer: the last diverged).
 
         ``newton_reuse``: the steps (plant sub-steps) one Newton matrix serves, counted
-        from this call's first step; > 1 needs a split library.
+        from this call's first step; > 1 needs a split library.  ``outputs=False``:
+        states only (``loop_outputs`` is not called; ``y_log`` None).
         """
         newton_reuse = check_newton_reuse(newton_reuse, self.split)
         ts0 = np.ascontiguousarray(ts0, dtype=float)
         params = np.ascontiguousarray(params, dtype=float)
         ts_log = np.empty((n_log, self.ns + 1))
-        y_log = np.empty((n_log, self.ny))
+        y_log = np.empty((n_log, self.ny)) if outputs else None
         n_arg, n_res, n_iw, n_w = self._sizes
         arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
         iw, w = (_INT * n_iw)(), np.empty(n_w)
         n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(h),
                      int(substeps), int(ticks_per_log), int(n_log), float(state_bound),
                      *([int(newton_reuse)] if self.split else []),
-                     ts_log.ctypes.data_as(_DPTR), y_log.ctypes.data_as(_DPTR), arg, res, iw,
+                     ts_log.ctypes.data_as(_DPTR),
+                     y_log.ctypes.data_as(_DPTR) if outputs else None, arg, res, iw,
                      w.ctypes.data_as(_DPTR))
         if n < 0:
             raise RuntimeError(f"{self.symbol} returned an error ({n})")
-        return ts_log[:n].T, y_log[:n].T
+        return ts_log[:n].T, (y_log[:n].T if outputs else None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,43 +222,8 @@ class AdaptiveRunner:
                        ctypes.POINTER(_INT), _DPTR, _DPTR, ctypes.POINTER(_DPTR),
                        ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _DPTR]
         self._fn = fn
-        sizes = [_INT() for _ in range(4)]
-        getattr(lib, self.symbol + "_work")(*[ctypes.byref(s) for s in sizes])
-        self._sizes = tuple(max(int(s.value), 1) for s in sizes)
+        self._sizes = _work_sizes(lib, self.symbol)
         self.ns, self.ny = ns, ny
-        out = getattr(lib, f"{name}_loop_outputs")
-        out.restype = ctypes.c_int
-        out.argtypes = [ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR), ctypes.POINTER(_INT),
-                        _DPTR, ctypes.c_int]
-        self._outputs = out
-        n_out = getattr(lib, f"{name}_loop_outputs_n_out")
-        n_out.restype = _INT
-        sp = getattr(lib, f"{name}_loop_outputs_sparsity_out")
-        sp.restype, sp.argtypes = ctypes.POINTER(_INT), [_INT]
-        # each output is a dense column (its sparsity starts nrow, ncol): consecutive in y
-        self._blocks = [int(sp(j)[0]) * int(sp(j)[1]) for j in range(int(n_out()))]
-        if sum(self._blocks) != ny:
-            raise RuntimeError(f"loop_outputs has {sum(self._blocks)} entries, expected {ny}")
-
-    def outputs(self, t: float, s: np.ndarray, params: np.ndarray) -> np.ndarray:
-        """``loop_outputs(t, s, P)`` stacked (ny,), compiled (the first sample of a run)."""
-        tt = np.array([float(t)])
-        s = np.ascontiguousarray(s, dtype=float)
-        params = np.ascontiguousarray(params, dtype=float)
-        y = np.empty(self.ny)
-        n_arg, n_res, n_iw, n_w = self._sizes
-        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
-        iw, w = (_INT * n_iw)(), np.empty(n_w)
-        for i, a in enumerate((tt, s, params)):
-            arg[i] = a.ctypes.data_as(_DPTR)
-        # the outputs are consecutive blocks of y, in order (x, x_d, f_ext, tau[, f, tau_c])
-        off = 0
-        for j, n in enumerate(self._blocks):
-            res[j] = ctypes.cast(y.ctypes.data + 8 * off, _DPTR)
-            off += n
-        if self._outputs(arg, res, iw, w.ctypes.data_as(_DPTR), 0):
-            raise RuntimeError("loop_outputs returned an error")
-        return y
 
     def __call__(self, ts0: np.ndarray, params: np.ndarray, log_dt: float, k0: int,
                  n_log: int, h: float, settings: AdaptiveSettings,
@@ -231,4 +263,4 @@ class AdaptiveRunner:
 
 
 __all__ = ["ADAPTIVE_OPTS", "ADAPTIVE_STATS", "AdaptiveRunner", "AdaptiveSettings", "LoopRunner",
-           "check_newton_reuse"]
+           "OutputsRunner", "check_newton_reuse"]

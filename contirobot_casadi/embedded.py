@@ -15,12 +15,14 @@ For a robot, a controller and an environment this module generates
     integrator of :class:`~contirobot_casadi.simulation.SimOptions`.
 ``<name>_loop_outputs(t, s, P) -> (x, x_d, f_ext, tau)``
     Section end points (the tip is the last three), the reference, the force
-    on the environment and the torque.
+    on the environment and the torque; ``<name>_loop_task_outputs`` the first
+    three only (without the controller's law, the one costly output).
 ``<name>_loop_run(...)``
     A hand-written C driver (``runtime/loop_run.c``) calling the step in a
     loop with run-time step size and counts; :func:`~contirobot_casadi.simulation.simulate`
     runs it (through :mod:`contirobot_casadi.drivers`), so the code a C caller embeds is
-    the code the Python results come from.
+    the code the Python results come from.  ``<name>_loop_outputs_log`` evaluates
+    either outputs at many logged samples after a run of states only.
 
 With sampled-data control the library has ``loop_control(t, s, P) -> (tau, zdot)``
 and ``plant_step(t, s_plant, tau, P, h)`` instead of ``loop_step``.  Every
@@ -61,6 +63,8 @@ DESCRIPTIONS = {
                     "there",
     "loop_outputs": "x: section end points [m] (tip = last 3), x_d: reference [m], "
                     "f_ext: force on the environment [N], tau: generalised force of xi [N m]",
+    "loop_task_outputs": "the task-space outputs of loop_outputs without the controller's "
+                         "torque: x [m], x_d [m], f_ext [N]",
     "loop_control": "the controller of the loop, held between ticks: tau (of xi) [N m] and "
                     "zdot",
     "plant_step": "one fixed plant step with tau (of xi) held: (t, [xi; xid]) -> "
@@ -294,7 +298,21 @@ def loop_functions(loop: ClosedLoop, method: str = "sdirk3", newton_iters: int =
         out["loop_step"] = ca.Function("loop_step", [t, s, prm, h], [nxt[0], nxt[1:]],
                                        ["t", "s", "P", "h"], ["t_next", "s_next"])
     out["loop_outputs"] = fns["outputs"]
+    out["loop_task_outputs"] = task_outputs(loop)
     return out
+
+
+def task_outputs(loop: ClosedLoop) -> ca.Function:
+    """``loop_task_outputs(t, s, P) -> (x, x_d, f_ext)``: ``outputs`` without ``tau``.
+
+    The task-space outputs (what the metrics read) cost a few hundred instructions; the
+    torque is the controller's law again, as costly as a right-hand side.  Built from
+    the loop's ``outputs``, so the two agree to the last bit.
+    """
+    outputs = loop.functions["outputs"]
+    ins = outputs.sx_in()
+    return ca.Function("loop_task_outputs", ins, outputs(*ins)[:3], outputs.name_in(),
+                       outputs.name_out()[:3])
 
 
 def contact_code(loop: ClosedLoop) -> ca.Function:
@@ -483,9 +501,20 @@ def _doc_block(name: str, loop: ClosedLoop | None, method: str, newton_iters: in
             " *                       ts_log, y_log, arg, res, iw, w);",
             f" *   ts0 [1+{ns}] = [t; s]; ts_log [(1+{ns}) x n_log], y_log [{ny} x n_log]"
             " = [x; x_d; f_ext; tau" + ("; f; tau_c]" if nt else "]"),
-            " *   (column-major); a tick is one step h (continuous control) or substeps",
-            " *   plant steps (sampled); returns the samples written (< n_log: the last",
-            " *   one diverged: non-finite or |s_i| > bound), or < 0 on an error.",
+            " *   (column-major; y_log NULL: states only, loop_outputs not called); a",
+            " *   tick is one step h (continuous control) or substeps plant steps",
+            " *   (sampled); returns the samples written (< n_log: the last one",
+            " *   diverged: non-finite or |s_i| > bound), or < 0 on an error.",
+        ]
+        lines += [
+            " *",
+            f" * {name}_loop_outputs_log: the outputs of n logged samples, e.g. after a run",
+            " * of states only (y_log NULL):",
+            f" *   {name}_loop_outputs_log_work(&n_arg, &n_res, &n_iw, &n_w);",
+            f" *   {name}_loop_outputs_log(n, ts_log, P, task, y_log, arg, res, iw, w);",
+            f" *   task 0: y_log [{ny} x n] as loop_outputs; task 1: y_log [{3 * nx} x n] =",
+            " *   [x; x_d; f_ext] (loop_task_outputs, without the controller's torque).",
+            " *   Returns 0, or < 0 on an error (-1 a generated function failed).",
         ]
         if split and method not in ADAPTIVE:
             pre = "plant" if sampled else "loop"
@@ -601,6 +630,14 @@ int {n}_loop_run_reuse(const casadi_real* ts0, const casadi_real* P, casadi_real
 """
 
 
+_OUTPUTS_LOG_PROTOTYPES = """int {n}_loop_outputs_log_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                              casadi_int* sz_w);
+int {n}_loop_outputs_log(casadi_int n, const casadi_real* ts_log, const casadi_real* P,
+                         casadi_int task, casadi_real* y_log, const casadi_real** arg,
+                         casadi_real** res, casadi_int* iw, casadi_real* w);
+"""
+
+
 _ADAPTIVE_PROTOTYPES = """int {n}_loop_run_adaptive_work(casadi_int* sz_arg, casadi_int* sz_res,
                                 casadi_int* sz_iw, casadi_int* sz_w);
 int {n}_loop_run_adaptive(const casadi_real* ts0, const casadi_real* P, casadi_real log_dt,
@@ -696,7 +733,8 @@ def generate(name: str = "contirobot", *, loop: ClosedLoop | None = None,
     header = header.replace(tail, _defines(name, loop, ctrl_fns) + tail, 1)
     if loop is not None:
         adaptive = method in ADAPTIVE
-        protos = _ADAPTIVE_PROTOTYPES if adaptive else _DRIVER_PROTOTYPES
+        protos = (_ADAPTIVE_PROTOTYPES if adaptive else _DRIVER_PROTOTYPES) \
+            + _OUTPUTS_LOG_PROTOTYPES
         if split:
             protos += _SPLIT_PROTOTYPES.replace("{step}", "plant_step" if sampled else
                                                 "loop_step")
@@ -743,4 +781,4 @@ def library_code(model, name: str = "contirobot",  # noqa: ANN001 - Model
 
 __all__ = ["CONTROLLER_KINDS", "ControllerFunction", "contact_code", "controller_function",
            "adaptive_functions", "default_controllers", "driver_source", "generate",
-           "library_code", "loop_functions", "param_layout"]
+           "library_code", "loop_functions", "param_layout", "task_outputs"]

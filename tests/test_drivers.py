@@ -9,7 +9,7 @@ from tolerances import EXACT, SIM_POSITION
 
 from contirobot_casadi import codegen
 from contirobot_casadi.compiled import load_build
-from contirobot_casadi.drivers import AdaptiveRunner, AdaptiveSettings
+from contirobot_casadi.drivers import AdaptiveRunner, AdaptiveSettings, OutputsRunner
 from contirobot_casadi.embedded import driver_source
 from contirobot_casadi.integrators import ESDIRK3, METHODS
 
@@ -57,17 +57,23 @@ def _symbols():
 def _driver_library(name, t, s, p, f, tmp_path_factory):
     """The adaptive C driver compiled with ``loop_rhs = f(t, s, P)``, its Jacobian and
     ``loop_outputs = (s0, s1, s2, t)``, as a runner."""
+    return AdaptiveRunner(_driver_build(name, t, s, p, f, tmp_path_factory), name, NS, 4)
+
+
+def _driver_build(name, t, s, p, f, tmp_path_factory):
+    """The loaded library of :func:`_driver_library` (``loop_task_outputs = (s0, s1, s2)``)."""
     fns = {"loop_rhs": ca.Function("loop_rhs", [t, s, p], [f]),
            "loop_jacobian": ca.Function("loop_jacobian", [t, s, p],
                                         [f, ca.densify(ca.jacobian(f, s))]),
-           "loop_outputs": ca.Function("loop_outputs", [t, s, p], [s[0], s[1], s[2], t])}
+           "loop_outputs": ca.Function("loop_outputs", [t, s, p], [s[0], s[1], s[2], t]),
+           "loop_task_outputs": ca.Function("loop_task_outputs", [t, s, p], [s[0], s[1], s[2]])}
     code = codegen.generate(fns, name)
     sources = dict(code.sources)
     sources[f"{name}_loop_run_adaptive.c"] = driver_source(name, NS, 1, 1, 1, adaptive=True)
     code = dataclasses.replace(code, sources=sources,
                                digest=codegen.code_digest(code.header, sources, code.digest))
     res = codegen.build(code, tmp_path_factory.mktemp(name))
-    return AdaptiveRunner(load_build(res)[1], name, NS, 4)
+    return load_build(res)[1]
 
 
 def _linear_library(tmp_path_factory):
@@ -82,6 +88,20 @@ def _linear_library(tmp_path_factory):
 @pytest.fixture(scope="module")
 def runner(tmp_path_factory):
     return _linear_library(tmp_path_factory)
+
+
+def test_outputs_log_evaluates_either_outputs_at_many_rows(tmp_path_factory):
+    # The harness's outputs are its own inputs: (s0, s1, s2, t), the task ones (s0, s1, s2).
+    t, s, p = _symbols()
+    out = OutputsRunner(_driver_build("outl", t, s, p, -s, tmp_path_factory), "outl", NS, 4, 1)
+    rows = np.random.default_rng(3).normal(size=(7, 1 + NS))
+    prm = np.zeros(NS * NS + NS + 1)
+    assert np.array_equal(out(rows, prm), np.hstack([rows[:, 1:], rows[:, :1]]))
+    assert np.array_equal(out(rows, prm, task=True), rows[:, 1:])
+    assert np.array_equal(out(rows[2], prm, task=True), rows[2:3, 1:])  # one row
+    assert out(rows[:0], prm).shape == (0, 4)
+    with pytest.raises(ValueError, match=r"ts_log must have 4 columns \[t; s\], got 3"):
+        out(rows[:, 1:], prm)
 
 
 def _params(m, g=(0.0, 0.0, 0.0), t_s=1e30):
@@ -265,7 +285,8 @@ def test_paper_loops_reach_the_accuracy_with_few_steps(exp_name, ctrl):
     s_mid, t_mid, prm = np.linspace(-0.3, 0.4, loop.ns), 0.37 * e.duration, loop.param_vector()
     want = np.concatenate([np.array(o).ravel() for o in
                            loop.functions["outputs"](t_mid, s_mid, prm)])
-    assert np.allclose(cl.adaptive.outputs(t_mid, s_mid, prm), want, rtol=EXACT, atol=EXACT)
+    got = cl.outputs(np.concatenate([[t_mid], s_mid]), prm)[0]
+    assert np.allclose(got, want, rtol=EXACT, atol=EXACT)
     assert np.array_equal(res.t, ref.t)
     err = np.abs(res.x[:, 3:] - ref.x[:, 3:]).max()
     assert err <= SIM_POSITION, f"{exp_name}/{ctrl}: tip error {err:.2e} m"

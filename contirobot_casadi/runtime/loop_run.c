@@ -55,16 +55,16 @@ int CR(loop_run_work)(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
   return 0;
 }
 
-/* Log sample: [t; s] = a into ts_row, the outputs at it into y_row.  -1 if
-   loop_outputs failed, 1 if the sample diverged (not finite, or |s_i| > state_bound),
-   else 0. */
+/* Log sample: [t; s] = a into ts_row, the outputs at it into y_row (y_row NULL: states
+   only, loop_outputs not called).  -1 if loop_outputs failed, 1 if the sample diverged
+   (not finite, or |s_i| > state_bound), else 0. */
 static int cr_log_sample(const casadi_real* a, const casadi_real* P, casadi_real state_bound,
                          casadi_real* ts_row, casadi_real* y_row, const casadi_real** arg,
                          casadi_real** res, casadi_int* iw, casadi_real* w) {
   casadi_int i;
-  int bad;
+  int bad = 0;
   for (i = 0; i < 1 + CR_NS; ++i) ts_row[i] = a[i];
-  bad = cr_outputs(a, P, y_row, arg, res, iw, w);
+  if (y_row) bad = cr_outputs(a, P, y_row, arg, res, iw, w);
   if (bad < 0) return -1;
   for (i = 0; i < 1 + CR_NS; ++i)
     if (!isfinite(a[i]) || (i > 0 && fabs(a[i]) > state_bound)) bad = 1;
@@ -148,8 +148,8 @@ static int cr_run(const casadi_real* ts0, const casadi_real* P, casadi_real h,
       if (cr_tick(a, b, P, h, substeps, step, ctx, arg, res, iw, sub_w, tau, zdot)) return -1;
       t = a; a = b; b = t;
     }
-    bad = cr_log_sample(a, P, state_bound, ts_log + k * (1 + CR_NS), y_log + k * CR_NY, arg, res,
-                        iw, sub_w);
+    bad = cr_log_sample(a, P, state_bound, ts_log + k * (1 + CR_NS),
+                        y_log ? y_log + k * CR_NY : 0, arg, res, iw, sub_w);
     if (bad < 0) return -1;
     /* Stop at the first sample that diverged (it is returned, for the report). */
     if (bad) return (int)(k + 1);
