@@ -29,7 +29,7 @@ from .integrators import REUSABLE
 from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams, param_names
-from .simulation import (RATE_BOUND, ClosedLoop, Reference, SimOptions, SimResult,
+from .simulation import (OUTPUTS, RATE_BOUND, ClosedLoop, Reference, SimOptions, SimResult,
                          _check_bound, build_loop, compile_loop, simulate)
 
 _D = math.radians
@@ -142,7 +142,8 @@ PAPER_RUNS = {"A": ("compliance", "impedance"), "B": ("impedance_force", "admitt
 
 _OPTION_KEYS = {f.name for f in dataclasses.fields(SimOptions)}
 #: Settings of a run that are neither gains nor integrator options.
-RUN_SETTINGS = ("duration", "q0", "compiled", "progress", "build_dir", "rate_bound")
+RUN_SETTINGS = ("duration", "q0", "compiled", "progress", "build_dir", "rate_bound",
+                "outputs")
 #: Tension bounds of tendon actuation [N]: fields of the run's TensionAllocation.
 TENSION_KEYS = ("f_min", "f_max")
 #: What ``wall.<field>`` and ``walls[i].<field>`` may set.
@@ -316,6 +317,9 @@ def setup(name: str, controller: str | Controller, **overrides: object
                                                                     base.n_sections)
     if "rate_bound" in run:  # checked now: a sweep's bad point fails before any run
         run["rate_bound"] = _check_bound("rate_bound", run["rate_bound"])
+    if run.get("outputs", "all") not in OUTPUTS:
+        raise ValueError(f"run setting outputs must be one of {', '.join(map(repr, OUTPUTS))}, "
+                         f"got {run['outputs']!r}")
     bounds = {k: opts.pop(k) for k in TENSION_KEYS if k in opts}
     if bounds:
         if "allocation" in opts:
@@ -396,7 +400,9 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
         ``f_min``, ``f_max`` [N], one number or one per tendon, or
         ``allocation=TensionAllocation(...)``), run settings (``duration`` [s],
         ``q0`` [rad], ``compiled``, ``progress``, ``rate_bound`` [rad/s]: :func:`simulate`'s
-        divergence bound on the bending rates), walls (``wall.stiffness`` [N/m]
+        divergence bound on the bending rates, ``outputs``: ``"all"`` (default) or
+        ``"task"``, :func:`simulate`'s, the torque not logged: every metric but the
+        tension ones in a fraction of the time), walls (``wall.stiffness`` [N/m]
         sets every wall's; ``wall.position`` [m] or ``wall.positions`` for an
         experiment with one wall; ``walls[i].<field>`` for wall ``i``), and the
         robot's runtime parameters (``sections[i].<field>``, ``gravity[k]``, or a
@@ -425,7 +431,8 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     s0 = loop.initial_state(q0)  # type: ignore[arg-type]
     res = simulate(cl, duration, s0, run["params"],  # type: ignore[arg-type]
                    progress=run.get("progress", False),  # type: ignore[arg-type]
-                   rate_bound=run.get("rate_bound", RATE_BOUND))  # type: ignore[arg-type]
+                   rate_bound=run.get("rate_bound", RATE_BOUND),  # type: ignore[arg-type]
+                   outputs=run.get("outputs", "all"))  # type: ignore[arg-type]
     res.metrics = compute_metrics(res, exp)
     res.meta.update({"experiment": exp.name,
                      "gains": {k: v.tolist() for k, v in

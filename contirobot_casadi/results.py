@@ -132,14 +132,15 @@ def read_manifest(folder: str | Path, manifest: str = "manifest.json") -> dict:
     return info
 
 
-def csv_columns(n_sections: int, n_z: int, controller: str = "", n_tendons: int = 0
-                ) -> list[str]:
+def csv_columns(n_sections: int, n_z: int, controller: str = "", n_tendons: int = 0,
+                tau: bool = True) -> list[str]:
     """Column names of :meth:`SimResult.save_csv`, with units.
 
     Section end points are ``x_i, y_i, z_i`` (section ``i``, 1-based), as in the
     figures; configuration ``theta_i, phi_i``.  With ``n_tendons`` > 0 (tendon
     actuation) the tensions ``f_k [N]`` (tendon ``k``, 1-based) and the commanded
-    ``tau_c_theta_i``, ``tau_c_phi_i [N m]`` follow.
+    ``tau_c_theta_i``, ``tau_c_phi_i [N m]`` follow.  ``tau=False`` (a result of the
+    task outputs only): no ``tau_*`` columns.
     """
     task = [f"{a}_{i}" for i in range(1, n_sections + 1) for a in "xyz"]
     joint = [f"{a}_{i}" for i in range(1, n_sections + 1) for a in ("theta", "phi")]
@@ -148,7 +149,7 @@ def csv_columns(n_sections: int, n_z: int, controller: str = "", n_tendons: int 
         z = [f"state_{k} [-]" for k in range(1, n_z + 1)]
     return (["t [s]"] + [f"{j} [rad]" for j in joint] + [f"{j}_dot [rad/s]" for j in joint]
             + z + [f"{c} [m]" for c in task] + [f"{c}_desired [m]" for c in task]
-            + [f"F_{c} [N]" for c in task] + [f"tau_{j} [N m]" for j in joint]
+            + [f"F_{c} [N]" for c in task] + [f"tau_{j} [N m]" for j in joint if tau]
             + ([f"f_{k} [N]" for k in range(1, n_tendons + 1)]
                + [f"tau_c_{j} [N m]" for j in joint] if n_tendons else []))
 
@@ -168,8 +169,10 @@ class SimResult:
     z : (N, n_z) controller state
     x, x_d : (N, 3n) [m] task-space position and reference
     f_ext : (N, 3n) [N] force on the environment
-    tau : (N, 2n) [N m] generalised control force acting on the robot (at the sample
-        instants); with tendon actuation the realised ``B f``
+    tau : (N, 2n) [N m] or None
+        Generalised control force acting on the robot (at the sample instants); with
+        tendon actuation the realised ``B f``.  None from a run that logged the task
+        outputs only (``simulate(..., outputs="task")``).
     tensions : (N, nt) [N] or None
         Tendon tensions (tendon actuation, ``SimOptions.actuation = "tendons"``).
     tau_command : (N, 2n) [N m] or None
@@ -187,15 +190,16 @@ class SimResult:
     x: np.ndarray
     x_d: np.ndarray
     f_ext: np.ndarray
-    tau: np.ndarray
+    tau: np.ndarray | None
     metrics: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
     tensions: np.ndarray | None = None
     tau_command: np.ndarray | None = None
 
-    SERIES = ("t", "q", "qd", "z", "x", "x_d", "f_ext", "tau")
-    #: Series only tendon-actuated runs have.
-    OPTIONAL = ("tensions", "tau_command")
+    SERIES = ("t", "q", "qd", "z", "x", "x_d", "f_ext")
+    #: Series a result may lack: ``tau`` (a run of the task outputs only) and those only
+    #: tendon-actuated runs have.
+    OPTIONAL = ("tau", "tensions", "tau_command")
 
     def save_npz(self, path: str | Path) -> Path:
         """Save the series, metrics and metadata to ``path`` (.npz), atomically."""
@@ -210,9 +214,9 @@ class SimResult:
     def load_npz(cls, path: str | Path) -> "SimResult":
         """Read a result written by :meth:`save_npz`."""
         with np.load(path) as d:
+            optional = {k: d[k] if k in d.files else None for k in cls.OPTIONAL}
             return cls(**{k: d[k] for k in cls.SERIES}, metrics=json.loads(str(d["metrics"])),
-                       meta=json.loads(str(d["meta"])),
-                       **{k: d[k] for k in cls.OPTIONAL if k in d.files})
+                       meta=json.loads(str(d["meta"])), **optional)
 
     def save_csv(self, path: str | Path) -> Path:
         """One row per sample, atomically; columns :func:`csv_columns` (names with units).
@@ -220,15 +224,15 @@ class SimResult:
         ``t [s]``, ``theta_i [rad]``, ``phi_i [rad]``, their rates, the controller
         state, ``x_i y_i z_i [m]`` (end point of section ``i``), the same
         ``_desired``, the force on the environment ``F_x_i [N]`` ..., and
-        ``tau_theta_i``, ``tau_phi_i [N m]``.
+        ``tau_theta_i``, ``tau_phi_i [N m]`` (unless ``tau`` is None).
         """
         path = Path(path)
         nt = 0 if self.tensions is None else self.tensions.shape[1]
         cols = csv_columns(self.q.shape[1] // 2, self.z.shape[1],
-                           str(self.meta.get("controller", "")), nt)
+                           str(self.meta.get("controller", "")), nt, self.tau is not None)
         extra = [self.tensions, self.tau_command] if nt else []
         data = np.hstack([self.t[:, None], self.q, self.qd, self.z, self.x, self.x_d,
-                          self.f_ext, self.tau, *extra])
+                          self.f_ext, *([] if self.tau is None else [self.tau]), *extra])
         with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(cols)
@@ -260,9 +264,19 @@ class SimulationDiverged(RuntimeError):
         self.time, self.state, self.partial = time, state, partial
 
 
-def result_from_log(loop, ts: np.ndarray, y: np.ndarray) -> SimResult:  # noqa: ANN001 - ClosedLoop
-    """A :class:`SimResult` from logged ``[t; s]`` rows ``ts`` and output rows ``y``."""
+def result_from_log(loop, ts: np.ndarray, y: np.ndarray,  # noqa: ANN001 - ClosedLoop
+                    outputs: str = "all") -> SimResult:
+    """A :class:`SimResult` from logged ``[t; s]`` rows ``ts`` and output rows ``y``.
+
+    ``outputs="task"``: ``y`` holds ``[x; x_d; f_ext]`` only, and the result's ``tau``
+    (and ``tensions``, ``tau_command``) are None.
+    """
     nq, nx = loop.model.nq, loop.model.nx
+    if outputs == "task":
+        s, _ = loop.to_paper(ts[:, 1:])
+        x, x_d, f_ext = np.split(y, [nx, 2 * nx], axis=1)
+        return SimResult(t=ts[:, 0], q=s[:, :nq], qd=s[:, nq:2 * nq], z=s[:, 2 * nq:], x=x,
+                         x_d=x_d, f_ext=f_ext, tau=None)
     nt = getattr(loop, "n_tendons", 0)
     s, y = loop.to_paper(ts[:, 1:], y)  # the loop integrates xi; results are in (theta, phi)
     cuts = np.cumsum([nx, nx, nx] + ([nq, nt] if nt else []))

@@ -49,6 +49,9 @@ def _progress(label: str, frac: float, t0: float, stream=sys.stderr) -> None:  #
 #: compute at ~15 us a step): a longer run is almost surely a unit mistake.
 MAX_STEPS = 10 ** 8
 
+#: What :func:`simulate` may log besides the states (its ``outputs``).
+OUTPUTS = ("all", "task")
+
 #: Default ``rate_bound`` of :func:`simulate` [rad/s]: a section whose curvature vector
 #: ``xi_i = theta_i (cos Phi_i, sin Phi_i)`` changes faster than this counts as
 #: diverged.  (docs/MODEL.md, "Divergence": the measured margins)
@@ -100,7 +103,7 @@ def _first_divergence(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_boun
 
 def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarray | None = None,
              *, progress: bool | str = False, state_bound: float = 1e6,
-             rate_bound: float = RATE_BOUND) -> SimResult:
+             rate_bound: float = RATE_BOUND, outputs: str = "all") -> SimResult:
     """Run a compiled loop from ``s0`` to ``t_final``.
 
     Parameters
@@ -124,6 +127,14 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
         does not depend on how much an integrator damps a runaway.  The default
         (:data:`RATE_BOUND`) is far above any physical run of the paper's robot and
         below any runaway seen (docs/MODEL.md, "Divergence").
+    outputs : {"all", "task"}
+        ``"all"``: every output at every sample.  ``"task"``: ``x``, ``x_d`` and
+        ``f_ext`` only (what :func:`~contirobot_casadi.metrics.compute_metrics` reads
+        with torque actuation); ``tau`` (and ``tensions``, ``tau_command``) are None.
+        The torque is the controller's law evaluated again at every sample, as costly
+        as a right-hand side: several times the states' cost on an adaptive run.  The
+        compiled driver then logs the states only and the library's
+        ``loop_task_outputs`` evaluates the rest after each chunk (the same values).
 
     Both bounds, and non-finite values, are checked at every log sample (after each
     compiled chunk, on every path: fixed-step, adaptive, compiled or not); the result
@@ -147,10 +158,14 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
         which bound was crossed (``state_bound``, ``rate_bound`` or a non-finite value),
         and, after a fallback, that the fresh-matrix retry diverged too.
     ValueError
-        For a bad ``t_final``, ``params``, ``s0`` or ``rate_bound``.
+        For a bad ``t_final``, ``params``, ``s0``, ``rate_bound`` or ``outputs``.
     """
     if not (isinstance(t_final, (int, float)) and np.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be > 0, got {t_final!r}")
+    if outputs not in OUTPUTS:
+        raise ValueError(f"outputs must be one of {', '.join(map(repr, OUTPUTS))}, got "
+                         f"{outputs!r}")
+    task = outputs == "task"
     rate_bound = _check_bound("rate_bound", rate_bound)
     if not cl.options.adaptive and t_final / cl.options.dt > MAX_STEPS:
         raise ValueError(f"t_final = {t_final!r} s is more than the {MAX_STEPS:.0e} steps a run "
@@ -167,12 +182,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     n_logs = int(np.ceil(t_final / opt.log_dt - 1e-9))
     n_chunks = int(np.ceil(n_logs / opt.chunk))
     ts = np.concatenate([[0.0], s0])
-    if cl.adaptive is not None:  # compiled: ~1 % of the virtual machine's call
-        y0 = cl.adaptive.outputs(0.0, s0, prm)
-    else:
-        y0 = np.concatenate([np.array(o).ravel() for o in
-                             loop.functions["outputs"](0.0, s0, prm)])
-    ts_rows, y_rows = [ts[None, :]], [y0[None, :]]
+    ts_rows, y_rows = [ts[None, :]], [cl.outputs(ts, prm, task)]
     label = progress if isinstance(progress, str) else "simulating"
     t_start = time.perf_counter()
     failure = None
@@ -196,17 +206,21 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                                                              "newton_failures"))
             ts_log, y_log, h, t_reached, st = cl.adaptive(
                 ts, prm, opt.log_dt, k * opt.chunk, n_k, h,
-                dataclasses.replace(settings, max_steps=float(max(left, 1))), breaks)
+                dataclasses.replace(settings, max_steps=float(max(left, 1))), breaks,
+                not task)
             for key, v in st.items():
                 stats[key] = stats.get(key, 0) + v
             stopped = st["status"] in (2, 3)
         else:
             # (the argument only after a fallback: a run without one calls as ever)
             ts_log, y_log = cl.chunk(ts, prm, opt.dt, n_k, state_bound,
-                                     **({} if fallback is None else {"newton_reuse": 1}))
+                                     **({} if fallback is None else {"newton_reuse": 1}),
+                                     **({"outputs": False} if task else {}))
             stopped = False
         # (the virtual machine's chunk is always opt.chunk samples: none past t_final)
-        ts_log, y_log = np.asarray(ts_log).T[:n_k], np.asarray(y_log).T[:n_k]
+        ts_log = np.asarray(ts_log).T[:n_k]
+        # states only: the task outputs of the chunk's samples in one more C call
+        y_log = cl.outputs(ts_log, prm, True) if task else np.asarray(y_log).T[:n_k]
         crossed = _first_divergence(ts_log, y_log, loop.model.nq, state_bound, rate_bound)
         if crossed is not None and opt.split and fallback is None:
             # Perhaps the kept matrix, not the loop or the step: redo this chunk from its
@@ -238,12 +252,13 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     wall = time.perf_counter() - t_start
     tsa = np.vstack(ts_rows)[: n_logs + 1]
     ya = np.vstack(y_rows)[: n_logs + 1]
-    result = result_from_log(loop, tsa, ya)
+    result = result_from_log(loop, tsa, ya, outputs)
     result.meta.update({"controller": loop.controller.kind, "method": opt.method,
                         "dt": opt.dt, "newton_iters": opt.newton_iters,
                         "newton_reuse": opt.newton_reuse, "newton_reuse_fallback_s": fallback,
                         "control_rate": opt.control_rate, "log_dt": opt.log_dt,
                         "wall_time_s": wall, "compiled": cl.build is not None,
+                        "outputs": outputs,
                         "steps": int(round(result.t[-1] / opt.dt)),
                         "actuation": loop.actuation})
     if opt.adaptive:
@@ -297,5 +312,5 @@ __all__ = ["Reference", "ClosedLoop", "build_loop", "SimOptions", "CompiledLoop"
            "TensionAllocation",
            "chunk_function", "compile_loop", "library_key", "build_announced", "LIBRARY_NAME",
            "SimResult",
-           "SimulationDiverged", "simulate", "RATE_BOUND",
+           "SimulationDiverged", "simulate", "RATE_BOUND", "OUTPUTS",
            "switch_segments", "cvodes_integrators", "run_integrators", "reference_solution"]

@@ -295,9 +295,14 @@ def run_point(job: Job) -> dict:
     row: dict = {"key": job.key, "experiment": job.experiment, "controller": job.controller,
                  **{k: _jsonable(v) for k, v in job.values.items()}, "message": ""}
     t0 = time.perf_counter()
+    # A row needs the metrics and f_ext: the torque is not logged (a large part of a run's
+    # time), unless tendon actuation's tension metrics need it or the sweep asks for it.
+    task = {} if "outputs" in job.fixed or "outputs" in job.values or \
+        {job.fixed.get("actuation"), job.values.get("actuation")} & {"tendons"} \
+        else {"outputs": "task"}
     try:
         res = run_experiment(job.experiment, job.controller, **job.fixed, **job.values,
-                             **_robot_overrides(job.robot))
+                             **_robot_overrides(job.robot), **task)
     except SimulationDiverged as exc:
         row.update(status="diverged", message=str(exc).split(":")[0],
                    diverged_at_s=float(exc.time))

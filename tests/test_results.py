@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from contirobot_casadi.results import OutputFolder, SimResult, read_manifest
+from contirobot_casadi.results import OutputFolder, SimResult, csv_columns, read_manifest
 
 
 def _result(n_sections=2, n=5, controller="admittance", n_z=2):
@@ -125,3 +125,18 @@ def test_tendon_series_round_trip_and_name_their_csv_columns(tmp_path):
     assert head[-10:] == [f"f_{k} [N]" for k in range(1, 7)] + [
         "tau_c_theta_1 [N m]", "tau_c_phi_1 [N m]", "tau_c_theta_2 [N m]", "tau_c_phi_2 [N m]"]
     assert float(rows[2][head.index("f_4 [N]")]) == res.tensions[1, 3]
+
+
+def test_a_result_without_tau_round_trips_and_has_no_tau_columns(tmp_path):
+    # simulate(..., outputs="task") leaves tau None: saved and read back as None, and the
+    # CSV has exactly the other columns.
+    res = _result(n_sections=2)
+    full_head = csv_columns(2, res.z.shape[1], "admittance")
+    res.tau = None
+    back = SimResult.load_npz(res.save_npz(tmp_path / "r.npz"))
+    assert back.tau is None and np.array_equal(back.f_ext, res.f_ext)
+    with open(res.save_csv(tmp_path / "r.csv"), newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == [c for c in full_head if not c.startswith("tau_")]
+    assert len(rows[1]) == len(rows[0]) == len(full_head) - 4
+    assert float(rows[1][rows[0].index("F_z_2 [N]")]) == res.f_ext[0, 5]

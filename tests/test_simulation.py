@@ -79,8 +79,12 @@ def test_sampled_data_control():
 def test_result_files_roundtrip(tmp_path):
     res = run_experiment("B", "impedance_force", duration=0.2)
     back = SimResult.load_npz(res.save_npz(tmp_path / "r.npz"))
-    for k in SimResult.SERIES:
-        assert np.array_equal(getattr(back, k), getattr(res, k))
+    for k in SimResult.SERIES + SimResult.OPTIONAL:
+        if getattr(res, k) is None:
+            assert getattr(back, k) is None
+        else:
+            assert np.array_equal(getattr(back, k), getattr(res, k))
+    assert back.tau is not None
     assert back.metrics == res.metrics and back.meta["controller"] == "impedance_force"
     lines = res.save_csv(tmp_path / "r.csv").read_text().splitlines()
     assert lines[0].startswith("t [s],theta_1 [rad],phi_1 [rad],theta_2 [rad],phi_2 [rad],"
@@ -88,6 +92,42 @@ def test_result_files_roundtrip(tmp_path):
     fig = res.plot()
     assert fig.axes[0].get_ylabel() == "position [mm]"
     assert fig.axes[1].get_ylabel() == "contact force [N]"
+
+
+@pytest.mark.parametrize("how", [
+    {},                                                                  # fixed step, C
+    {"integrator": "esdirk3", "rtol": 1e-3, "atol": 1e-5, "log_dt": 0.02},  # adaptive, C
+    {"compiled": False, "duration": 0.2},                                # virtual machine
+], ids=["fixed", "adaptive", "vm"])
+def test_task_outputs_are_the_outputs_without_tau(how):
+    # outputs="task" logs the states only in the driver and evaluates x, x_d, f_ext after:
+    # every series and metric as the full run's, to the bit; only tau is missing.
+    kw = {"duration": 2.0, **how}
+    full = run_experiment("B", "impedance_force", **kw)
+    task = run_experiment("B", "impedance_force", outputs="task", **kw)
+    for k in ("t", "q", "qd", "z", "x", "x_d", "f_ext"):
+        assert np.array_equal(getattr(task, k), getattr(full, k)), k
+    assert task.tau is None and full.tau is not None and full.tau.shape == (len(full.t), 4)
+    assert task.metrics.keys() == full.metrics.keys()
+    for k, v in full.metrics.items():  # (nan where a phase is empty)
+        assert v == task.metrics[k] or (v != v and task.metrics[k] != task.metrics[k]), k
+    assert task.meta["outputs"] == "task" and full.meta["outputs"] == "all"
+    if kw["duration"] > 1.2:  # the run reaches the wall (~1.1 s): f_ext is not trivially 0
+        assert full.f_ext[:, 3].max() > 0.05
+
+
+def test_task_outputs_of_a_diverging_run_keep_the_partial_result():
+    # the same divergence, at the same sample, as with every output
+    err = {}
+    for outputs in ("all", "task"):
+        with pytest.raises(SimulationDiverged) as info:
+            run_experiment("B", "admittance", control_rate=1000.0, duration=1.0, dt=1e-4,
+                           outputs=outputs)
+        err[outputs] = info.value
+    part, full = err["task"].partial, err["all"].partial
+    assert part.tau is None and len(part.t) > 1 and err["task"].time == err["all"].time
+    assert np.array_equal(part.x, full.x) and np.array_equal(part.q, full.q)
+    assert str(err["task"]) == str(err["all"])
 
 
 def test_simulate_checks_its_inputs():
@@ -107,6 +147,11 @@ def test_simulate_checks_its_inputs():
     # a run setting of the experiments, checked before anything is built or run
     with pytest.raises(ValueError, match="rate_bound must be a number > 0"):
         setup("B", "admittance", rate_bound=-1.0)
+    for bad in ("tau", None, True):
+        with pytest.raises(ValueError, match="outputs must be one of 'all', 'task'"):
+            simulate(cl, 0.1, loop.initial_state(e.q0), outputs=bad)
+        with pytest.raises(ValueError, match="run setting outputs must be one of 'all', 'task'"):
+            setup("B", "admittance", outputs=bad)
 
 
 def test_loop_construction_errors():
