@@ -39,7 +39,8 @@ HAND_SECTIONS = (
     ("4", "notes.md"),           # ## Notes, last
 )
 #: The methods of §3's table, in its order; the ours_* rows get a ratio to cvodes_jit.
-END_TO_END = ("ours_sdirk3", "ours_esdirk3", "ours_esdirk3_states", "cvodes", "cvodes_jit",
+END_TO_END = ("ours_sdirk3", "ours_esdirk3_run_experiment", "ours_esdirk3_run_experiment_task",
+              "ours_esdirk3", "ours_esdirk3_task", "ours_esdirk3_states", "cvodes", "cvodes_jit",
               "solve_ivp_BDF", "solve_ivp_Radau", "solve_ivp_LSODA", "python_loop_sdirk3")
 #: extra_info keys shown in the settings columns, in this order.
 SETTINGS = ("dt", "newton_iters", "newton_reuse", "rtol", "atol", "tol")
@@ -218,8 +219,10 @@ def end_to_end_table(bench: list, find) -> list[str]:  # noqa: ANN001
              "it; scipy's solve_ivp gets the compiled right-hand side and Jacobian through "
              "ctypes. ours_esdirk3 is the adaptive compiled loop through `simulate()` (the "
              "whole `SimResult`, outputs at every log sample, as ours_sdirk3); "
-             "ours_esdirk3_states is its C driver returning the states alone, as the CVODES "
-             "rows do.", "",
+             "ours_esdirk3_task the same with `outputs=\"task\"` (x, x_d, f_ext: every "
+             "metric, no tau); ours_esdirk3_states is its C driver returning the states "
+             "alone, as the CVODES rows do; ours_esdirk3_run_experiment[_task] is "
+             "`run_experiment` end to end (set-up, run, metrics) at the same settings.", "",
              "Ratio to ours: the method's median over ours_sdirk3's (above 1: ours_sdirk3 is "
              "faster). cvodes_jit / row: cvodes_jit's median over the row's, for our rows "
              "(target 1 of issue #12: at least 2 at the same accuracy).", "",

@@ -4,8 +4,9 @@ compiled right-hand side, and a Python loop over compiled step calls."""
 import numpy as np
 import pytest
 
-from benchsupport import ACCURACY, CVODES_TOL, OURS, OURS_ADAPTIVE, SOLVE_IVP_TOL
+from benchsupport import ACCURACY, CVODES_TOL, OURS, OURS_ADAPTIVE, RUNS, SOLVE_IVP_TOL
 from contirobot_casadi.drivers import AdaptiveSettings
+from contirobot_casadi.experiments import run_experiment
 from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,
                                           run_integrators, simulate, switch_segments)
 
@@ -27,16 +28,18 @@ def test_ours_compiled_fixed_step(benchmark, scenario):
             dt=opt.dt, newton_iters=opt.newton_iters)
 
 
-@pytest.mark.parametrize("outputs", [True, False], ids=["result", "states"])
+@pytest.mark.parametrize("outputs", ["all", "task", None], ids=["result", "task", "states"])
 def test_ours_adaptive(benchmark, scenario, outputs):
     """esdirk3: step-size control in the compiled loop.  ``result``: simulate(), the whole
     SimResult with loop_outputs at every log sample, as the fixed-step benchmark;
-    ``states``: the C driver's states only, what test_cvodes times."""
+    ``task``: simulate(outputs="task"), the SimResult without tau (what the metrics
+    read); ``states``: the C driver's states only, what test_cvodes times."""
     opt = SimOptions(method="esdirk3", dt=scenario.options.dt, log_dt=scenario.log_dt,
                      chunk=100000, **OURS_ADAPTIVE[scenario.name])
     cl = compile_loop(scenario.loop, opt)
     if outputs:
-        res = benchmark(simulate, cl, scenario.exp.duration, scenario.s0, scenario.params)
+        res = benchmark(simulate, cl, scenario.exp.duration, scenario.s0, scenario.params,
+                        outputs=outputs)
         tips, meta = res.x[:, 3:], res.meta
         stats = {k: meta[k] for k in ("steps", "rejected_steps", "newton_failures", "rhs_calls",
                                       "jacobian_calls", "factorizations")}
@@ -51,8 +54,25 @@ def test_ours_adaptive(benchmark, scenario, outputs):
         assert out[4]["status"] == 0 and out[0].shape[1] == n_log
         tips = scenario.tips(np.vstack([scenario.s0, out[0][1:].T]))
         stats = dict(out[4])
-    _record(benchmark, scenario, "ours_esdirk3" + ("" if outputs else "_states"),
-            scenario.tip_error(tips), rtol=opt.rtol, atol=opt.atol, **stats)
+    _record(benchmark, scenario, "ours_esdirk3" + {"all": "", "task": "_task", None: "_states"}[
+        outputs], scenario.tip_error(tips), rtol=opt.rtol, atol=opt.atol, **stats)
+
+
+@pytest.mark.parametrize("outputs", ["all", "task"])
+def test_run_experiment_adaptive(benchmark, scenario, outputs):
+    """Issue #12's target 1 as its user meets it: ``run_experiment`` end to end (set-up of
+    the loop from the experiment, the compiled loop looked up, the run, the metrics) at
+    the adaptive settings of test_ours_adaptive; ``task``: its ``outputs="task"`` run
+    setting, every metric without logging tau."""
+    name = scenario.name
+    kw = dict(integrator="esdirk3", log_dt=scenario.log_dt, outputs=outputs,
+              **OURS_ADAPTIVE[name])
+    run_experiment(name, RUNS[name], **kw)  # compiled once, outside the timing
+    res = benchmark(run_experiment, name, RUNS[name], **kw)
+    assert res.metrics["peak_force_N"] > 0  # a whole run, to the wall
+    _record(benchmark, scenario, "ours_esdirk3_run_experiment" + ("_task" if outputs == "task"
+                                                                  else ""),
+            scenario.tip_error(res.x[:, 3:]), rtol=kw["rtol"], atol=kw["atol"])
 
 
 @pytest.mark.parametrize("jit", [False, True], ids=["vm", "jit"])
