@@ -36,10 +36,10 @@ class CompiledLoop:
     """A closed loop's compiled chunk function and how it was built.
 
     ``chunk(ts0, P, h, n_log=None, state_bound=inf, newton_reuse=None, outputs=True) ->
-    (ts_log, y_log)`` advances ``n_log`` log samples (default ``options.chunk``) from
-    ``ts0 = [t; s]``; compiled, it stops after the first diverged sample, and with
-    ``outputs=False`` logs the states only (``y_log`` None; the virtual machine's
-    chunk computes them anyway).
+    (ts_log, y_log)`` advances ``n_log`` log samples (default
+    ``options.samples_per_call``) from ``ts0 = [t; s]``; compiled, it stops after the
+    first diverged sample, and with ``outputs=False`` logs the states only (``y_log``
+    None; the virtual machine's chunk computes them anyway).
     ``newton_reuse`` (None: ``options.newton_reuse``) is the steps one Newton matrix
     serves in this call; with the split step (``options.newton_reuse > 1``) any value
     >= 1 runs on the same library or virtual-machine function (1: a fresh matrix every
@@ -113,13 +113,13 @@ def _chunk_of_ticks(loop: ClosedLoop, options: SimOptions, tick_f: ca.Function,
     nxt = block(ts_b, ca.MX(0.0), prm, h)
     outs = loop.functions["outputs"](nxt[0], nxt[1:1 + ns], prm)
     sample = ca.Function("sample", [ts_b, prm, h], [nxt, ca.vertcat(*outs)])
-    acc = sample.mapaccum("acc", options.chunk)
+    acc = sample.mapaccum("acc", options.samples_per_call)
     ts0 = ca.MX.sym("ts0", ns + 1)
     k = ca.MX.sym("newton_reuse")
     # age 0: a fresh matrix first
     start = ca.vertcat(ts0, ca.MX.zeros(n_carry - ns - 1 - reuse), *([k] if reuse else []))
-    ts_log, y_log = acc(start, ca.repmat(prm, 1, options.chunk),
-                        ca.repmat(h, 1, options.chunk))
+    ts_log, y_log = acc(start, ca.repmat(prm, 1, options.samples_per_call),
+                        ca.repmat(h, 1, options.samples_per_call))
     return ca.Function("chunk", [ts0, prm, h, *([k] if reuse else [])],
                        [ts_log[:ns + 1, :], y_log],
                        ["ts0", "P", "h", *(["newton_reuse"] if reuse else [])],
@@ -324,7 +324,7 @@ def _driver_chunk(runner: LoopRunner, options: SimOptions) -> Callable[..., list
 
     def chunk(ts0, prm, h, n_log=None, state_bound=np.inf, newton_reuse=None,  # noqa: ANN001
               outputs=True):  # noqa: ANN001
-        n = options.chunk if n_log is None else n_log
+        n = options.samples_per_call if n_log is None else n_log
         k = options.newton_reuse if newton_reuse is None else newton_reuse
         return list(runner(ts0, prm, h, substeps, per_log, n, state_bound, k,  # checks k
                            outputs))

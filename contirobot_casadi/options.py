@@ -16,6 +16,15 @@ from .allocation import ACTUATIONS, TensionAllocation
 from .integrators import ADAPTIVE, METHODS, REUSABLE
 
 
+#: Log samples per compiled call by default with a fixed step: a progress update and a
+#: divergence check (and, with a kept Newton matrix, the stretch a fallback redoes) each.
+FIXED_CHUNK = 250
+#: The same with an adaptive method, larger: each call restarts the driver (a fresh
+#: Jacobian, factorisation and first step).  On B impedance_force at rtol 1e-1 (22 steps
+#: for 1000 samples) four calls of 250 cost 1.6x one of 1000 (BENCHMARKS.md, fifth pass).
+ADAPTIVE_CHUNK = 5000
+
+
 @dataclass(frozen=True)
 class SimOptions:
     """How to integrate.
@@ -66,8 +75,11 @@ class SimOptions:
         at ``1/control_rate`` ticks (a multiple of ``dt``) and its torque held in
         between (zero-order hold); its own state is updated by forward Euler at
         the ticks, as a real digital controller would.
-    chunk : int
-        Log samples per compiled call (a progress and divergence check each).
+    chunk : int or None
+        Log samples per compiled call (a progress and divergence check each); None
+        (default): :data:`FIXED_CHUNK` with a fixed step, :data:`ADAPTIVE_CHUNK` with
+        an adaptive method, whose driver starts every call with a fresh Jacobian and
+        factorisation (:attr:`samples_per_call` is the value in use).
     actuation : {"torque", "tendons"}
         ``"torque"`` (default, the paper's setting): the controller's generalised
         force acts on the robot.  ``"tendons"``: it is realised by tendon tensions
@@ -96,7 +108,7 @@ class SimOptions:
     newton_reuse: int = 1
     log_dt: float = 1e-2
     control_rate: float | None = None
-    chunk: int = 250
+    chunk: int | None = None
     actuation: str = "torque"
     allocation: TensionAllocation | None = None
     rtol: float = 1e-3
@@ -150,7 +162,8 @@ class SimOptions:
         # with them.  Two converge at the default steps; 20 is far beyond any use.
         integer("newton_iters", 20)
         integer("newton_reuse", None)
-        integer("chunk", None)
+        if self.chunk is not None:
+            integer("chunk", None)
         if self.actuation not in ACTUATIONS:
             raise ValueError(f"SimOptions.actuation must be one of {list(ACTUATIONS)}, got "
                              f"{self.actuation!r}")
@@ -198,6 +211,13 @@ class SimOptions:
     def split(self) -> bool:
         """Whether the library has the split Newton step (``newton_reuse > 1``)."""
         return self.newton_reuse > 1
+
+    @property
+    def samples_per_call(self) -> int:
+        """Log samples per compiled call: ``chunk``, or the method's default."""
+        if self.chunk is not None:
+            return self.chunk
+        return ADAPTIVE_CHUNK if self.adaptive else FIXED_CHUNK
 
     @property
     def tick(self) -> float:

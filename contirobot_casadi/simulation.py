@@ -180,7 +180,8 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                             " (the tendon-actuated loop's P ends with f_min and f_max)"))
     s0 = as_vector("s0", s0, loop.ns)
     n_logs = int(np.ceil(t_final / opt.log_dt - 1e-9))
-    n_chunks = int(np.ceil(n_logs / opt.chunk))
+    per_call = opt.samples_per_call
+    n_chunks = int(np.ceil(n_logs / per_call))
     ts = np.concatenate([[0.0], s0])
     ts_rows, y_rows = [ts[None, :]], [cl.outputs(ts, prm, task)]
     label = progress if isinstance(progress, str) else "simulating"
@@ -199,13 +200,13 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     fallback = None  # the time [s] a kept matrix's run fell back to a fresh one
     k = 0
     while k < n_chunks:
-        n_k = min(opt.chunk, n_logs - k * opt.chunk)
+        n_k = min(per_call, n_logs - k * per_call)
         if opt.adaptive:
             # the step attempts left of the run's MAX_STEPS
             left = MAX_STEPS - sum(stats.get(k, 0) for k in ("accepted", "rejected",
                                                              "newton_failures"))
             ts_log, y_log, h, t_reached, st = cl.adaptive(
-                ts, prm, opt.log_dt, k * opt.chunk, n_k, h,
+                ts, prm, opt.log_dt, k * per_call, n_k, h,
                 dataclasses.replace(settings, max_steps=float(max(left, 1))), breaks,
                 not task)
             for key, v in st.items():
@@ -217,7 +218,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                                      **({} if fallback is None else {"newton_reuse": 1}),
                                      **({"outputs": False} if task else {}))
             stopped = False
-        # (the virtual machine's chunk is always opt.chunk samples: none past t_final)
+        # (the virtual machine's chunk is always per_call samples: none past t_final)
         ts_log = np.asarray(ts_log).T[:n_k]
         # states only: the task outputs of the chunk's samples in one more C call
         y_log = cl.outputs(ts_log, prm, True) if task else np.asarray(y_log).T[:n_k]

@@ -52,3 +52,14 @@ def test_adaptive_options_are_checked():
     assert SimOptions(method="esdirk3", dt=3e-3, log_dt=0.01).log_dt == 0.01
     with pytest.raises(ValueError, match="multiple"):
         SimOptions(method="sdirk3", dt=3e-3, log_dt=0.01)
+
+
+def test_samples_per_call_defaults_by_method():
+    # A fixed step logs FIXED_CHUNK samples a call; the adaptive driver, which restarts its
+    # Jacobian at every call, ADAPTIVE_CHUNK; an explicit chunk is kept with either.
+    from contirobot_casadi.options import ADAPTIVE_CHUNK, FIXED_CHUNK
+
+    assert SimOptions().samples_per_call == FIXED_CHUNK == 250
+    assert SimOptions(method="esdirk3").samples_per_call == ADAPTIVE_CHUNK > FIXED_CHUNK
+    assert SimOptions(chunk=7).samples_per_call == 7
+    assert SimOptions(method="esdirk3", chunk=7).samples_per_call == 7

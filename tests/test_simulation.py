@@ -398,7 +398,7 @@ def _chained(cl, ts0, prm, n_chunks, n_log, **kw):  # noqa: ANN001, ANN202
     y_log (N, ny))``, the start ``ts0`` not in it."""
     ts, rows, ys = np.asarray(ts0, dtype=float), [], []
     for _ in range(n_chunks):
-        # (the virtual machine's chunk is always options.chunk samples long)
+        # (the virtual machine's chunk is always options.samples_per_call samples long)
         ts_log, y_log = (np.asarray(a).T[:n_log] for a in
                          cl.chunk(ts, prm, cl.options.dt, n_log, np.inf, **kw))
         rows.append(ts_log)
@@ -499,22 +499,22 @@ def test_the_fallback_drops_the_diverged_chunks_samples_and_redoes_it_from_its_s
         res = simulate(cl, n_logs * opt.log_dt, s0)
     t_fb = res.meta["newton_reuse_fallback_s"]
     j = int(round(t_fb / opt.log_dt))  # the fallback chunk's start sample
-    assert t_fb > 0 and j % opt.chunk == 0, t_fb  # on a chunk's start, not at 0
+    assert t_fb > 0 and j % opt.samples_per_call == 0, t_fb  # on a chunk's start, not at 0
     # every sample once: none of the diverged attempt's kept, none lost
     assert len(res.t) == n_logs + 1
     assert np.allclose(res.t, opt.log_dt * np.arange(n_logs + 1), rtol=0, atol=1e-12)
     # before the fallback: the kept matrix's run, exactly (the chunks chained by hand)
-    kept = _chained(cl, ts0, prm, j // opt.chunk, opt.chunk)
+    kept = _chained(cl, ts0, prm, j // opt.samples_per_call, opt.samples_per_call)
     _assert_same_run(res, slice(1, j + 1), loop, kept, what="before the fallback")
     # the next chunk with the kept matrix diverges (what the fallback saw) ...
     start = kept[0][-1]
-    nxt = _chained(cl, start, prm, 1, opt.chunk)[0]
+    nxt = _chained(cl, start, prm, 1, opt.samples_per_call)[0]
     from contirobot_casadi.simulation import RATE_BOUND
 
     assert not (np.isfinite(nxt).all() and _max_rate(nxt, loop.model.nq).max() < RATE_BOUND)
     # ... and from there on the run is the one-function library's fresh-matrix steps from
     # that chunk's start state, to round-off
-    rest = _chained(one, start, prm, (n_logs - j) // opt.chunk, opt.chunk)
+    rest = _chained(one, start, prm, (n_logs - j) // opt.samples_per_call, opt.samples_per_call)
     _assert_same_run(res, slice(j + 1, None), loop, rest, EXACT, "after the fallback")
 
 
@@ -557,7 +557,7 @@ def test_a_kept_matrix_loops_chunk_runs_any_newton_reuse_per_call(kw, compiled):
     cl = compile_loop(loop, opt, compiled=compiled)
     one = compile_loop(loop, dataclasses.replace(opt, newton_reuse=1))
     ts0, prm = np.concatenate([[0.0], loop.initial_state(e.q0)]), loop.param_vector()
-    n = opt.chunk
+    n = opt.samples_per_call
     ref = _chained(one, ts0, prm, 1, n)[0]
     assert_close(_chained(cl, ts0, prm, 1, n, newton_reuse=1)[0], ref, EXACT, "K = 1")
     assert np.array_equal(_chained(cl, ts0, prm, 1, n)[0],
