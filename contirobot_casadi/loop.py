@@ -161,50 +161,45 @@ class ClosedLoop:
         gets ``tau_q = (dxi/dq)^T tau_xi`` at that ``q`` (``tau_Phi_i = theta_i e_t . tau_xi``),
         for ``tau`` and the commanded ``tau_c``.
         """
-        nq, n = self.model.nq, self.model.n_sections
+        nq = self.model.nq
         s = np.array(states, dtype=float, ndmin=2)
-        xi, xid = s[:, :nq], s[:, nq:2 * nq]
-        x, y, xd, yd = xi[:, 0::2], xi[:, 1::2], xid[:, 0::2], xid[:, 1::2]
+        # Sections along axis 0 and time along axis 1: each elementwise operation then runs
+        # over contiguous rows (on (N, 2) column views numpy is ~10x slower).
+        w = s[:, :2 * nq].T.copy()
+        x, y, xd, yd = w[0:nq:2], w[1:nq:2], w[nq:2 * nq:2], w[nq + 1:2 * nq:2]
         straight = (x == 0) & (y == 0)
         # the line of the bending plane, mod pi, carried over straight rows, then unwrapped
         line = np.where(straight, np.nan, np.arctan2(y, x))
-        big_phi = np.empty_like(line)
-        for i in range(n):
-            col = line[:, i]
-            # rows straight from the start take the previous section's plane (phi_i = 0)
-            seed = col[0] if not np.isnan(col[0]) else (big_phi[0, i - 1] if i else 0.0)
-            idx = np.maximum.accumulate(np.where(np.isnan(col), -1, np.arange(col.size)))
-            filled = np.concatenate([[seed], np.where(idx < 0, seed, col[np.maximum(idx, 0)])])
-            big_phi[:, i] = np.unwrap(filled, period=np.pi)[1:]
+        big_phi = _carried_planes(line)
         c, sn = np.cos(big_phi), np.sin(big_phi)
         theta = c * x + sn * y
         thetad = c * xd + sn * yd
-        t_safe = np.where(straight, 1.0, theta)
         tang = -sn * xd + c * yd
-        big_phid = np.where(straight, np.nan, tang / t_safe)
-        for i in range(n):  # a straight section turns with the previous one: phid_i = 0
-            prev = big_phid[:, i - 1] if i else np.zeros(len(s))
-            big_phid[:, i] = np.where(straight[:, i], prev, big_phid[:, i])
-        lead = np.zeros((len(s), 1))
-        phi = np.diff(np.hstack([lead, big_phi]), axis=1)
-        phid = np.diff(np.hstack([lead, big_phid]), axis=1)
-        q = np.empty((len(s), nq))
-        qd = np.empty((len(s), nq))
-        q[:, 0::2], q[:, 1::2], qd[:, 0::2], qd[:, 1::2] = theta, phi, thetad, phid
-        out_s = np.hstack([q, qd, s[:, 2 * nq:]])
+        big_phid = tang / np.where(straight, 1.0, theta)
+        if straight.any():  # a straight section turns with the previous one: phid_i = 0
+            big_phid = _from_previous(big_phid, straight, axis=0)
+        out = np.empty((s.shape[1], len(s)))
+        out[0:nq:2], out[nq:2 * nq:2] = theta, thetad
+        # phi_i = Phi_i - Phi_{i-1} (Phi_0 = 0), likewise the rates
+        out[1], out[3:nq:2] = big_phi[0], big_phi[1:] - big_phi[:-1]
+        out[nq + 1], out[nq + 3:2 * nq:2] = big_phid[0], big_phid[1:] - big_phid[:-1]
+        out[2 * nq:] = s[:, 2 * nq:].T
+        out_s = np.ascontiguousarray(out.T)
         if outputs is None:
             return out_s, None
-        y_out = np.array(outputs, dtype=float, ndmin=2).copy()
+        y_out = np.array(outputs, dtype=float, ndmin=2)  # (a copy)
         nx, nt = self.model.nx, self.n_tendons
         starts = [3 * nx] + ([3 * nx + nq + nt] if nt else [])  # tau, and tau_c
         for a in starts:
-            tau = y_out[:, a:a + nq]
-            t_theta = c * tau[:, 0::2] + sn * tau[:, 1::2]
-            t_big_phi = theta * (-sn * tau[:, 0::2] + c * tau[:, 1::2])
-            tau_q = np.empty_like(tau)
-            tau_q[:, 0::2] = t_theta
-            tau_q[:, 1::2] = np.cumsum(t_big_phi[:, ::-1], axis=1)[:, ::-1]  # sum over i >= j
-            y_out[:, a:a + nq] = tau_q
+            tau = y_out[:, a:a + nq].T.copy()
+            t_theta = c * tau[0::2] + sn * tau[1::2]
+            t_big_phi = theta * (-sn * tau[0::2] + c * tau[1::2])
+            y_out[:, a:a + nq:2] = t_theta.T
+            # tau_phi_j: the sum over sections i >= j, from the last one down (as a
+            # reversed cumsum adds)
+            for j in range(len(t_big_phi) - 2, -1, -1):
+                t_big_phi[j] = t_big_phi[j + 1] + t_big_phi[j]
+            y_out[:, a + 1:a + nq:2] = t_big_phi.T
         return out_s, y_out
 
     def structure_digest(self) -> str:
@@ -216,6 +211,65 @@ class ClosedLoop:
             h.update(repr(("tendons", self.allocation.sweeps)).encode())
         return h.hexdigest()
 
+
+def _from_previous(values: np.ndarray, gap: np.ndarray, axis: int,
+                   fill: float | np.ndarray = 0.0) -> np.ndarray:
+    """``values`` with each ``gap`` entry replaced by the nearest non-gap entry before it
+    along ``axis``, ``fill`` (broadcast) where there is none: a pure selection."""
+    shape = [1] * values.ndim
+    shape[axis] = values.shape[axis]
+    pos = np.arange(values.shape[axis]).reshape(shape)
+    idx = np.maximum.accumulate(np.where(gap, -1, pos), axis=axis)
+    picked = np.take_along_axis(values, np.maximum(idx, 0), axis=axis)
+    return np.where(idx < 0, fill, picked)
+
+
+def _carried_planes(line: np.ndarray) -> np.ndarray:
+    """The bending-plane angles ``Phi`` (n, N) of :meth:`ClosedLoop.to_paper`.
+
+    ``line`` (n, N), section by sample, is each section's plane angle mod pi [rad], NaN
+    where none is defined (straight).  A NaN sample keeps the section's last angle; a
+    section NaN from the first sample takes the previous section's first angle (0 for the
+    first section); each section's row is then unwrapped with period pi from that seed.
+    All sections at once, with the same selections and the same ``np.unwrap`` arithmetic
+    as one section at a time.
+    """
+    gap = np.isnan(line)
+    first = line[:, 0]
+    if gap[:, 0].any():
+        # the previous section's first angle went through np.unwrap's "+ 0" (-0.0 -> 0.0)
+        carried = _from_previous(first + 0.0, gap[:, 0], axis=0)
+        seed = np.where(gap[:, 0], carried, first)
+    else:
+        seed = first
+    # (a section NaN from the start holds its seed until its first angle)
+    body = _from_previous(line, gap, axis=1, fill=seed[:, None]) if gap.any() else line
+    return _unwrap_pi(np.hstack([seed[:, None], body]))[:, 1:]
+
+
+def _unwrap_pi(p: np.ndarray) -> np.ndarray:
+    """``np.unwrap(p, period=np.pi, axis=1)`` (numpy 1.21+), value for value, faster.
+
+    numpy's correction is zero wherever ``|dd| < pi/2`` (``dd`` the step between samples),
+    which is nearly everywhere: the remainder, its costliest operation, is taken only at
+    the other steps, with numpy's own expressions.
+    """
+    period = np.pi
+    high = period / 2
+    low = -high
+    dd = np.diff(p, axis=1)
+    jump = ~(np.abs(dd) < high)  # (NaN steps too, as numpy's)
+    up = np.array(p, dtype=float)
+    if not jump.any():
+        up[:, 1:] += 0.0  # numpy adds the zero corrections: -0.0 becomes 0.0
+        return up
+    d = dd[jump]
+    ddmod = np.mod(d - low, period) + low
+    np.copyto(ddmod, high, where=(ddmod == low) & (d > 0))
+    correct = np.zeros_like(dd)
+    correct[jump] = ddmod - d
+    up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
+    return up
 
 def _structure(controller: Controller, environment: Environment, nx: int) -> tuple:
     """What the symbolic loop depends on besides the model: not gains, positions or times."""
