@@ -66,6 +66,27 @@ def _check_bound(name: str, value: object) -> float:
     return float(value)
 
 
+def _all_within(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_bound: float,
+                rate_bound: float) -> bool:
+    """True only if no row of ``ts_log`` / ``y_log`` fails :func:`_first_divergence`'s tests.
+
+    A sufficient test (False sends the caller to the row-by-row one): every entry finite,
+    the largest state entry ``m`` within ``state_bound``, and the rates within
+    ``rate_bound`` -- cheaply so when ``1.5 m <= rate_bound``, since ``|xid_i| <= sqrt(2) m``
+    (hypot is correctly rounded to 1 ulp: far inside the margin), else by the rates
+    themselves.  NaN fails every comparison, and the state maximum propagates it.
+    """
+    if not (np.isfinite(ts_log[:, 0]).all() and np.isfinite(y_log).all()):
+        return False
+    m = float(np.abs(ts_log[:, 1:]).max(initial=0.0))
+    if not (m <= state_bound and m < np.inf):
+        return False
+    if 1.5 * m <= rate_bound:
+        return True
+    xid = ts_log[:, 1 + nq:1 + 2 * nq]
+    return bool(np.hypot(xid[:, 0::2], xid[:, 1::2]).max(initial=0.0) <= rate_bound)
+
+
 def _first_divergence(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_bound: float,
                       rate_bound: float) -> tuple[int, str, str] | None:
     """The first logged sample that counts as diverged: ``(index, bound, what)``, or None.
@@ -77,6 +98,8 @@ def _first_divergence(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_boun
     coordinates, ``sqrt(thetad_i^2 + (theta_i Phid_i)^2)``: the same in every bending
     plane, unlike an entry of the paper's ``qd`` (``phid_i`` is unbounded near straight).
     """
+    if len(ts_log) and _all_within(ts_log, y_log, nq, state_bound, rate_bound):
+        return None  # the usual chunk: one pass of whole-array reductions
     finite = np.isfinite(ts_log).all(axis=1) & np.isfinite(y_log).all(axis=1)
     with np.errstate(invalid="ignore"):  # nan compares False: the finite check has it
         state = np.abs(ts_log[:, 1:]).max(axis=1, initial=0.0)
