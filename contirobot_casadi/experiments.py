@@ -26,6 +26,7 @@ from .controllers import CONTROLLERS, Admittance, Compliance, Controller, Impeda
     ImpedanceForce, PositionControl
 from .environment import Environment, Wall
 from .integrators import REUSABLE
+from .loop import MEMO_SIZE, controller_gains, value_key
 from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams, param_names
@@ -84,9 +85,37 @@ def default_model() -> Model:
     return build_model(RobotParams.paper())
 
 
+#: Experiments by (name, id of the model's functions, its p): what :func:`_experiment`
+#: reads of a model.  The functions are kept in the entry (their id is not reused while
+#: it lives); at most MEMO_SIZE entries, then emptied.
+_EXPERIMENTS: dict = {}
+
+
 def experiment(name: str, model: Model | None = None) -> Experiment:
-    """The paper's experiment ``"A"`` or ``"B"`` on ``model`` (default: the paper's robot)."""
+    """The paper's experiment ``"A"`` or ``"B"`` on ``model`` (default: the paper's robot).
+
+    Memoised (experiment A evaluates the model's kinematics): each call returns a new
+    :class:`Experiment` with its own ``controllers`` and ``paper`` dicts; the rest of it is
+    frozen dataclasses and tuples, shared.
+    """
     model = default_model() if model is None else model
+    if type(name) is not str or not isinstance(model, Model):
+        return _experiment(name, model)
+    fns = model.functions
+    key = (name, id(fns), model.n_sections, model.p.tobytes())
+    hit = _EXPERIMENTS.get(key)
+    if hit is None or hit[0] is not fns:
+        hit = (fns, _experiment(name, model))
+        if len(_EXPERIMENTS) >= MEMO_SIZE:
+            _EXPERIMENTS.clear()
+        _EXPERIMENTS[key] = hit
+    exp = hit[1]
+    return dataclasses.replace(exp, controllers=dict(exp.controllers),
+                               paper={k: dict(v) for k, v in exp.paper.items()})
+
+
+def _experiment(name: str, model: Model) -> Experiment:
+    """Build experiment ``name`` on ``model`` (:func:`experiment`, without the memo)."""
     if model.n_sections != 2:
         raise ValueError(f"the paper's experiments are defined for two sections, the model "
                          f"has {model.n_sections}")
@@ -163,6 +192,12 @@ def _names_help(ctrl: Controller) -> str:
             "or sections[i].<field>, gravity[k]")
 
 
+@lru_cache(maxsize=None)
+def _param_names(n_sections: int) -> frozenset[str]:
+    """The robot parameter names of ``n_sections`` sections, as overrides name them."""
+    return frozenset(param_names(n_sections))
+
+
 def _split_overrides(ctrl: Controller, overrides: Mapping[str, object], n_sections: int = 2
                      ) -> tuple[Controller, dict, dict, dict, dict]:
     """Sort overrides into gains, integrator options, run settings, wall and robot fields.
@@ -176,7 +211,7 @@ def _split_overrides(ctrl: Controller, overrides: Mapping[str, object], n_sectio
     gains: dict = {}
     opts, run, walls, robot = {}, {}, {}, {}
     fields = {f.name for f in dataclasses.fields(ctrl)}
-    p_names = set(param_names(n_sections))
+    p_names = _param_names(n_sections)
     inner = getattr(ctrl, "inner", None)
     for k, v in overrides.items():
         if not isinstance(k, str):
@@ -227,7 +262,7 @@ def _split_overrides(ctrl: Controller, overrides: Mapping[str, object], n_sectio
                          f"Kv=8)), got {gains['inner']!r}; for one gain give inner.<name>=")
     try:
         new = dataclasses.replace(ctrl, **gains)
-        new.gains(3 * n_sections)  # validate every gain now, naming it
+        controller_gains(new, 3 * n_sections)  # validate every gain now, naming it
     except (TypeError, ValueError) as exc:
         raise ValueError(f"overrides {sorted(gains)} of {type(ctrl).__name__}: {exc}") from None
     return new, opts, run, walls, robot
@@ -363,6 +398,25 @@ def setup(name: str, controller: str | Controller, **overrides: object
 
 _COMPILED: dict = {}
 
+#: Structure digests by (id of the model, value of controller, environment and allocation),
+#: the model kept in the entry; at most MEMO_SIZE entries, then emptied.
+_DIGESTS: dict = {}
+
+
+def _structure_digest(loop: ClosedLoop) -> str:
+    """``loop.structure_digest()``, memoised by what it depends on (a sha256 and the gains)."""
+    parts = value_key((loop.controller, loop.environment, loop.allocation))
+    if parts is None:
+        return loop.structure_digest()
+    key = (id(loop.model), parts)
+    hit = _DIGESTS.get(key)
+    if hit is None or hit[0] is not loop.model:
+        hit = (loop.model, loop.structure_digest())
+        if len(_DIGESTS) >= MEMO_SIZE:
+            _DIGESTS.clear()
+        _DIGESTS[key] = hit
+    return hit[1]
+
 
 def override_options(base: SimOptions, opts: Mapping[str, object]) -> SimOptions:
     """``base`` (an experiment's options) with the fields in ``opts`` replaced.
@@ -419,7 +473,7 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     duration = float(run.get("duration", exp.duration))  # type: ignore[arg-type]
     q0 = run.get("q0", exp.q0)
     compiled = bool(run.get("compiled", True))
-    key = (loop.structure_digest(), options, compiled)
+    key = (_structure_digest(loop), options, compiled)
     cl = _COMPILED.get(key)
     if cl is None:  # the same loop structure and options are compiled once per process
         label = f"{loop.controller.kind}/{exp.name}" if run.get("progress") else False
@@ -436,5 +490,5 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
     res.metrics = compute_metrics(res, exp)
     res.meta.update({"experiment": exp.name,
                      "gains": {k: v.tolist() for k, v in
-                               loop.controller.gains(loop.model.nx).items()}})
+                               controller_gains(loop.controller, loop.model.nx).items()}})
     return res

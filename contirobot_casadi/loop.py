@@ -13,8 +13,11 @@ the dynamics are analytic at the straight pose: its state is ``s = [xi; xid; z]`
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import threading
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Mapping, Sequence
 
 import casadi as ca
@@ -133,7 +136,7 @@ class ClosedLoop:
 
     def param_vector(self) -> np.ndarray:
         """``P = [p, environment, reference, gains(, f_min, f_max)]`` at the loop's own values."""
-        gains = self.controller.gains(self.model.nx)
+        gains = controller_gains(self.controller, self.model.nx)
         bounds = [] if self.allocation is None else [self.allocation.param_vector(self.model)]
         return np.concatenate([self.model.p, self.environment.param_vector(),
                                self.reference.param_vector(),
@@ -143,9 +146,8 @@ class ClosedLoop:
         """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``."""
         q = as_vector("q0", q0, self.model.nq)
         qd = np.zeros(self.model.nq) if qd0 is None else as_vector("qd0", qd0, self.model.nq)
-        xi, xid = self.model.functions["xi_from_q"](q, qd, self.model.p)
-        return np.concatenate([np.array(xi).ravel(), np.array(xid).ravel(),
-                               self.controller.initial_state()])
+        xi, xid = _xi_from_q(self.model, q, qd)
+        return np.concatenate([xi, xid, self.controller.initial_state()])
 
     def to_paper(self, states: np.ndarray, outputs: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -210,6 +212,110 @@ class ClosedLoop:
         if self.allocation is not None:  # torque loops keep the digest they always had
             h.update(repr(("tendons", self.allocation.sweeps)).encode())
         return h.hexdigest()
+
+
+class _NoKey(Exception):
+    """An object :func:`value_key` cannot vouch for."""
+
+
+#: Field names of the frozen dataclasses :func:`value_key` has seen.
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def value_key(obj: object) -> tuple | None:
+    """A hashable key of ``obj``'s value, or None if it cannot be trusted to stay one.
+
+    Keys are equal only for objects of the same types holding the same values, bit for
+    bit (floats by ``float.hex``: ``-0.0`` is not ``0.0``).  Accepted: None, bool, int,
+    float, str, tuples of them, and this package's frozen dataclasses (controllers, walls,
+    environments, references, tension allocations) whose fields are such.  Anything else
+    -- lists, arrays, numpy scalars, other classes, whose values may change or compare
+    loosely -- gives None: the caller then computes without a memo.
+    """
+    try:
+        return _key(obj)
+    except _NoKey:
+        return None
+
+
+def _key(obj: object) -> tuple:
+    t = type(obj)
+    if t is float:
+        return (float, obj.hex())  # type: ignore[attr-defined]
+    if t is tuple:
+        return (tuple, *[_key(v) for v in obj])  # type: ignore[attr-defined]
+    if obj is None or t in (bool, int, str):
+        return (t, obj)
+    names = _FIELD_NAMES.get(t)
+    if names is None:
+        params = getattr(t, "__dataclass_params__", None)
+        if params is None or not params.frozen or \
+                not t.__module__.startswith(f"{__package__}."):
+            raise _NoKey
+        names = _FIELD_NAMES.setdefault(t, tuple(f.name for f in dataclasses.fields(t)))
+    return (t, *[_key(getattr(obj, n)) for n in names])
+
+
+#: ``controller.gains(n_task)`` by (:func:`value_key` of the controller, n_task); at most
+#: :data:`MEMO_SIZE` entries (then emptied).  Dict reads and writes are atomic: threads
+#: at worst compute the same entry twice.
+_GAINS: dict = {}
+MEMO_SIZE = 256
+
+
+def controller_gains(controller: Controller, n_task: int) -> Mapping[str, np.ndarray]:
+    """``controller.gains(n_task)``, memoised by the controller's value.
+
+    A memoised result is shared: a read-only mapping of read-only arrays.  A controller
+    :func:`value_key` does not accept is asked each time (a fresh dict).  Invalid gains
+    raise the controller's own ValueError every time (failures are not stored).
+    """
+    key = value_key(controller)
+    if key is None or type(n_task) is not int:
+        return controller.gains(n_task)
+    key = (key, n_task)
+    hit = _GAINS.get(key)
+    if hit is None:
+        gains = controller.gains(n_task)
+        for v in gains.values():
+            v.flags.writeable = False  # (fresh arrays: the fields are not arrays)
+        hit = MappingProxyType(gains)
+        if len(_GAINS) >= MEMO_SIZE:
+            _GAINS.clear()
+        _GAINS[key] = hit
+    return hit
+
+
+#: Per thread, ``{id(function): (function, buffer, evaluate)}``: CasADi's buffered call of
+#: ``xi_from_q`` (the same virtual machine, ~10x less call overhead).  A buffer holds the
+#: pointers of one call, so each thread has its own; the function is kept with it (its id
+#: is not reused while the entry lives).
+_XI_BUFFERS = threading.local()
+
+
+def _xi_from_q(model: Model, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(xi, xid)`` (nq,), (nq,) of the model's ``xi_from_q`` at ``(q, qd)`` [rad], [rad/s]."""
+    fn = model.functions["xi_from_q"]
+    if not hasattr(fn, "buffer"):  # (CasADi before 3.6)
+        xi, xid = fn(q, qd, model.p)
+        return np.array(xi).ravel(), np.array(xid).ravel()
+    table = getattr(_XI_BUFFERS, "table", None)
+    if table is None:
+        table = _XI_BUFFERS.table = {}
+    entry = table.get(id(fn))
+    if entry is None or entry[0] is not fn:
+        if len(table) >= 16:
+            table.clear()
+        entry = table[id(fn)] = (fn, *fn.buffer())
+    _, buf, evaluate = entry
+    args = [np.ascontiguousarray(a, dtype=float) for a in (q, qd, model.p)]
+    outs = [np.empty(fn.nnz_out(k)) for k in range(2)]
+    for k, a in enumerate(args):
+        buf.set_arg(k, memoryview(a))
+    for k, o in enumerate(outs):
+        buf.set_res(k, memoryview(o))
+    evaluate()
+    return outs[0], outs[1]
 
 
 def _from_previous(values: np.ndarray, gap: np.ndarray, axis: int,
