@@ -105,3 +105,33 @@ def test_a_has_two_walls():
         setup("A", "compliance", **{"wall.position": 0.01})
     e, *_ = setup("A", "compliance", **{"wall.stiffness": 1e5, "walls[1].positions": (0.1, 0.2)})
     assert [w.stiffness for w in e.walls] == [1e5, 1e5] and e.walls[1].positions == (0.1, 0.2)
+
+
+def test_each_experiment_call_owns_its_dicts_and_follows_the_robot():
+    import dataclasses
+
+    from contirobot_casadi.experiments import default_model, experiment
+    from contirobot_casadi.parameters import RobotParams
+
+    a = experiment("A")
+    a.controllers["compliance"] = None
+    a.paper["compliance"]["note"] = "changed"
+    b = experiment("A")
+    assert b.controllers["compliance"] is not None and b.paper["compliance"]["note"] != "changed"
+    # A's walls are placed with the robot's kinematics: another robot, other walls (the
+    # model's own fk at the paper's angles), and the paper's robot's walls again after it
+    base = default_model()
+    secs = list(RobotParams.paper().sections)
+    secs[1] = dataclasses.replace(secs[1], length=secs[1].length * 1.1)
+    other = dataclasses.replace(base, robot=RobotParams(sections=tuple(secs),
+                                                        gravity=RobotParams.paper().gravity))
+    x1 = other.fk([np.radians(23), np.radians(45), np.radians(40), np.radians(23)])
+    assert experiment("A", other).walls[1].positions[0] == float(x1[3])
+    assert experiment("A", other).walls[1].positions[0] != b.walls[1].positions[0]
+    assert experiment("A").walls == b.walls
+
+
+def test_bad_gains_are_refused_on_every_run():
+    for _ in range(2):  # (gains are memoised: a failure must not be)
+        with pytest.raises(ValueError, match="Kp"):
+            setup("A", "compliance", Kp=-1.0)

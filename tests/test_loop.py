@@ -1,5 +1,6 @@
 """The symbolic closed loop: integration in the regular coordinates, conversions at its edges,
 and runs of every controller from the straight pose."""
+import dataclasses
 import math
 
 import numpy as np
@@ -176,3 +177,143 @@ def test_computed_torque_loops_equal_their_mass_matrix_form(experiment, controll
         for name in ("rhs", "implicit"):
             assert new.functions[name].n_instructions() < \
                 0.8 * ref.functions[name].n_instructions(), name
+
+
+def _planes_by_rows(s, nq):
+    """to_paper's (theta, phi, thetad, phid) by its docstring, one row and section at a time."""
+    n = nq // 2
+    out = np.empty((len(s), 2 * nq))
+    big_prev = [None] * n
+    for r, row in enumerate(s):
+        big_phi, big_phid = [], []
+        for i in range(n):
+            x, y, xd, yd = row[2 * i], row[2 * i + 1], row[nq + 2 * i], row[nq + 2 * i + 1]
+            straight = x == 0 and y == 0
+            if r == 0:  # theta >= 0; straight from the start: the previous section's plane
+                ph = math.atan2(y, x) if not straight else (big_phi[i - 1] if i else 0.0)
+            elif straight:
+                ph = big_prev[i]  # keeps its last plane
+            else:  # the plane mod pi closest to the previous row's
+                ph = math.atan2(y, x)
+                ph += math.pi * round((big_prev[i] - ph) / math.pi)
+            big_phi.append(ph)
+            theta = math.cos(ph) * x + math.sin(ph) * y
+            if straight:  # turns with the previous section
+                big_phid.append(big_phid[i - 1] if i else 0.0)
+            else:
+                big_phid.append((-math.sin(ph) * xd + math.cos(ph) * yd) / theta)
+            out[r, 2 * i] = theta
+            out[r, nq + 2 * i] = math.cos(ph) * xd + math.sin(ph) * yd
+        big_prev = big_phi
+        out[r, 1:nq:2] = np.diff(np.r_[0.0, big_phi])
+        out[r, nq + 1::2] = np.diff(np.r_[0.0, big_phid])
+    return out
+
+
+@pytest.mark.parametrize("pattern", ["bent", "straight_start", "straight_spans", "all_straight",
+                                     "swing"])
+def test_to_paper_matches_a_row_by_row_reading_of_its_rules(loop_b, pattern):
+    # All sections and rows at once must do what the docstring says one row at a time:
+    # random walks of xi (plane changes of up to ~0.5 rad a row, some across the +-pi/2
+    # seam of atan2 mod pi) with straight rows at the start, in spans, or everywhere.
+    rng = np.random.default_rng(["bent", "straight_start", "straight_spans", "all_straight",
+                                 "swing"].index(pattern))
+    nq, nz, rows = 4, loop_b.controller.n_states, 400
+    s = np.zeros((rows, 2 * nq + nz))
+    s[:, :2 * nq] = np.cumsum(rng.normal(scale=0.05, size=(rows, 2 * nq)), axis=0)
+    s[:, 2 * nq:] = rng.normal(size=(rows, nz))
+    if pattern == "straight_start":
+        s[:30, 0:2] = 0.0
+        s[:60, 2:4] = 0.0
+    elif pattern == "straight_spans":
+        s[100:140, 0:2] = 0.0
+        s[::7, 2:4] = 0.0
+    elif pattern == "all_straight":
+        s[:, 0:4] = 0.0
+    elif pattern == "swing":  # through straight in one plane, again and again
+        u = np.sin(np.linspace(0, 12, rows))
+        s[:, 0], s[:, 1] = 0.2 * u * math.cos(2.0), 0.2 * u * math.sin(2.0)
+        s[np.abs(u) < 0.05, 0:2] = 0.0
+    got, _ = loop_b.to_paper(s)
+    want = _planes_by_rows(s, nq)
+    assert_close(got[:, :2 * nq], want, EXACT, f"q, qd ({pattern})")
+    assert np.array_equal(got[:, 2 * nq:], s[:, 2 * nq:])
+    # and q is a configuration of the xi it came from
+    big_phi = np.cumsum(got[:, 1:nq:2], axis=1)
+    assert_close(got[:, 0:nq:2] * np.cos(big_phi), s[:, 0:nq:2], EXACT, "xi_x")
+    assert_close(got[:, 0:nq:2] * np.sin(big_phi), s[:, 1:nq:2], EXACT, "xi_y")
+
+
+def test_unwrap_pi_is_numpys_value_for_value():
+    from contirobot_casadi.loop import _unwrap_pi
+
+    rng = np.random.default_rng(5)
+    for trial in range(3000):
+        a = rng.normal(size=(rng.integers(1, 4), rng.integers(1, 40)))
+        a *= rng.choice([0.1, 1.0, 4.0])
+        if trial % 3 == 0:  # steps of exactly +-pi/2 and pi, numpy's boundary cases
+            a = np.round(a * 2 / math.pi) * (math.pi / 2)
+        if trial % 5 == 0:
+            a[rng.random(a.shape) < 0.2] = -0.0
+        if trial % 7 == 0:
+            a[rng.random(a.shape) < 0.1] = np.nan
+        want, got = np.unwrap(a, period=np.pi, axis=1), _unwrap_pi(a)
+        assert np.array_equal(want, got, equal_nan=True), trial
+        assert np.array_equal(np.signbit(want), np.signbit(got)), trial
+
+
+def test_initial_state_from_threads_is_the_casadi_call(loop_b):
+    # The buffered call (one buffer per thread) gives the virtual machine's own numbers,
+    # also with eight threads converting different configurations at once.
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(2)
+    qs = rng.normal(size=(400, 4))
+    qs[::5, 0::2] = 0.0
+    qds = rng.normal(size=(400, 4))
+    f, p = loop_b.model.functions["xi_from_q"], loop_b.model.p
+    want = [np.concatenate([np.array(v).ravel() for v in f(q, qd, p)]) for q, qd in zip(qs, qds)]
+    with ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda k: loop_b.initial_state(qs[k], qds[k]), range(400)))
+    for g, w in zip(got, want):
+        assert np.array_equal(g[:8], w) and np.array_equal(g[8:], loop_b.controller.initial_state())
+
+
+def test_value_key_tells_apart_what_could_change_a_result():
+    from contirobot_casadi.controllers import Compliance, ImpedanceForce
+    from contirobot_casadi.loop import value_key
+
+    assert value_key(Compliance(Kp=40.0)) == value_key(Compliance(Kp=40.0))
+    assert value_key(Compliance(Kp=40.0)) != value_key(Compliance(Kp=40))  # int vs float
+    assert value_key(Compliance(Kp=0.0)) != value_key(Compliance(Kp=-0.0))
+    assert value_key(ImpedanceForce(Kd=(1.0, 2.0))) != value_key(ImpedanceForce(Kd=(1.0, 2.5)))
+    assert value_key((1.0, True)) != value_key((1.0, 1))
+    for loose in ([1.0], np.ones(2), np.float64(1.0), Compliance(Kp=[40.0]),
+                  Compliance(Kp=np.full(6, 40.0)), {"a": 1}):
+        assert value_key(loose) is None, loose
+
+    @dataclasses.dataclass(frozen=True)
+    class Outside:  # not this package's: its gains may depend on anything
+        a: float = 1.0
+
+    assert value_key(Outside()) is None
+
+
+def test_memoised_gains_are_the_controllers_and_read_only():
+    from contirobot_casadi.controllers import Admittance, Compliance
+    from contirobot_casadi.loop import controller_gains
+
+    ctrl = Admittance(k_ap=0.7, component=3, inner=Compliance(Kp=2.0, Kv=9.0))
+    want = ctrl.gains(6)
+    for _ in range(2):  # computed, then from the memo
+        got = controller_gains(ctrl, 6)
+        assert list(got) == list(want)
+        assert all(np.array_equal(got[k], want[k]) for k in want)
+        with pytest.raises(ValueError):
+            got["inner.Kp"][0] = 1.0
+        with pytest.raises(TypeError):
+            got["k_ap"] = np.ones(1)  # type: ignore[index]
+    bad = Compliance(Kp=-1.0)
+    for _ in range(2):  # a failure is raised every time, never stored
+        with pytest.raises(ValueError, match="Kp"):
+            controller_gains(bad, 6)

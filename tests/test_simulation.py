@@ -661,3 +661,50 @@ def test_a_sampled_runaway_diverges_whatever_the_integrators_damping(method):
     n = len(info.value.partial.t)
     assert _bending_rates(info.value.partial).max() <= RATE_BOUND
     assert _bending_rates(unbounded)[n].max() > RATE_BOUND
+
+
+def _first_bad_row(ts, y, nq, state_bound, rate_bound):
+    """The first row failing a bound, read row by row from simulate's docstring, or None."""
+    for i in range(len(ts)):
+        if not (np.all(np.isfinite(ts[i])) and np.all(np.isfinite(y[i]))):
+            return i
+        xid = ts[i, 1 + nq:1 + 2 * nq]
+        rates = [float(np.hypot(xid[2 * j], xid[2 * j + 1])) for j in range(nq // 2)]
+        if np.max(np.abs(ts[i, 1:])) > state_bound or max(rates) > rate_bound:
+            return i
+    return None
+
+
+def test_first_divergence_finds_the_first_row_past_a_bound():
+    # The whole-chunk test that passes a quiet chunk must never pass one with a bad row:
+    # random chunks with one or two planted faults (NaN, inf, a rate or a state just
+    # above or just below its bound, in the states or the outputs) against a row-by-row
+    # reading of the rules.
+    from contirobot_casadi.simulation import _first_divergence
+
+    rng = np.random.default_rng(11)
+    nq, ns, ny = 4, 10, 22
+    for trial in range(3000):
+        n = int(rng.integers(1, 30))
+        ts = np.c_[np.arange(n) * 0.01, rng.normal(size=(n, ns))]
+        y = rng.normal(size=(n, ny))
+        sb, rb = [(1e6, 2e3), (3.0, 2.5), (np.inf, 1.0), (2.0, np.inf)][trial % 4]
+        for _ in range(int(rng.integers(0, 3))):
+            i, kind = int(rng.integers(n)), int(rng.integers(6))
+            near = 1.0 + rng.choice([-1e-15, 1e-15, -0.3, 0.3])
+            if kind == 0:
+                ts[i, int(rng.integers(ns + 1))] = rng.choice([np.nan, np.inf, -np.inf])
+            elif kind == 1:
+                y[i, int(rng.integers(ny))] = rng.choice([np.nan, np.inf])
+            elif kind == 2 and np.isfinite(rb):  # one section's rate near the bound
+                j = int(rng.integers(nq // 2))
+                ang = rng.uniform(0, 2 * np.pi)
+                ts[i, 1 + nq + 2 * j:3 + nq + 2 * j] = rb * near * np.array([np.cos(ang),
+                                                                              np.sin(ang)])
+            elif kind == 3 and np.isfinite(sb):
+                ts[i, 1 + int(rng.integers(ns))] = sb * near * rng.choice([-1, 1])
+            elif kind == 4:
+                ts[i, 1 + nq:1 + 2 * nq] *= 700.0  # rates of some hundreds to thousands
+        want = _first_bad_row(ts, y, nq, sb, rb)
+        got = _first_divergence(ts, y, nq, sb, rb)
+        assert (got if got is None else got[0]) == want, (trial, got, want)
