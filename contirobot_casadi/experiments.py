@@ -261,7 +261,9 @@ def _split_overrides(ctrl: Controller, overrides: Mapping[str, object], n_sectio
         raise ValueError(f"override 'inner' must be a Controller (e.g. Compliance(Kp=1, "
                          f"Kv=8)), got {gains['inner']!r}; for one gain give inner.<name>=")
     try:
-        new = dataclasses.replace(ctrl, **gains)
+        # (no gains given: an immutable controller is its own copy)
+        new = ctrl if not gains and value_key(ctrl) is not None else \
+            dataclasses.replace(ctrl, **gains)
         controller_gains(new, 3 * n_sections)  # validate every gain now, naming it
     except (TypeError, ValueError) as exc:
         raise ValueError(f"overrides {sorted(gains)} of {type(ctrl).__name__}: {exc}") from None

@@ -220,6 +220,10 @@ class _NoKey(Exception):
 
 #: Field names of the frozen dataclasses :func:`value_key` has seen.
 _FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+#: Entries of each memo of this package's run set-up, at most (then it is emptied).
+MEMO_SIZE = 256
+#: ``{id(obj): (obj, key)}`` of the dataclass instances :func:`value_key` has keyed.
+_KNOWN: dict[int, tuple[object, tuple]] = {}
 
 
 def value_key(obj: object) -> tuple | None:
@@ -246,6 +250,9 @@ def _key(obj: object) -> tuple:
         return (tuple, *[_key(v) for v in obj])  # type: ignore[attr-defined]
     if obj is None or t in (bool, int, str):
         return (t, obj)
+    hit = _KNOWN.get(id(obj))
+    if hit is not None and hit[0] is obj:
+        return hit[1]
     names = _FIELD_NAMES.get(t)
     if names is None:
         params = getattr(t, "__dataclass_params__", None)
@@ -253,14 +260,19 @@ def _key(obj: object) -> tuple:
                 not t.__module__.startswith(f"{__package__}."):
             raise _NoKey
         names = _FIELD_NAMES.setdefault(t, tuple(f.name for f in dataclasses.fields(t)))
-    return (t, *[_key(getattr(obj, n)) for n in names])
+    key = (t, *[_key(getattr(obj, n)) for n in names])
+    # An instance with a key is immutable down to its leaves (frozen fields, tuples,
+    # atoms): its key is kept by identity, with the instance (its id is not reused).
+    if len(_KNOWN) >= MEMO_SIZE:
+        _KNOWN.clear()
+    _KNOWN[id(obj)] = (obj, key)
+    return key
 
 
 #: ``controller.gains(n_task)`` by (:func:`value_key` of the controller, n_task); at most
 #: :data:`MEMO_SIZE` entries (then emptied).  Dict reads and writes are atomic: threads
 #: at worst compute the same entry twice.
 _GAINS: dict = {}
-MEMO_SIZE = 256
 
 
 def controller_gains(controller: Controller, n_task: int) -> Mapping[str, np.ndarray]:
