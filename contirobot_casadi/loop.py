@@ -13,8 +13,11 @@ the dynamics are analytic at the straight pose: its state is ``s = [xi; xid; z]`
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import threading
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Mapping, Sequence
 
 import casadi as ca
@@ -133,7 +136,7 @@ class ClosedLoop:
 
     def param_vector(self) -> np.ndarray:
         """``P = [p, environment, reference, gains(, f_min, f_max)]`` at the loop's own values."""
-        gains = self.controller.gains(self.model.nx)
+        gains = controller_gains(self.controller, self.model.nx)
         bounds = [] if self.allocation is None else [self.allocation.param_vector(self.model)]
         return np.concatenate([self.model.p, self.environment.param_vector(),
                                self.reference.param_vector(),
@@ -143,9 +146,8 @@ class ClosedLoop:
         """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``."""
         q = as_vector("q0", q0, self.model.nq)
         qd = np.zeros(self.model.nq) if qd0 is None else as_vector("qd0", qd0, self.model.nq)
-        xi, xid = self.model.functions["xi_from_q"](q, qd, self.model.p)
-        return np.concatenate([np.array(xi).ravel(), np.array(xid).ravel(),
-                               self.controller.initial_state()])
+        xi, xid = _xi_from_q(self.model, q, qd)
+        return np.concatenate([xi, xid, self.controller.initial_state()])
 
     def to_paper(self, states: np.ndarray, outputs: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -161,50 +163,45 @@ class ClosedLoop:
         gets ``tau_q = (dxi/dq)^T tau_xi`` at that ``q`` (``tau_Phi_i = theta_i e_t . tau_xi``),
         for ``tau`` and the commanded ``tau_c``.
         """
-        nq, n = self.model.nq, self.model.n_sections
+        nq = self.model.nq
         s = np.array(states, dtype=float, ndmin=2)
-        xi, xid = s[:, :nq], s[:, nq:2 * nq]
-        x, y, xd, yd = xi[:, 0::2], xi[:, 1::2], xid[:, 0::2], xid[:, 1::2]
+        # Sections along axis 0 and time along axis 1: each elementwise operation then runs
+        # over contiguous rows (on (N, 2) column views numpy is ~10x slower).
+        w = s[:, :2 * nq].T.copy()
+        x, y, xd, yd = w[0:nq:2], w[1:nq:2], w[nq:2 * nq:2], w[nq + 1:2 * nq:2]
         straight = (x == 0) & (y == 0)
         # the line of the bending plane, mod pi, carried over straight rows, then unwrapped
         line = np.where(straight, np.nan, np.arctan2(y, x))
-        big_phi = np.empty_like(line)
-        for i in range(n):
-            col = line[:, i]
-            # rows straight from the start take the previous section's plane (phi_i = 0)
-            seed = col[0] if not np.isnan(col[0]) else (big_phi[0, i - 1] if i else 0.0)
-            idx = np.maximum.accumulate(np.where(np.isnan(col), -1, np.arange(col.size)))
-            filled = np.concatenate([[seed], np.where(idx < 0, seed, col[np.maximum(idx, 0)])])
-            big_phi[:, i] = np.unwrap(filled, period=np.pi)[1:]
+        big_phi = _carried_planes(line)
         c, sn = np.cos(big_phi), np.sin(big_phi)
         theta = c * x + sn * y
         thetad = c * xd + sn * yd
-        t_safe = np.where(straight, 1.0, theta)
         tang = -sn * xd + c * yd
-        big_phid = np.where(straight, np.nan, tang / t_safe)
-        for i in range(n):  # a straight section turns with the previous one: phid_i = 0
-            prev = big_phid[:, i - 1] if i else np.zeros(len(s))
-            big_phid[:, i] = np.where(straight[:, i], prev, big_phid[:, i])
-        lead = np.zeros((len(s), 1))
-        phi = np.diff(np.hstack([lead, big_phi]), axis=1)
-        phid = np.diff(np.hstack([lead, big_phid]), axis=1)
-        q = np.empty((len(s), nq))
-        qd = np.empty((len(s), nq))
-        q[:, 0::2], q[:, 1::2], qd[:, 0::2], qd[:, 1::2] = theta, phi, thetad, phid
-        out_s = np.hstack([q, qd, s[:, 2 * nq:]])
+        big_phid = tang / np.where(straight, 1.0, theta)
+        if straight.any():  # a straight section turns with the previous one: phid_i = 0
+            big_phid = _from_previous(big_phid, straight, axis=0)
+        out = np.empty((s.shape[1], len(s)))
+        out[0:nq:2], out[nq:2 * nq:2] = theta, thetad
+        # phi_i = Phi_i - Phi_{i-1} (Phi_0 = 0), likewise the rates
+        out[1], out[3:nq:2] = big_phi[0], big_phi[1:] - big_phi[:-1]
+        out[nq + 1], out[nq + 3:2 * nq:2] = big_phid[0], big_phid[1:] - big_phid[:-1]
+        out[2 * nq:] = s[:, 2 * nq:].T
+        out_s = np.ascontiguousarray(out.T)
         if outputs is None:
             return out_s, None
-        y_out = np.array(outputs, dtype=float, ndmin=2).copy()
+        y_out = np.array(outputs, dtype=float, ndmin=2)  # (a copy)
         nx, nt = self.model.nx, self.n_tendons
         starts = [3 * nx] + ([3 * nx + nq + nt] if nt else [])  # tau, and tau_c
         for a in starts:
-            tau = y_out[:, a:a + nq]
-            t_theta = c * tau[:, 0::2] + sn * tau[:, 1::2]
-            t_big_phi = theta * (-sn * tau[:, 0::2] + c * tau[:, 1::2])
-            tau_q = np.empty_like(tau)
-            tau_q[:, 0::2] = t_theta
-            tau_q[:, 1::2] = np.cumsum(t_big_phi[:, ::-1], axis=1)[:, ::-1]  # sum over i >= j
-            y_out[:, a:a + nq] = tau_q
+            tau = y_out[:, a:a + nq].T.copy()
+            t_theta = c * tau[0::2] + sn * tau[1::2]
+            t_big_phi = theta * (-sn * tau[0::2] + c * tau[1::2])
+            y_out[:, a:a + nq:2] = t_theta.T
+            # tau_phi_j: the sum over sections i >= j, from the last one down (as a
+            # reversed cumsum adds)
+            for j in range(len(t_big_phi) - 2, -1, -1):
+                t_big_phi[j] = t_big_phi[j + 1] + t_big_phi[j]
+            y_out[:, a + 1:a + nq:2] = t_big_phi.T
         return out_s, y_out
 
     def structure_digest(self) -> str:
@@ -216,6 +213,181 @@ class ClosedLoop:
             h.update(repr(("tendons", self.allocation.sweeps)).encode())
         return h.hexdigest()
 
+
+class _NoKey(Exception):
+    """An object :func:`value_key` cannot vouch for."""
+
+
+#: Field names of the frozen dataclasses :func:`value_key` has seen.
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+#: Entries of each memo of this package's run set-up, at most (then it is emptied).
+MEMO_SIZE = 256
+#: ``{id(obj): (obj, key)}`` of the dataclass instances :func:`value_key` has keyed.
+_KNOWN: dict[int, tuple[object, tuple]] = {}
+
+
+def value_key(obj: object) -> tuple | None:
+    """A hashable key of ``obj``'s value, or None if it cannot be trusted to stay one.
+
+    Keys are equal only for objects of the same types holding the same values, bit for
+    bit (floats by ``float.hex``: ``-0.0`` is not ``0.0``).  Accepted: None, bool, int,
+    float, str, tuples of them, and this package's frozen dataclasses (controllers, walls,
+    environments, references, tension allocations) whose fields are such.  Anything else
+    -- lists, arrays, numpy scalars, other classes, whose values may change or compare
+    loosely -- gives None: the caller then computes without a memo.
+    """
+    try:
+        return _key(obj)
+    except _NoKey:
+        return None
+
+
+def _key(obj: object) -> tuple:
+    t = type(obj)
+    if t is float:
+        return (float, obj.hex())  # type: ignore[attr-defined]
+    if t is tuple:
+        return (tuple, *[_key(v) for v in obj])  # type: ignore[attr-defined]
+    if obj is None or t in (bool, int, str):
+        return (t, obj)
+    hit = _KNOWN.get(id(obj))
+    if hit is not None and hit[0] is obj:
+        return hit[1]
+    names = _FIELD_NAMES.get(t)
+    if names is None:
+        params = getattr(t, "__dataclass_params__", None)
+        if params is None or not params.frozen or \
+                not t.__module__.startswith(f"{__package__}."):
+            raise _NoKey
+        names = _FIELD_NAMES.setdefault(t, tuple(f.name for f in dataclasses.fields(t)))
+    key = (t, *[_key(getattr(obj, n)) for n in names])
+    # An instance with a key is immutable down to its leaves (frozen fields, tuples,
+    # atoms): its key is kept by identity, with the instance (its id is not reused).
+    if len(_KNOWN) >= MEMO_SIZE:
+        _KNOWN.clear()
+    _KNOWN[id(obj)] = (obj, key)
+    return key
+
+
+#: ``controller.gains(n_task)`` by (:func:`value_key` of the controller, n_task); at most
+#: :data:`MEMO_SIZE` entries (then emptied).  Dict reads and writes are atomic: threads
+#: at worst compute the same entry twice.
+_GAINS: dict = {}
+
+
+def controller_gains(controller: Controller, n_task: int) -> Mapping[str, np.ndarray]:
+    """``controller.gains(n_task)``, memoised by the controller's value.
+
+    A memoised result is shared: a read-only mapping of read-only arrays.  A controller
+    :func:`value_key` does not accept is asked each time (a fresh dict).  Invalid gains
+    raise the controller's own ValueError every time (failures are not stored).
+    """
+    key = value_key(controller)
+    if key is None or type(n_task) is not int:
+        return controller.gains(n_task)
+    key = (key, n_task)
+    hit = _GAINS.get(key)
+    if hit is None:
+        gains = controller.gains(n_task)
+        for v in gains.values():
+            v.flags.writeable = False  # (fresh arrays: the fields are not arrays)
+        hit = MappingProxyType(gains)
+        if len(_GAINS) >= MEMO_SIZE:
+            _GAINS.clear()
+        _GAINS[key] = hit
+    return hit
+
+
+#: Per thread, ``{id(function): (function, buffer, evaluate)}``: CasADi's buffered call of
+#: ``xi_from_q`` (the same virtual machine, ~10x less call overhead).  A buffer holds the
+#: pointers of one call, so each thread has its own; the function is kept with it (its id
+#: is not reused while the entry lives).
+_XI_BUFFERS = threading.local()
+
+
+def _xi_from_q(model: Model, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(xi, xid)`` (nq,), (nq,) of the model's ``xi_from_q`` at ``(q, qd)`` [rad], [rad/s]."""
+    fn = model.functions["xi_from_q"]
+    if not hasattr(fn, "buffer"):  # (CasADi before 3.6)
+        xi, xid = fn(q, qd, model.p)
+        return np.array(xi).ravel(), np.array(xid).ravel()
+    table = getattr(_XI_BUFFERS, "table", None)
+    if table is None:
+        table = _XI_BUFFERS.table = {}
+    entry = table.get(id(fn))
+    if entry is None or entry[0] is not fn:
+        if len(table) >= 16:
+            table.clear()
+        entry = table[id(fn)] = (fn, *fn.buffer())
+    _, buf, evaluate = entry
+    args = [np.ascontiguousarray(a, dtype=float) for a in (q, qd, model.p)]
+    outs = [np.empty(fn.nnz_out(k)) for k in range(2)]
+    for k, a in enumerate(args):
+        buf.set_arg(k, memoryview(a))
+    for k, o in enumerate(outs):
+        buf.set_res(k, memoryview(o))
+    evaluate()
+    return outs[0], outs[1]
+
+
+def _from_previous(values: np.ndarray, gap: np.ndarray, axis: int,
+                   fill: float | np.ndarray = 0.0) -> np.ndarray:
+    """``values`` with each ``gap`` entry replaced by the nearest non-gap entry before it
+    along ``axis``, ``fill`` (broadcast) where there is none: a pure selection."""
+    shape = [1] * values.ndim
+    shape[axis] = values.shape[axis]
+    pos = np.arange(values.shape[axis]).reshape(shape)
+    idx = np.maximum.accumulate(np.where(gap, -1, pos), axis=axis)
+    picked = np.take_along_axis(values, np.maximum(idx, 0), axis=axis)
+    return np.where(idx < 0, fill, picked)
+
+
+def _carried_planes(line: np.ndarray) -> np.ndarray:
+    """The bending-plane angles ``Phi`` (n, N) of :meth:`ClosedLoop.to_paper`.
+
+    ``line`` (n, N), section by sample, is each section's plane angle mod pi [rad], NaN
+    where none is defined (straight).  A NaN sample keeps the section's last angle; a
+    section NaN from the first sample takes the previous section's first angle (0 for the
+    first section); each section's row is then unwrapped with period pi from that seed.
+    All sections at once, with the same selections and the same ``np.unwrap`` arithmetic
+    as one section at a time.
+    """
+    gap = np.isnan(line)
+    first = line[:, 0]
+    if gap[:, 0].any():
+        # the previous section's first angle went through np.unwrap's "+ 0" (-0.0 -> 0.0)
+        carried = _from_previous(first + 0.0, gap[:, 0], axis=0)
+        seed = np.where(gap[:, 0], carried, first)
+    else:
+        seed = first
+    # (a section NaN from the start holds its seed until its first angle)
+    body = _from_previous(line, gap, axis=1, fill=seed[:, None]) if gap.any() else line
+    return _unwrap_pi(np.hstack([seed[:, None], body]))[:, 1:]
+
+
+def _unwrap_pi(p: np.ndarray) -> np.ndarray:
+    """``np.unwrap(p, period=np.pi, axis=1)`` (numpy 1.21+), value for value, faster.
+
+    numpy's correction is zero wherever ``|dd| < pi/2`` (``dd`` the step between samples),
+    which is nearly everywhere: the remainder, its costliest operation, is taken only at
+    the other steps, with numpy's own expressions.
+    """
+    period = np.pi
+    high = period / 2
+    low = -high
+    dd = np.diff(p, axis=1)
+    jump = ~(np.abs(dd) < high)  # (NaN steps too, as numpy's)
+    up = np.array(p, dtype=float)
+    if not jump.any():
+        up[:, 1:] += 0.0  # numpy adds the zero corrections: -0.0 becomes 0.0
+        return up
+    d = dd[jump]
+    ddmod = np.mod(d - low, period) + low
+    np.copyto(ddmod, high, where=(ddmod == low) & (d > 0))
+    correct = np.zeros_like(dd)
+    correct[jump] = ddmod - d
+    up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
+    return up
 
 def _structure(controller: Controller, environment: Environment, nx: int) -> tuple:
     """What the symbolic loop depends on besides the model: not gains, positions or times."""
