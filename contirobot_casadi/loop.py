@@ -394,7 +394,7 @@ def _structure(controller: Controller, environment: Environment, nx: int) -> tup
     inner = getattr(controller, "inner", None)
     return (type(controller).__name__, getattr(controller, "component", None),
             None if inner is None else _structure(inner, Environment(), nx),
-            tuple((k, v.size) for k, v in controller.gains(nx).items()),
+            tuple((k, v.size) for k, v in controller_gains(controller, nx).items()),
             tuple((w.component, len(w.positions), w.unilateral) for w in environment.walls))
 
 
@@ -473,7 +473,7 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     if comp is not None and not 0 <= comp < nx:
         raise ValueError(f"{type(controller).__name__}.component = {comp}, but the task "
                          f"space has {nx} components (0..{nx - 1})")
-    gains = controller.gains(nx)
+    gains = controller_gains(controller, nx)
     if allocation is not None and not isinstance(allocation, TensionAllocation):
         raise ValueError(f"allocation must be a TensionAllocation or None, got {allocation!r}")
     nt = 0 if allocation is None else n_tendons(model)
