@@ -289,6 +289,19 @@ def test_regular_and_paper_kinetic_energies_agree(model_n, rng):
             assert_close(m_xi, a_inv.T @ hess @ a_inv, 1e-9, "M_xi vs A^-T d2KE/dqd2 A^-1")
 
 
+def _energy_euler_lagrange(model):
+    """``el(xi, xid, a, p) = d/dt dT/dxid - dT/dxi + dV/dxi`` along ``(xid, a)``, by automatic
+    differentiation of the model's scalar energies ``T_xi`` and ``V_xi``."""
+    f, nq = model.functions, model.nq
+    xi, xid, acc = (ca.SX.sym(k, nq) for k in ("xi", "xid", "a"))
+    ps = ca.SX.sym("p", model.np)
+    ke = f["kinetic_energy_xi"](xi, xid, ps)
+    mom = ca.gradient(ke, xid)
+    lagrange = ca.jtimes(mom, xid, acc) + ca.jtimes(mom, xi, xid) - ca.gradient(ke, xi) \
+        + ca.gradient(f["potential_energy_xi"](xi, ps), xi)
+    return ca.Function("el", [xi, xid, acc, ps], [lagrange])
+
+
 def test_inverse_dynamics_is_the_euler_lagrange_operator_of_the_energies(model_n, rng):
     # inverse_dynamics_xi never forms M (dynamics.euler_lagrange: point forces through one
     # backward pass).  Against d/dt dT/dxid - dT/dxi + dV/dxi + J^T f by automatic
@@ -297,13 +310,7 @@ def test_inverse_dynamics_is_the_euler_lagrange_operator_of_the_energies(model_n
     # the straight pose.  Then with damping: against M_xi a + bias_xi, which is what
     # forward_dynamics_xi inverts.
     f, nq, nx, p = model_n.functions, model_n.nq, model_n.nx, model_n.p
-    xi, xid, acc = (ca.SX.sym(k, nq) for k in ("xi", "xid", "a"))
-    ps = ca.SX.sym("p", p.size)
-    ke = f["kinetic_energy_xi"](xi, xid, ps)
-    mom = ca.gradient(ke, xid)
-    lagrange = ca.jtimes(mom, xid, acc) + ca.jtimes(mom, xi, xid) - ca.gradient(ke, xi) \
-        + ca.gradient(f["potential_energy_xi"](xi, ps), xi)
-    el = ca.Function("el", [xi, xid, acc, ps], [lagrange])
+    el = _energy_euler_lagrange(model_n)
     robot = model_n.robot
     undamped = dataclasses.replace(robot, sections=tuple(
         dataclasses.replace(s, damping_bend=0.0, damping_plane=0.0) for s in robot.sections))
@@ -338,13 +345,7 @@ def test_euler_lagrange_and_dissipative_parts_of_the_inverse_dynamics(model_n, r
     # in xi (thetad = e_r . xid, theta Phid = e_t . xid) plus J^T f.  Random states, a
     # section exactly straight and the straight pose.
     f, nq, nx, n = model_n.functions, model_n.nq, model_n.nx, model_n.n_sections
-    xi, xid, acc = (ca.SX.sym(k, nq) for k in ("xi", "xid", "a"))
-    ps = ca.SX.sym("p", model_n.np)
-    ke = f["kinetic_energy_xi"](xi, xid, ps)
-    mom = ca.gradient(ke, xid)
-    lagrange = ca.jtimes(mom, xid, acc) + ca.jtimes(mom, xi, xid) - ca.gradient(ke, xi) \
-        + ca.gradient(f["potential_energy_xi"](xi, ps), xi)
-    el = ca.Function("el", [xi, xid, acc, ps], [lagrange])
+    el = _energy_euler_lagrange(model_n)
     d_bend, d_plane = 3e-4, 1e-4
     damped = dataclasses.replace(model_n.robot, sections=tuple(
         dataclasses.replace(s, damping_bend=d_bend, damping_plane=d_plane)
