@@ -15,6 +15,9 @@ reaches ACCURACY (1e-4 m); then, alternating in one process, N rounds of
   sample through a jit-compiled CasADi map (the compiler flags of CVODES's jit) and
   ``result_from_log`` (what a CVODES user does to get forces and torques),
 * ``fixed``: simulate() with the fixed-step sdirk3 benchmark settings (benchsupport.OURS),
+* ``run_experiment``, ``run_experiment task``: issue #12's target 1 as a user meets it,
+  ``run_experiment`` end to end (set-up, run, metrics) at ours' decade, with every output
+  and with ``outputs="task"`` (x, x_d, f_ext and every metric, no tau),
 
 and prints medians, ratios (CVODES time / ours) and our step statistics as a markdown table.
 A machine shared with other jobs makes single times noisy; the ratios are taken within
@@ -35,7 +38,7 @@ import numpy as np  # noqa: E402
 
 from benchsupport import ACCURACY, LOG_DT, OURS  # noqa: E402
 from contirobot_casadi.drivers import AdaptiveSettings  # noqa: E402
-from contirobot_casadi.experiments import setup  # noqa: E402
+from contirobot_casadi.experiments import run_experiment, setup  # noqa: E402
 from contirobot_casadi.results import result_from_log  # noqa: E402
 from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,  # noqa: E402
                                           reference_solution, run_integrators, simulate)
@@ -47,6 +50,7 @@ CVODES_TOLS = (1e-2, 1e-3, 1e-4, 1e-5)
 class Loop:
     def __init__(self, exp_name: str, ctrl: str) -> None:
         self.name = f"{exp_name}/{ctrl}"
+        self.exp_name, self.ctrl = exp_name, ctrl
         self.exp, self.loop, self.options, _ = setup(exp_name, ctrl)
         self.s0 = self.loop.initial_state(self.exp.q0)
         self.params = self.loop.param_vector()
@@ -136,6 +140,10 @@ def main() -> None:
         out = lp.run_states(cl, opt)
         err_states = lp.tip_error_states(np.vstack([lp.s0, out[0][1:].T]))
         assert err_states <= ACCURACY, err_states
+        run_kw = dict(integrator="esdirk3", log_dt=lp.log_dt, rtol=rtol, atol=rtol / 100)
+        for o in ("all", "task"):
+            r = run_experiment(lp.exp_name, lp.ctrl, outputs=o, **run_kw)
+            assert float(np.abs(r.x[:, 3:] - lp.ref).max()) <= ACCURACY, (lp.name, o)
         cv_result = lp.cvodes_result(cv[1])
         cres = cv_result()
         assert float(np.abs(cres.x[:, 3:] - lp.ref).max()) <= ACCURACY
@@ -144,7 +152,10 @@ def main() -> None:
                "driver": lambda: lp.run_states(cl, opt, True),
                "cvodes": lambda: run_integrators(cv[1], lp.s0, lp.params),
                "cvodes_result": cv_result,
-               "fixed": lambda: simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)}
+               "fixed": lambda: simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params),
+               "run_exp": lambda: run_experiment(lp.exp_name, lp.ctrl, **run_kw),
+               "run_exp_task": lambda: run_experiment(lp.exp_name, lp.ctrl, outputs="task",
+                                                      **run_kw)}
         times: dict[str, list[float]] = {k: [] for k in fns}
         for _ in range(args.rounds):
             for k, fn in fns.items():
@@ -155,22 +166,28 @@ def main() -> None:
                      float(np.median(t["cvodes"] / t["ours"])),
                      float(np.median(t["cvodes"] / t["states"])),
                      float(np.median(t["cvodes_result"] / t["ours"])), meta, fixed_err,
-                     float(np.median(t["fixed"] / t["ours"]))))
+                     float(np.median(t["fixed"] / t["ours"])),
+                     float(np.median(t["cvodes"] / t["run_exp"])),
+                     float(np.median(t["cvodes"] / t["run_exp_task"]))))
         print(rows[-1], flush=True)
     print()
     print("| loop | esdirk3 rtol (tip error) | CVODES jit tol (tip error) | ours, result | "
           "C driver with outputs | ours, states | CVODES jit | CVODES jit, result | "
           "CVODES states / ours (result, states) | CVODES result / ours result | "
-          "fixed sdirk3 / ours | steps (rejected, Newton failures) | rhs, Jacobian, LU |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for (name, rtol, err, tol, cerr, med, r_res, r_st, r_eq, m, ferr, r_fix) in rows:
+          "fixed sdirk3 / ours | steps (rejected, Newton failures) | rhs, Jacobian, LU | "
+          "run_experiment (all, task) | CVODES states / run_experiment (all, task) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (name, rtol, err, tol, cerr, med, r_res, r_st, r_eq, m, ferr, r_fix, r_run,
+         r_task) in rows:
         print(f"| {name} | {rtol:.0e} ({err:.1e} m) | {tol:.0e} ({cerr:.1e} m) | "
               f"{med['ours'] * 1e3:.2f} ms | {med['driver'] * 1e3:.2f} ms | "
               f"{med['states'] * 1e3:.2f} ms | "
               f"{med['cvodes'] * 1e3:.2f} ms | {med['cvodes_result'] * 1e3:.2f} ms | "
               f"{r_res:.2f}×, {r_st:.2f}× | {r_eq:.2f}× | {r_fix:.1f}× "
               f"({ferr:.1e} m) | {m['steps']} ({m['rejected_steps']}, {m['newton_failures']}) | "
-              f"{m['rhs_calls']}, {m['jacobian_calls']}, {m['factorizations']} |")
+              f"{m['rhs_calls']}, {m['jacobian_calls']}, {m['factorizations']} | "
+              f"{med['run_exp'] * 1e3:.2f}, {med['run_exp_task'] * 1e3:.2f} ms | "
+              f"{r_run:.2f}×, **{r_task:.2f}×** |")
 
 
 if __name__ == "__main__":
