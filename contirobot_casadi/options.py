@@ -21,7 +21,8 @@ from .integrators import ADAPTIVE, METHODS, REUSABLE
 FIXED_CHUNK = 250
 #: The same with an adaptive method, larger: each call restarts the driver (a fresh
 #: Jacobian, factorisation and first step).  On B impedance_force at rtol 1e-1 (22 steps
-#: for 1000 samples) four calls of 250 cost 1.6x one of 1000 (BENCHMARKS.md, fifth pass).
+#: for 1000 samples) four calls of 250 took 1.6x the time of one of 1000 (BENCHMARKS.md,
+#: "Adaptive ESDIRK", fifth pass).
 ADAPTIVE_CHUNK = 5000
 
 
