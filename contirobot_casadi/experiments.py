@@ -26,7 +26,7 @@ from .controllers import CONTROLLERS, Admittance, Compliance, Controller, Impeda
     ImpedanceForce, PositionControl
 from .environment import Environment, Wall
 from .integrators import REUSABLE
-from .loop import MEMO_SIZE, controller_gains, value_key
+from .loop import controller_gains, memoised, value_key
 from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams, param_names
@@ -86,8 +86,7 @@ def default_model() -> Model:
 
 
 #: Experiments by (name, id of the model's functions, its p): what :func:`_experiment`
-#: reads of a model.  The functions are kept in the entry (their id is not reused while
-#: it lives); at most MEMO_SIZE entries, then emptied.
+#: reads of a model; the functions are the entry's owner (:func:`loop.memoised`).
 _EXPERIMENTS: dict = {}
 
 
@@ -103,13 +102,7 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
         return _experiment(name, model)
     fns = model.functions
     key = (name, id(fns), model.n_sections, model.p.tobytes())
-    hit = _EXPERIMENTS.get(key)
-    if hit is None or hit[0] is not fns:
-        hit = (fns, _experiment(name, model))
-        if len(_EXPERIMENTS) >= MEMO_SIZE:
-            _EXPERIMENTS.clear()
-        _EXPERIMENTS[key] = hit
-    exp = hit[1]
+    exp = memoised(_EXPERIMENTS, key, lambda: _experiment(name, model), owner=fns)
     return dataclasses.replace(exp, controllers=dict(exp.controllers),
                                paper={k: dict(v) for k, v in exp.paper.items()})
 
@@ -401,7 +394,7 @@ def setup(name: str, controller: str | Controller, **overrides: object
 _COMPILED: dict = {}
 
 #: Structure digests by (id of the model, value of controller, environment and allocation),
-#: the model kept in the entry; at most MEMO_SIZE entries, then emptied.
+#: the model the entry's owner (:func:`loop.memoised`).
 _DIGESTS: dict = {}
 
 
@@ -410,14 +403,8 @@ def _structure_digest(loop: ClosedLoop) -> str:
     parts = value_key((loop.controller, loop.environment, loop.allocation))
     if parts is None:
         return loop.structure_digest()
-    key = (id(loop.model), parts)
-    hit = _DIGESTS.get(key)
-    if hit is None or hit[0] is not loop.model:
-        hit = (loop.model, loop.structure_digest())
-        if len(_DIGESTS) >= MEMO_SIZE:
-            _DIGESTS.clear()
-        _DIGESTS[key] = hit
-    return hit[1]
+    return memoised(_DIGESTS, (id(loop.model), parts), loop.structure_digest,
+                    owner=loop.model)
 
 
 def override_options(base: SimOptions, opts: Mapping[str, object]) -> SimOptions:

@@ -18,7 +18,7 @@ import hashlib
 import threading
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -226,6 +226,24 @@ MEMO_SIZE = 256
 _KNOWN: dict[int, tuple[object, tuple]] = {}
 
 
+def memoised(table: dict, key: object, compute: Callable[[], object], owner: object = None,
+             size: int = MEMO_SIZE) -> object:
+    """``table[key]``'s value, else ``compute()`` stored there (nothing stored if it raises).
+
+    Entries are ``(owner, value)``: one whose owner is not ``owner`` (``is``) is
+    recomputed, so a key holding an ``id`` is kept with its object, whose id is then not
+    reused while the entry lives.  At most ``size`` entries, then emptied.  Dict reads and
+    writes are atomic: threads at worst compute the same entry twice.
+    """
+    hit = table.get(key)
+    if hit is None or hit[0] is not owner:
+        hit = (owner, compute())
+        if len(table) >= size:
+            table.clear()
+        table[key] = hit
+    return hit[1]
+
+
 def value_key(obj: object) -> tuple | None:
     """A hashable key of ``obj``'s value, or None if it cannot be trusted to stay one.
 
@@ -250,9 +268,13 @@ def _key(obj: object) -> tuple:
         return (tuple, *[_key(v) for v in obj])  # type: ignore[attr-defined]
     if obj is None or t in (bool, int, str):
         return (t, obj)
-    hit = _KNOWN.get(id(obj))
-    if hit is not None and hit[0] is obj:
-        return hit[1]
+    # An instance with a key is immutable down to its leaves (frozen fields, tuples,
+    # atoms): its key is kept by identity, with the instance.
+    return memoised(_KNOWN, id(obj), lambda: _dataclass_key(obj), owner=obj)  # type: ignore
+
+
+def _dataclass_key(obj: object) -> tuple:
+    t = type(obj)
     names = _FIELD_NAMES.get(t)
     if names is None:
         params = getattr(t, "__dataclass_params__", None)
@@ -260,18 +282,11 @@ def _key(obj: object) -> tuple:
                 not t.__module__.startswith(f"{__package__}."):
             raise _NoKey
         names = _FIELD_NAMES.setdefault(t, tuple(f.name for f in dataclasses.fields(t)))
-    key = (t, *[_key(getattr(obj, n)) for n in names])
-    # An instance with a key is immutable down to its leaves (frozen fields, tuples,
-    # atoms): its key is kept by identity, with the instance (its id is not reused).
-    if len(_KNOWN) >= MEMO_SIZE:
-        _KNOWN.clear()
-    _KNOWN[id(obj)] = (obj, key)
-    return key
+    return (t, *[_key(getattr(obj, n)) for n in names])
 
 
-#: ``controller.gains(n_task)`` by (:func:`value_key` of the controller, n_task); at most
-#: :data:`MEMO_SIZE` entries (then emptied).  Dict reads and writes are atomic: threads
-#: at worst compute the same entry twice.
+#: ``controller.gains(n_task)`` by (:func:`value_key` of the controller, n_task)
+#: (:func:`memoised`).
 _GAINS: dict = {}
 
 
@@ -285,17 +300,14 @@ def controller_gains(controller: Controller, n_task: int) -> Mapping[str, np.nda
     key = value_key(controller)
     if key is None or type(n_task) is not int:
         return controller.gains(n_task)
-    key = (key, n_task)
-    hit = _GAINS.get(key)
-    if hit is None:
+
+    def shared() -> Mapping[str, np.ndarray]:
         gains = controller.gains(n_task)
         for v in gains.values():
             v.flags.writeable = False  # (fresh arrays: the fields are not arrays)
-        hit = MappingProxyType(gains)
-        if len(_GAINS) >= MEMO_SIZE:
-            _GAINS.clear()
-        _GAINS[key] = hit
-    return hit
+        return MappingProxyType(gains)
+
+    return memoised(_GAINS, (key, n_task), shared)  # type: ignore[return-value]
 
 
 #: Per thread, ``{id(function): (function, buffer, evaluate)}``: CasADi's buffered call of
@@ -314,12 +326,7 @@ def _xi_from_q(model: Model, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray,
     table = getattr(_XI_BUFFERS, "table", None)
     if table is None:
         table = _XI_BUFFERS.table = {}
-    entry = table.get(id(fn))
-    if entry is None or entry[0] is not fn:
-        if len(table) >= 16:
-            table.clear()
-        entry = table[id(fn)] = (fn, *fn.buffer())
-    _, buf, evaluate = entry
+    buf, evaluate = memoised(table, id(fn), fn.buffer, owner=fn, size=16)  # type: ignore
     args = [np.ascontiguousarray(a, dtype=float) for a in (q, qd, model.p)]
     outs = [np.empty(fn.nnz_out(k)) for k in range(2)]
     for k, a in enumerate(args):
