@@ -30,8 +30,8 @@ from .loop import controller_gains, memoised, value_key
 from .metrics import compute_metrics
 from .model import Model, build_model
 from .parameters import RobotParams, param_names
-from .simulation import (OUTPUTS, RATE_BOUND, ClosedLoop, Reference, SimOptions, SimResult,
-                         _check_bound, build_loop, compile_loop, simulate)
+from .simulation import (RATE_BOUND, ClosedLoop, Reference, SimOptions, SimResult,
+                         _check_bound, _check_outputs, build_loop, compile_loop, simulate)
 
 _D = math.radians
 
@@ -347,9 +347,8 @@ def setup(name: str, controller: str | Controller, **overrides: object
                                                                     base.n_sections)
     if "rate_bound" in run:  # checked now: a sweep's bad point fails before any run
         run["rate_bound"] = _check_bound("rate_bound", run["rate_bound"])
-    if run.get("outputs", "all") not in OUTPUTS:
-        raise ValueError(f"run setting outputs must be one of {', '.join(map(repr, OUTPUTS))}, "
-                         f"got {run['outputs']!r}")
+    if "outputs" in run:
+        _check_outputs("run setting outputs", run["outputs"])
     bounds = {k: opts.pop(k) for k in TENSION_KEYS if k in opts}
     if bounds:
         if "allocation" in opts:

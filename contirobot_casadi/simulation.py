@@ -87,6 +87,14 @@ def _all_within(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_bound: flo
     return bool(np.hypot(xid[:, 0::2], xid[:, 1::2]).max(initial=0.0) <= rate_bound)
 
 
+def _check_outputs(name: str, value: object) -> str:
+    """``value`` if it is one of :data:`OUTPUTS`, else a ValueError naming ``name``."""
+    if value not in OUTPUTS:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, OUTPUTS))}, got "
+                         f"{value!r}")
+    return value  # type: ignore[return-value]
+
+
 def _first_divergence(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_bound: float,
                       rate_bound: float) -> tuple[int, str, str] | None:
     """The first logged sample that counts as diverged: ``(index, bound, what)``, or None.
@@ -185,10 +193,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     """
     if not (isinstance(t_final, (int, float)) and np.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be > 0, got {t_final!r}")
-    if outputs not in OUTPUTS:
-        raise ValueError(f"outputs must be one of {', '.join(map(repr, OUTPUTS))}, got "
-                         f"{outputs!r}")
-    task = outputs == "task"
+    task = _check_outputs("outputs", outputs) == "task"
     rate_bound = _check_bound("rate_bound", rate_bound)
     if not cl.options.adaptive and t_final / cl.options.dt > MAX_STEPS:
         raise ValueError(f"t_final = {t_final!r} s is more than the {MAX_STEPS:.0e} steps a run "
