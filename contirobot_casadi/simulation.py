@@ -248,8 +248,10 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             stopped = False
         # (the virtual machine's chunk is always per_call samples: none past t_final)
         ts_log = np.asarray(ts_log).T[:n_k]
-        # states only: the task outputs of the chunk's samples in one more C call
-        y_log = cl.outputs(ts_log, prm, True) if task else np.asarray(y_log).T[:n_k]
+        if y_log is None:  # states only: the chunk's task outputs in one more C call
+            y_log = cl.outputs(ts_log, prm, True)
+        else:  # (the virtual machine's chunk computes every output: task's are the first)
+            y_log = np.asarray(y_log).T[:n_k, :3 * loop.model.nx if task else None]
         crossed = _first_divergence(ts_log, y_log, loop.model.nq, state_bound, rate_bound)
         if crossed is not None and opt.split and fallback is None:
             # Perhaps the kept matrix, not the loop or the step: redo this chunk from its
