@@ -1,4 +1,4 @@
-"""`contirobot paper` end to end at several revisions: fresh build and warm cache (issue #12, target 4).
+"""`contirobot paper` at several revisions: fresh build and warm cache (issue #12, target 4).
 
     python benchmarks/paper_time.py REV [REV ...] [--rounds N] [--out DIR]
 
@@ -109,7 +109,8 @@ def unpack(rev: str, index: int, work: Path) -> Revision:
 
 def check(r: Revision) -> None:
     """The package imports from ``r.tree`` and its ``paper`` takes ``--out`` and ``--quiet``."""
-    probe = subprocess.run([sys.executable, "-c", "import contirobot_casadi as c; print(c.__file__)"],
+    probe = subprocess.run([sys.executable, "-c",
+                            "import contirobot_casadi as c; print(c.__file__)"],
                            env=r.env(), cwd=r.tree, capture_output=True, text=True)
     where = Path(probe.stdout.strip() or ".").resolve()
     if probe.returncode or r.tree.resolve() not in where.parents:
