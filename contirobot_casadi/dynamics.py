@@ -656,6 +656,26 @@ def euler_lagrange(xi: ca.SX, xid: ca.SX, xidd: ca.SX, pv: SymbolicParams,
         + rotational_forces(xi, xid, xidd, pv, samples, lumped)
 
 
+def inertial_forces(xi: ca.SX, xid: ca.SX, xidd: ca.SX, pv: SymbolicParams,
+                    samples: ArcSamples, lumped: LumpedInertia) -> ca.SX:
+    """``M(xi) xidd + C(xi, xid) xid`` (2n,) [N m] without forming ``M``: the Euler-Lagrange
+    operator of the kinetic energy alone, ``d/dt dT/dxid - dT/dxi`` along ``(xid, xidd)``.
+
+    :func:`euler_lagrange` without the potential's terms (the point forces without
+    ``-g``, no bending): what remains of the inverse dynamics where a law's ``G``
+    cancels against the plant's (``loop.build_loop``).  Written out rather than as
+    ``euler_lagrange - G``, which would compute ``G`` twice to remove it.
+    """
+    ch = lumped.chain
+    forces = [[w * (ch.jtimes(x, xidd) + ch.jtimes(ch.jtimes(x, xid), xid)) for w, x in pts]
+              for pts in lumped.section_points]
+    out = generalized_forces(xi, lumped, forces)
+    for w, length in lumped.tendons:
+        grad = ca.jacobian(length, xi)
+        out += w * grad.T * (ca.mtimes(grad, xidd) + _velocity_product(length, xi, xid))
+    return ch.finalize(out) + rotational_forces(xi, xid, xidd, pv, samples, lumped)
+
+
 def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples,
                    slides: list[tuple[int, ca.SX, ca.SX]] | None = None) -> ca.SX:
     """Kinetic energy (scalar) [J] in the paper's ``(q, qd)``, built independently of ``M``.

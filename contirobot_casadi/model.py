@@ -556,6 +556,13 @@ class _Expressions:
                                   self.lumped)
 
     @cached_property
+    def inertial_xi(self) -> ca.SX:
+        """``M xidd + C xid`` in xi (2n,) without forming ``M`` (:func:`dynamics.inertial_forces`):
+        :attr:`euler_lagrange_xi` without gravity and elasticity ``G``."""
+        return dyn.inertial_forces(self.xi, self.xid, self.xidd, self.pv, self.samples,
+                                   self.lumped)
+
+    @cached_property
     def inverse_dynamics_xi(self) -> ca.SX:
         """``M xidd + bias`` in xi (2n,): :attr:`euler_lagrange_xi` plus the dissipative terms."""
         return self.euler_lagrange_xi + self.dissipative_xi
@@ -653,6 +660,8 @@ class _Expressions:
             _function("inverse_dynamics_xi",
                       {"xi": xi, "xid": xid, "xidd": xidd, "f_ext": f_ext, "p": p},
                       {"tau": self.inverse_dynamics_xi}),
+            _function("inertial_xi", {"xi": xi, "xid": xid, "xidd": xidd, "p": p},
+                      {"tau": self.inertial_xi}),
         ]
 
 
@@ -668,7 +677,7 @@ FUNCTION_GROUPS: dict[str, tuple[str, ...]] = {
                  "forward_dynamics", "inverse_dynamics", "mass_matrix_xi",
                  "coriolis_matrix_xi", "coriolis_xi", "gravity_xi", "kinetic_energy_xi",
                  "forward_dynamics_xi", "bias_xi", "dissipative_xi", "euler_lagrange_xi",
-                 "inverse_dynamics_xi"),
+                 "inverse_dynamics_xi", "inertial_xi"),
     # Built from the kinematics, tendon and energy groups (statics.py), not the dynamics.
     "statics": ("statics", "statics_residual"),
 }

@@ -289,16 +289,18 @@ def test_regular_and_paper_kinetic_energies_agree(model_n, rng):
             assert_close(m_xi, a_inv.T @ hess @ a_inv, 1e-9, "M_xi vs A^-T d2KE/dqd2 A^-1")
 
 
-def _energy_euler_lagrange(model):
+def _energy_euler_lagrange(model, potential=True):
     """``el(xi, xid, a, p) = d/dt dT/dxid - dT/dxi + dV/dxi`` along ``(xid, a)``, by automatic
-    differentiation of the model's scalar energies ``T_xi`` and ``V_xi``."""
+    differentiation of the model's scalar energies ``T_xi`` and ``V_xi`` (without the
+    ``dV/dxi`` term if not ``potential``)."""
     f, nq = model.functions, model.nq
     xi, xid, acc = (ca.SX.sym(k, nq) for k in ("xi", "xid", "a"))
     ps = ca.SX.sym("p", model.np)
     ke = f["kinetic_energy_xi"](xi, xid, ps)
     mom = ca.gradient(ke, xid)
-    lagrange = ca.jtimes(mom, xid, acc) + ca.jtimes(mom, xi, xid) - ca.gradient(ke, xi) \
-        + ca.gradient(f["potential_energy_xi"](xi, ps), xi)
+    lagrange = ca.jtimes(mom, xid, acc) + ca.jtimes(mom, xi, xid) - ca.gradient(ke, xi)
+    if potential:
+        lagrange += ca.gradient(f["potential_energy_xi"](xi, ps), xi)
     return ca.Function("el", [xi, xid, acc, ps], [lagrange])
 
 
@@ -373,6 +375,26 @@ def test_euler_lagrange_and_dissipative_parts_of_the_inverse_dynamics(model_n, r
         assert_close(diss, rayleigh + jt_f, EXACT, "dissipative_xi vs dR/dxid + J^T f")
         tau = np.array(f["inverse_dynamics_xi"](x, v, a, fe, p1)).ravel()
         assert_close(tau, tau_el + diss, EXACT, "ID_xi = EL_xi + dissipative_xi")
+
+
+def test_inertial_operator_is_the_kinetic_energys_euler_lagrange_operator(model_n, rng):
+    # inertial_xi = M xidd + C xid without forming M (what remains of the plant's inverse
+    # dynamics where a compliance law's G cancels): against d/dt dT/dxid - dT/dxi by
+    # automatic differentiation of T_xi, with the default gravity and with gravity along
+    # another axis (neither, nor the backbones' elasticity, may show), at random states,
+    # sections exactly straight and the straight pose.
+    f, nq = model_n.functions, model_n.nq
+    el_kin = _energy_euler_lagrange(model_n, potential=False)
+    robot = model_n.robot
+    other = dataclasses.replace(robot, gravity=(2.0, -9.0, 3.0))
+    assert f["inertial_xi"].name_in() == ["xi", "xid", "xidd", "p"]
+    for p in (model_n.p, other.to_vector()):
+        for q in random_configs(rng, model_n.n_sections, count=3):
+            x, _ = _xi_state(model_n, q, np.zeros(nq))
+            v, a = rng.normal(size=nq), rng.normal(size=nq)
+            got = np.array(f["inertial_xi"](x, v, a, p)).ravel()
+            assert_close(got, np.array(el_kin(x, v, a, p)).ravel(), EXACT,
+                         f"inertial_xi vs Euler-Lagrange of T_xi at q = {q}")
 
 
 def test_regular_coriolis_gravity(model_n, rng):

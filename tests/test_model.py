@@ -25,6 +25,7 @@ INPUTS = {"fk": ["q", "p"], "jacobian": ["q", "p"], "jacobian_dot": ["q", "qd", 
           "inverse_dynamics_xi": ["xi", "xid", "xidd", "f_ext", "p"],
           "euler_lagrange_xi": ["xi", "xid", "xidd", "p"],
           "dissipative_xi": ["xi", "xid", "f_ext", "p"],
+          "inertial_xi": ["xi", "xid", "xidd", "p"],
           "statics": ["f_tendon", "F_tip", "M_tip", "q0", "p"],
           "statics_residual": ["q", "f_tendon", "F_tip", "M_tip", "p"]}
 
