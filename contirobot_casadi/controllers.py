@@ -58,12 +58,16 @@ class ControlContext:
         ``euler_lagrange_xi`` (never forms ``M``), or ``M a + C_qd + G``, which shares ``M``
         with a function that forms it anyway (the forward dynamics); the same values, and
         :func:`~contirobot_casadi.loop.build_loop` builds each loop function both ways and
-        keeps the shorter.  ``"deferred"``: a fresh symbol ``w`` (2n,) stands for it, so
-        that the loop can see what the law adds to the inverse dynamics and cancel
-        ``C_qd + G`` against the plant's (``loop.build_loop``).  In the paper's
-        coordinates it is always ``M a + C_qd + G``.
+        keeps the shorter.  ``"deferred"``: a fresh symbol ``w`` (2n,) stands for it, and
+        :attr:`G` is a symbol too, so that the loop can see what the law adds to them and
+        cancel ``C_qd + G``, or ``G``, against the plant's (``loop.build_loop``).  In the
+        paper's coordinates it is always ``M a + C_qd + G``, and ``G`` is ``G``.
     inverse_dynamics_calls : list of (SX, SX)
         ``(w, a)`` of every call of :meth:`inverse_dynamics` so far, ``w`` its result.
+    deferred : list of (str, SX, SX or None)
+        The symbols the ``"deferred"`` form handed out, in order: ``("inverse_dynamics",
+        w, a)`` for each call of :meth:`inverse_dynamics`, ``("gravity", g, None)`` for
+        :attr:`G` (one symbol however often the law reads it).  Empty in the other forms.
     """
 
     model: Model
@@ -78,6 +82,7 @@ class ControlContext:
     coordinates: str = "paper"
     inverse_dynamics_form: str = "euler_lagrange"
     inverse_dynamics_calls: list = field(default_factory=list, init=False)
+    deferred: list = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         if self.coordinates not in ("paper", "regular"):
@@ -129,9 +134,17 @@ class ControlContext:
         """Coriolis vector C qd (2n,)."""
         return self._f("coriolis", self.q, self.qd)
 
+    @property
+    def _defers(self) -> bool:
+        return self.inverse_dynamics_form == "deferred" and self.coordinates == "regular"
+
     @cached_property
     def G(self) -> ca.SX:  # noqa: N802
-        """Gravity and elasticity G(q) (2n,)."""
+        """Gravity and elasticity G(q) (2n,) (a symbol in the ``"deferred"`` form)."""
+        if self._defers:
+            g = ca.SX.sym("g", self.q.numel())
+            self.deferred.append(("gravity", g, None))
+            return g
         return self._f("gravity", self.q)
 
     def inverse_dynamics(self, a: ca.SX) -> ca.SX:
@@ -145,6 +158,7 @@ class ControlContext:
             out = ca.mtimes(self.M, a) + self.C_qd + self.G
         else:
             out = ca.SX.sym(f"w{len(self.inverse_dynamics_calls)}", self.q.numel())
+            self.deferred.append(("inverse_dynamics", out, a))
         self.inverse_dynamics_calls.append((out, a))
         return out
 

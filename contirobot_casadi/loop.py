@@ -427,29 +427,33 @@ def inverse_dynamics_forms(model: Model, xi: ca.SX, xid: ca.SX, xidd: ca.SX, f_e
             ca.mtimes(fns["mass_matrix_xi"](xi, p), xidd) + fns["bias_xi"](xi, xid, f_ext, p)]
 
 
-def _split_law(tau: ca.SX, zdot: ca.SX, ctx: ControlContext) -> tuple[ca.SX, ca.SX] | None:
-    """``(gamma, rest)`` with ``tau = ID(gamma) + rest`` for a computed-torque law, else None.
+def _split_law(tau: ca.SX, zdot: ca.SX, ctx: ControlContext
+               ) -> tuple[str, ca.SX | None, ca.SX] | None:
+    """``(kind, gamma, rest)`` where the law is ``tau = ID(gamma) + rest`` or
+    ``tau = G + rest``, else None.
 
     ``tau``, ``zdot`` are the law evaluated in ``ctx``, whose ``inverse_dynamics_form`` is
     ``"deferred"``: the inverse dynamics ``ID(gamma) = M gamma + C xid + G`` is a symbol
-    ``w``.  Where the law calls it once and its ``tau`` is ``w + rest`` (checked: the
-    Jacobian of ``tau`` in ``w`` is the constant identity, and neither ``zdot`` nor
-    ``gamma`` depend on ``w``), the loop's residual
-    ``M a + C xid + G + D xid + J^T f_ext - tau`` is exactly
-    ``M (a - gamma) + D xid + J^T f_ext - rest``: ``C xid + G`` cancel, and are never
-    computed.  Exact because the law's model is the plant's (``ctx`` has the loop's own
-    ``model`` and ``p``); a controller with a model of its own (a parameter estimate)
-    must not be split so.
+    ``w``, and so is ``G`` (``ControlContext.deferred``).  Where the law took one such
+    symbol once and its ``tau`` is ``w + rest`` (checked: the Jacobian of ``tau`` in ``w``
+    is the constant identity, and neither ``zdot`` nor ``gamma`` depend on ``w``), the
+    loop's residual ``M a + C xid + G + D xid + J^T f_ext - tau`` is exactly
+    ``M (a - gamma) + D xid + J^T f_ext - rest`` (``kind = "inverse_dynamics"``: ``C xid
+    + G`` cancel) or ``M a + C xid + D xid + J^T f_ext - rest`` (``kind = "gravity"``,
+    ``gamma`` None: ``G`` cancels), and what cancels is never computed.  Anything else
+    (two symbols, ``G`` counted twice or scaled, ``w`` in ``zdot`` or inside ``rest``)
+    gives None.  Exact because the law's model is the plant's (``ctx`` has the loop's
+    own ``model`` and ``p``); a controller with a model of its own (a parameter
+    estimate) must not be split so.
     """
-    calls = ctx.inverse_dynamics_calls
-    if len(calls) != 1:
+    if len(ctx.deferred) != 1:
         return None
-    (w, gamma), nq = calls[0], tau.numel()
+    (kind, w, gamma), nq = ctx.deferred[0], tau.numel()
     jac = ca.jacobian(tau, w)
     if not (jac.is_constant() and np.array_equal(np.array(ca.DM(jac)), np.eye(nq))) \
-            or ca.depends_on(zdot, w) or ca.depends_on(gamma, w):
+            or ca.depends_on(zdot, w) or (gamma is not None and ca.depends_on(gamma, w)):
         return None
-    return gamma, ca.substitute(tau, w, ca.SX.zeros(nq))
+    return kind, gamma, ca.substitute(tau, w, ca.SX.zeros(nq))
 
 
 def build_loop(model: Model, controller: Controller, environment: Environment,
@@ -525,13 +529,13 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     # A computed-torque law's M gamma + C xid + G (ControlContext.inverse_dynamics) is
     # written without M (the model's euler_lagrange_xi): control and outputs form M nowhere
     # else.  rhs and implicit form M anyway (the forward dynamics' Cholesky, the residual's
-    # M a): with torque actuation C xid + G cancel there exactly (_split_law); else (the
-    # allocation's clipping between tau and the plant) M gamma, sharing M, is one more
-    # candidate for the shortest (cheapest).  A law without inverse dynamics (compliance,
-    # admittance around it) is built once, as it always was.
+    # M a): with torque actuation C xid + G cancel there exactly, as a compliance law's G
+    # does (_split_law); else (the allocation's clipping between tau and the plant) M
+    # gamma, sharing M, is one more candidate for the shortest (cheapest).  A law without
+    # inverse dynamics is built once that way, as it always was.
     tau, zdot, ctx = law("euler_lagrange")
     uses_id = ctx.used_inverse_dynamics
-    split = _split_law(*law("deferred")) if uses_id and allocation is None else None
+    split = _split_law(*law("deferred")) if allocation is None else None
     laws = [(tau, zdot)] + ([law("mass_matrix")[:2]] if uses_id and split is None else [])
     fd = model.functions["forward_dynamics_xi"]
     sp = ca.SX.sym("s_plant", 2 * nq)
@@ -564,11 +568,19 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         residuals = [r - f[0] for f in forms
                      for r in inverse_dynamics_forms(model, xi, xid, acc, f_ext, p)]
     else:
-        gamma, rest = split
-        m_xi = model.functions["mass_matrix_xi"](xi, p)
-        diss = model.functions["dissipative_xi"](xi, xid, f_ext, p)
-        xidds = [gamma + cholesky_solve(m_xi, rest - diss)]
-        residuals = [ca.mtimes(m_xi, acc - gamma) + diss - rest]
+        kind, gamma, rest = split
+        mf = model.functions
+        m_xi = mf["mass_matrix_xi"](xi, p)
+        diss = mf["dissipative_xi"](xi, xid, f_ext, p)
+        if kind == "inverse_dynamics":
+            xidds = [gamma + cholesky_solve(m_xi, rest - diss)]
+            residuals = [ca.mtimes(m_xi, acc - gamma) + diss - rest]
+        else:  # G cancelled: C xid remains, as the model's coriolis or the kinetic operator
+            c_qd = [mf["coriolis_xi"](xi, xid, p),
+                    mf["inertial_xi"](xi, xid, ca.SX.zeros(nq), p)]
+            xidds = [cholesky_solve(m_xi, rest - c - diss) for c in c_qd]
+            residuals = [ca.mtimes(m_xi, acc) + c_qd[0] + diss - rest,
+                         mf["inertial_xi"](xi, xid, acc, p) + diss - rest]
     # The held input u of the continuous loop is an unused scalar: CasADi's code
     # generator mishandles zero-sized inputs inside fold/mapaccum.
     empty = ca.SX.sym("u", 1)

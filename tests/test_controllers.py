@@ -108,8 +108,9 @@ def test_force_controller_needs_a_wall_on_its_component():
 
 
 def _law(model, controller, form, coordinates="regular"):
-    """The controller's tau as a Function of (q, qd, f_ext, x_ref, wall k_e, x_e, gains, w),
-    its ControlContext in ``form``; ``w`` is the deferred inverse dynamics' symbol."""
+    """The controller's tau as a Function of (q, qd, f_ext, x_ref, wall k_e, x_e, gains, w,
+    z), its ControlContext in ``form``; ``w`` is the deferred symbol (the inverse dynamics,
+    or G), ``z`` the controller's state."""
     import casadi as ca
 
     from contirobot_casadi.controllers import ControlContext
@@ -121,17 +122,25 @@ def _law(model, controller, form, coordinates="regular"):
     gains = controller.gains(nx)
     g = {k: ca.SX.sym(k, v.size) for k, v in gains.items()}
     comp = getattr(controller, "component", None)
-    ctx = ControlContext(model=model, t=ca.SX.sym("t"), q=q, qd=qd, z=ca.SX.sym("z", 0),
+    z = ca.SX.sym("z", controller.n_states)
+    ctx = ControlContext(model=model, t=ca.SX.sym("t"), q=q, qd=qd, z=z,
                          p=ca.SX(model.p), f_ext=f, x_d=x_ref, coordinates=coordinates,
                          walls=[] if comp is None else [(comp, k_e, x_e, True)],
                          inverse_dynamics_form=form)
     tau, _ = controller.law(ctx, g, x_ref)
-    calls = ctx.inverse_dynamics_calls
-    w = calls[0][0] if form == "deferred" else ca.SX.sym("w", nq)
-    fun = ca.Function("tau", [q, qd, f, x_ref, k_e, x_e, *g.values(), w], [tau])
+    if form == "deferred":
+        assert len(ctx.deferred) == 1
+        w = ctx.deferred[0][1]
+    else:
+        assert ctx.deferred == []
+        w = ca.SX.sym("w", nq)
+    fun = ca.Function("tau", [q, qd, f, x_ref, k_e, x_e, *g.values(), w, z], [tau])
 
-    def call(xi, xid, f_ext, ref, ke, xe, w_value=np.zeros(nq)):  # noqa: B008 - read only
-        return np.array(fun(xi, xid, f_ext, ref, ke, xe, *gains.values(), w_value)).ravel()
+    def call(xi, xid, f_ext, ref, ke, xe, w_value=np.zeros(nq),  # noqa: B008 - read only
+             z_value=np.zeros(controller.n_states)):  # noqa: B008
+        return np.array(fun(xi, xid, f_ext, ref, ke, xe, *gains.values(), w_value,
+                            z_value)).ravel()
+    call.deferred = [k for k, _, _ in ctx.deferred]
     return call
 
 
@@ -188,9 +197,55 @@ def test_inverse_dynamics_laws_in_every_form(controller):
                      "deferred tau = w + rest")
 
 
+def _compliance_tau(model, controller, xi, xid, f, x_ref, z):
+    """Paper eqs. 12 and 18 in xi with numpy: ``(tau, J^T F)``, ``tau = J^T F + G`` with
+    ``F = K_p (x_r - x) - K_v J xid``; for admittance ``x_r`` is the reference moved by the
+    force PID along its component, and the gains are the inner compliance's."""
+    fn, p, nx = model.functions, model.p, model.nx
+    g = controller.gains(nx)
+    ref = x_ref.copy()
+    if isinstance(controller, Admittance):
+        c = controller.component
+        e = g["force"][0] - f[c]
+        de = (e - z[1]) / g["filter_time"][0]
+        ref[c] += g["k_ap"][0] * e + g["k_ai"][0] * z[0] + g["k_ad"][0] * de
+        g = controller.inner.gains(nx)
+    x = np.array(fn["fk_xi"](xi, p)).ravel()
+    jac = np.array(fn["jacobian_xi"](xi, p))
+    jt_force = jac.T @ (g["Kp"] * (ref - x) - g["Kv"] * (jac @ xid))
+    return jt_force + np.array(fn["gravity_xi"](xi, p)).ravel(), jt_force
+
+
+@pytest.mark.parametrize("controller", [Compliance(), Admittance()],
+                         ids=["compliance", "admittance"])
+def test_compliance_laws_in_every_form(controller):
+    # tau = J^T F + G (admittance: its inner compliance law) against the paper's equations
+    # with numpy in every form; in the deferred form G is one symbol g, tau = g + J^T F.
+    # Random bent moving pressing states, and near and at the straight pose.
+    model = default_model()
+    nq, nx = model.nq, model.nx
+    forms = {k: _law(model, controller, k) for k in ("euler_lagrange", "mass_matrix",
+                                                     "deferred")}
+    assert forms["deferred"].deferred == ["gravity"]
+    rng = np.random.default_rng(12)
+    poses = [rng.uniform(-1.2, 1.2, nq) for _ in range(4)] + [np.full(nq, 1e-7), np.zeros(nq)]
+    for xi in poses:
+        xid, f = rng.normal(size=nq), rng.normal(size=nx) * 0.2
+        z = rng.normal(size=controller.n_states) * 0.1
+        x_ref = model.fk(rng.uniform(-0.5, 0.5, nq))
+        tau, rest = _compliance_tau(model, controller, xi, xid, f, x_ref, z)
+        for form in ("euler_lagrange", "mass_matrix"):
+            assert_close(forms[form](xi, xid, f, x_ref, 1e3, 0.01, z_value=z), tau, 1e-10,
+                         f"{form} tau vs numpy at xi = {xi}")
+        w = rng.normal(size=nq)
+        assert_close(forms["deferred"](xi, xid, f, x_ref, 1e3, 0.01, w, z), w + rest, 1e-10,
+                     "deferred tau = g + J^T F")
+
+
 def test_inverse_dynamics_in_the_paper_coordinates_forms_m():
     # In (theta, phi) there is no Euler-Lagrange function: M a + C qd + G of the paper's
-    # functions, whichever form is asked for; an unknown form is an error.
+    # functions, whichever form is asked for (nothing deferred); an unknown form is an
+    # error.
     import casadi as ca
 
     from contirobot_casadi.controllers import ControlContext
@@ -206,6 +261,15 @@ def test_inverse_dynamics_in_the_paper_coordinates_forms_m():
     qv, qdv, av = rng.uniform(0.2, 1.0, 4), rng.normal(size=4), rng.normal(size=4)
     expect = model.inverse_dynamics(qv, qdv, av)  # no damping on the default robot
     assert_close(np.array(fun(qv, qdv, av)).ravel(), expect, 1e-12, "paper ID")
+    # "deferred" defers nothing there: the inverse dynamics and G are the model's.
+    ctx_d = ControlContext(model=model, t=ctx.t, q=q, qd=qd, z=ctx.z, p=ctx.p,
+                           f_ext=ctx.f_ext, walls=[], x_d=ctx.x_d,
+                           inverse_dynamics_form="deferred")
+    fun_d = ca.Function("id", [q, qd, a], [ctx_d.inverse_dynamics(a), ctx_d.G])
+    tau_d, g_d = (np.array(v).ravel() for v in fun_d(qv, qdv, av))
+    assert ctx_d.deferred == []
+    assert_close(tau_d, expect, 1e-12, "paper ID, deferred form")
+    assert_close(g_d, model.gravity(qv), 1e-12, "paper G, deferred form")
     with pytest.raises(ValueError, match="inverse_dynamics_form"):
         ControlContext(model=model, t=ctx.t, q=q, qd=qd, z=ctx.z, p=ctx.p, f_ext=ctx.f_ext,
                        walls=[], x_d=ctx.x_d, inverse_dynamics_form="rnea")

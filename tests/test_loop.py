@@ -158,25 +158,137 @@ def test_computed_torque_loops_equal_their_mass_matrix_form(experiment, controll
                         lambda ctx, a: ctx.M @ a + ctx.C_qd + ctx.G)
     ref = loop_mod.build_loop(base.model, base.controller, base.environment, base.reference,
                               alloc)
+    _assert_loops_equal(new, ref, run["params"], np.random.default_rng(8))
+    if not tendons:  # C xid + G cancel: rhs and implicit lose a third of their length
+        for name in ("rhs", "implicit"):
+            assert new.functions[name].n_instructions() < \
+                0.8 * ref.functions[name].n_instructions(), name
+
+
+def _assert_loops_equal(new, ref, params, rng, rtol=1e-10):
+    """Every function of loop ``new`` equals ``ref``'s to ``rtol`` relative at random bent,
+    moving states (the controller's state too), near straight and straight, and none of
+    ``new``'s is longer."""
     prm, nq = new.param_vector(), new.model.nq
-    prm[:run["params"].size] = run["params"]
-    rng = np.random.default_rng(8)
+    prm[:params.size] = params
     poses = [rng.uniform(-0.8, 0.8, nq) for _ in range(5)] + [np.full(nq, 1e-6), np.zeros(nq)]
     for name in ("rhs", "implicit", "control", "outputs"):
         f_new, f_ref = new.functions[name], ref.functions[name]
         assert f_new.n_instructions() <= f_ref.n_instructions(), name
         for q in poses:
             s = new.initial_state(q, rng.normal(size=nq))
+            s[2 * nq:] += rng.normal(size=s.size - 2 * nq) * 1e-2
             t = rng.uniform(0.0, 6.0)
             args = {"t": t, "s": s, "u": 0.0, "P": prm, "a": rng.normal(size=nq) * 10}
             call = [args[f_new.name_in(i)] for i in range(f_new.n_in())]
             got = np.concatenate([np.array(o).ravel() for o in f_new.call(call)])
             want = np.concatenate([np.array(o).ravel() for o in f_ref.call(call)])
-            assert_close(got, want, 1e-10, f"{name} at q = {q}")
-    if not tendons:  # C xid + G cancel: rhs and implicit lose a third of their length
-        for name in ("rhs", "implicit"):
-            assert new.functions[name].n_instructions() < \
-                0.8 * ref.functions[name].n_instructions(), name
+            assert_close(got, want, rtol, f"{name} at q = {q}")
+
+
+def _no_split_loop(base, alloc, monkeypatch):
+    """``base``'s loop built without any cancellation (loop._split_law refusing), from an
+    empty loop cache; the cache is emptied again for what follows."""
+    from contirobot_casadi import loop as loop_mod
+
+    with monkeypatch.context() as mp:
+        mp.setattr(loop_mod, "_LOOPS", {})
+        mp.setattr(loop_mod, "_split_law", lambda *args: None)
+        ref = loop_mod.build_loop(base.model, base.controller, base.environment,
+                                  base.reference, alloc)
+    monkeypatch.setattr(loop_mod, "_LOOPS", {})
+    return ref
+
+
+@pytest.mark.parametrize("experiment,controller,tendons", [
+    ("A", "compliance", False), ("B", "admittance", False), ("A", "compliance", True),
+    ("B", "admittance", True)])
+def test_compliance_loops_equal_their_form_with_g(experiment, controller, tendons,
+                                                  monkeypatch):
+    # A compliance law's tau = J^T F + G (admittance: around it) meets the plant's G: with
+    # torque actuation build_loop cancels it in rhs and implicit.  Every loop function
+    # against the loop built without the cancellation (rhs the forward dynamics of the
+    # full tau, implicit M a + bias - tau), at random bent, moving states, near straight
+    # and straight; none is longer, and with torque actuation rhs and implicit are shorter.
+    # With tendon actuation nothing cancels (tau is clipped on its way to the plant).
+    from contirobot_casadi import loop as loop_mod
+    from contirobot_casadi.allocation import TensionAllocation
+
+    _, base, _, run = setup(experiment, controller)
+    alloc = TensionAllocation(f_min=0.0, f_max=3.0) if tendons else None
+    ref = _no_split_loop(base, alloc, monkeypatch)
+    new = loop_mod.build_loop(base.model, base.controller, base.environment, base.reference,
+                              alloc)
+    _assert_loops_equal(new, ref, run["params"], np.random.default_rng(9))
+    for name in ("rhs", "implicit"):
+        n_new, n_ref = new.functions[name].n_instructions(), \
+            ref.functions[name].n_instructions()
+        assert n_new == n_ref if tendons else n_new < 0.97 * n_ref, (name, n_new, n_ref)
+
+
+def _compliance_variant(name, law):
+    """A Compliance subclass (its own name: its own loop structure) whose law is
+    ``law(ctx, force) -> (tau, zdot)``, ``force`` the compliance law's task force."""
+    from contirobot_casadi.controllers import Compliance
+
+    def law_method(self, ctx, g, x_ref):
+        return law(ctx, g["Kp"] * (x_ref - ctx.x) - g["Kv"] * ctx.xdot)
+
+    return dataclasses.dataclass(frozen=True)(type(name, (Compliance,), {"law": law_method}))()
+
+
+def test_split_refuses_what_does_not_cancel_exactly(monkeypatch):
+    # _split_law accepts tau = G + rest (compliance, admittance around it) and
+    # tau = ID(gamma) + rest, and refuses laws where G is scaled, counted twice, feeds the
+    # controller state or sits inside rest, and a law using both G and the inverse
+    # dynamics.  A refused law's loop is built as before (equal to its no-split build);
+    # and a wrong cancellation (G scaled by 1.001 treated as G) is caught by the equality
+    # check the tests above use.
+    import casadi as ca
+
+    from contirobot_casadi import loop as loop_mod
+    from contirobot_casadi.controllers import ControlContext
+
+    _, base, _, run = setup("A", "compliance")
+    model = base.model
+    jt = lambda ctx, f: ca.mtimes(ctx.J.T, f)  # noqa: E731
+    laws = {
+        "Scaled": lambda ctx, f: (jt(ctx, f) + 1.001 * ctx.G, ca.SX.zeros(0)),
+        "Twice": lambda ctx, f: (jt(ctx, f) + ctx.G + ctx.G, ca.SX.zeros(0)),
+        "Inside": lambda ctx, f: (jt(ctx, f) + ctx.G + 1e-3 * ctx.G * ctx.G, ca.SX.zeros(0)),
+        "Both": lambda ctx, f: (ctx.inverse_dynamics(ctx.qd) + ctx.G, ca.SX.zeros(0)),
+    }
+    nq, nx = model.nq, model.nx
+    xi, xid, z = ca.SX.sym("xi", nq), ca.SX.sym("xid", nq), ca.SX.sym("z", 1)
+
+    def split(law, zdot_of=None):
+        ctx = ControlContext(model=model, t=ca.SX.sym("t"), q=xi, qd=xid, z=z,
+                             p=ca.SX(model.p), f_ext=ca.SX.sym("f", nx), walls=[],
+                             x_d=ca.SX.sym("x_d", nx), coordinates="regular",
+                             inverse_dynamics_form="deferred")
+        tau, zdot = law(ctx, ca.SX.sym("F", nx))
+        return loop_mod._split_law(tau, zdot if zdot_of is None else zdot_of(ctx), ctx)
+
+    ok = split(lambda ctx, f: (jt(ctx, f) + ctx.G, ca.SX.zeros(0)))
+    assert ok is not None and ok[0] == "gravity" and ok[1] is None
+    for name, law in laws.items():
+        assert split(law) is None, name
+    assert split(lambda ctx, f: (jt(ctx, f) + ctx.G, ca.SX.zeros(0)),
+                 zdot_of=lambda ctx: ctx.G[0]) is None, "G in zdot"
+
+    scaled = _compliance_variant("ScaledGravityCompliance", laws["Scaled"])
+    monkeypatch.setattr(loop_mod, "_LOOPS", {})
+    new = loop_mod.build_loop(model, scaled, base.environment, base.reference)
+    ref = _no_split_loop(new, None, monkeypatch)
+    _assert_loops_equal(new, ref, run["params"], np.random.default_rng(10))
+    # Forced through as if it were tau = G + rest, the loop is wrong, and the check sees it.
+    real = loop_mod._split_law
+    monkeypatch.setattr(loop_mod, "_split_law", lambda tau, zdot, ctx: (
+        "gravity", None, ca.substitute(tau, ctx.deferred[0][1], ca.SX.zeros(nq))))
+    wrong = loop_mod.build_loop(model, scaled, base.environment, base.reference)
+    monkeypatch.setattr(loop_mod, "_split_law", real)
+    with pytest.raises(AssertionError):
+        _assert_loops_equal(wrong, ref, run["params"], np.random.default_rng(10))
 
 
 def _planes_by_rows(s, nq):
