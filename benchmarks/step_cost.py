@@ -1,6 +1,7 @@
 """Where a compiled closed-loop step's time goes: callgrind instruction counts per step.
 
-    python benchmarks/step_cost.py [--out DIR] [--steps N] [--time] [--newton-reuse 1,2,4,8]
+    python benchmarks/step_cost.py [--out DIR] [--steps N] [--time [--rounds R]]
+                                   [--newton-reuse 1,2,4,8]
 
 For experiment B (impedance_force, dt = 5e-4 s) and A (compliance, dt = 5e-3 s) at
 their default settings (the experiments' integrator and Newton iterations), builds the library
@@ -9,7 +10,12 @@ it under callgrind for N and 2N steps from the experiment's initial state.  The
 difference of the two runs, divided by N, is the cost per step without start-up; every
 function of the library is reported with its calls per step and its inclusive
 instructions per call and per step.  Instruction counts are repeatable on a loaded
-machine; --time also prints the wall-clock median per step (9 runs of 4000 steps).
+machine.  The model library's ``forward_dynamics`` is measured the same way (callgrind,
+``codegen/examples/bench.c``), and each step's instructions are also given in
+forward-dynamics calls.  --time also prints the wall-clock median per step (9 runs of 4000
+steps) alternated, round by round (--rounds), with the median of ``forward_dynamics`` called
+from C in a loop (bench.c, 9 batches of 100000 calls), and the step in forward-dynamics
+calls: the ratio of the two, side by side in one run.
 One log sample every 20 steps in B and every 10 in A (log_dt / dt of the experiments).
 --newton-reuse K,...: each K in turn (SimOptions.newton_reuse), K > 1 through the library
 with the split step (built once) and its loop_run_reuse; "1s" is K = 1 through it.
@@ -19,6 +25,7 @@ from __future__ import annotations
 import argparse
 import collections
 import re
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -95,7 +102,38 @@ def library(model, case: str, ctrl: str, newton_iters: int | None,  # noqa: ANN0
                              with_model=True, initial_state=loop.initial_state(exp.q0))
 
 
-def _profile(exe, lib, case, ctrl, h, per_log, args, tmp, reuse):  # noqa: ANN001
+def _step_ns(exe: Path, lib: Path, h: float, per_log: int, reuse: int | None) -> float:
+    """Median wall clock of one step [ns]: 9 runs of 4000 steps (step_profile.c)."""
+    t = subprocess.run([str(exe), str(lib), "contirobot", repr(h), "4000", "9", str(per_log)]
+                       + ([] if reuse is None else [str(reuse)]),
+                       capture_output=True, text=True, check=True)
+    return float(t.stdout.split()[1])
+
+
+def _fd_ns(bench: Path, lib: Path) -> float:
+    """Median wall clock of one ``forward_dynamics`` call [ns]: 9 batches of 100000 calls
+    from C (codegen/examples/bench.c)."""
+    t = subprocess.run([str(bench), str(lib), "contirobot", "forward_dynamics", "100000"],
+                       capture_output=True, text=True, check=True)
+    return float(re.search(r" ([0-9.]+) ns/call", t.stdout).group(1))
+
+
+def _timing(exe, bench, lib, fd_lib, h, per_log, reuse, rounds):  # noqa: ANN001
+    """The step and ``forward_dynamics`` timed in turn, ``rounds`` times: medians and the
+    median of the rounds' ratios (each round's two timings minutes, not days, apart)."""
+    steps, fds = [], []
+    for _ in range(rounds):
+        steps.append(_step_ns(exe, lib, h, per_log, reuse))
+        fds.append(_fd_ns(bench, fd_lib))
+    ratio = statistics.median(s / f for s, f in zip(steps, fds))
+    print(f"wall clock, median of {rounds} rounds: step {statistics.median(steps) / 1e3:.2f} us"
+          f" (rounds {min(steps) / 1e3:.2f}-{max(steps) / 1e3:.2f}), forward_dynamics "
+          f"{statistics.median(fds) / 1e3:.2f} us ({min(fds) / 1e3:.2f}-{max(fds) / 1e3:.2f}): "
+          f"step = {ratio:.2f} forward-dynamics calls")
+
+
+def _profile(exe, lib, case, ctrl, h, per_log, args, tmp, reuse,  # noqa: ANN001
+             fd_ir=None, bench=None, fd_lib=None):  # noqa: ANN001
     """One case's table (and, with --time, its wall-clock median per step)."""
     n = args.steps - args.steps % per_log
     a = run(exe, lib, h, n, per_log, tmp, f"{case}1", reuse)
@@ -118,11 +156,12 @@ def _profile(exe, lib, case, ctrl, h, per_log, args, tmp, reuse):  # noqa: ANN00
         short = f.split(":")[-1].split(" ")[0]
         per = d_incl / d_calls if d_calls else float("nan")
         print(f"{short:44s} {d_calls:10.2f} {per:9.0f} {d_incl:9.0f}")
+    if fd_ir and rows:  # the first row is the driver (loop_run or loop_run_reuse): the step
+        step_ir = max(rows)[0]
+        print(f"step {step_ir:.0f} Ir = {step_ir / fd_ir:.2f} forward_dynamics calls "
+              f"({fd_ir:.0f} Ir each)")
     if args.time:
-        t = subprocess.run([str(exe), str(lib), "contirobot", repr(h), "4000", "9",
-                            str(per_log)] + ([] if reuse is None else [str(reuse)]),
-                           capture_output=True, text=True, check=True)
-        print(t.stdout.splitlines()[0])
+        _timing(exe, bench, lib, fd_lib, h, per_log, reuse, args.rounds)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="build folder for the libraries (default: a temporary one)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--time", action="store_true")
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="with --time: step and forward_dynamics timings, in turn (default 5)")
     ap.add_argument("--cases", default="BA")
     ap.add_argument("--newton-iters", type=int, default=None,
                     help="Newton iterations per stage (default: the experiment's)")
@@ -149,15 +190,19 @@ def main(argv: list[str] | None = None) -> int:
     exe = tmp / "step_profile"
     subprocess.run(["cc", "-O2", "-std=c99", str(HERE / "step_profile.c"), "-o", str(exe),
                     "-ldl"], check=True)
-    lib = codegen.build(embedded.library_code(model, controller="impedance_force",
-                                              experiment="B")).library
-    fd = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={tmp}/fd.out",
-                         str(HERE.parent / "codegen" / "examples" / "bench"), str(lib),
-                         "contirobot", "forward_dynamics", "9000"], capture_output=True)
-    if fd.returncode == 0:
-        _, incl, calls = callgrind_profile(tmp / "fd.out")
-        f = "contirobot_forward_dynamics"
-        print(f"forward_dynamics: {incl[f] / calls[f]:.0f} Ir per call")
+    bench = tmp / "bench"
+    subprocess.run(["cc", "-O2", "-std=c99", str(HERE.parent / "codegen/examples/bench.c"),
+                    "-o", str(bench), "-ldl"], check=True)
+    # The model library's forward dynamics (the library `contirobot build` builds).
+    fd_lib = codegen.build(embedded.library_code(model, controller="impedance_force",
+                                                 experiment="B")).library
+    subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={tmp}/fd.out",
+                    str(bench), str(fd_lib), "contirobot", "forward_dynamics", "9000"],
+                   capture_output=True, check=True)
+    _, incl, calls = callgrind_profile(tmp / "fd.out")
+    f = "contirobot_forward_dynamics"
+    fd_ir = incl[f] / calls[f]
+    print(f"forward_dynamics: {fd_ir:.0f} Ir per call")
     reuses = [None] if args.newton_reuse is None else args.newton_reuse.split(",")
     for case in args.cases:
         ctrl, h, per_log = CASES[case]
@@ -168,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
             if split not in libs:
                 libs[split] = codegen.build(library(model, case, ctrl, args.newton_iters,
                                                     args.method, split)).library
-            _profile(exe, libs[split], case, ctrl, h, per_log, args, tmp, k)
+            _profile(exe, libs[split], case, ctrl, h, per_log, args, tmp, k, fd_ir, bench,
+                     fd_lib)
     return 0
 
 
