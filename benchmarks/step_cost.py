@@ -2,6 +2,7 @@
 
     python benchmarks/step_cost.py [--out DIR] [--steps N] [--time [--rounds R]]
                                    [--newton-reuse 1,2,4,8]
+    python benchmarks/step_cost.py --sx
 
 For experiment B (impedance_force, dt = 5e-4 s) and A (compliance, dt = 5e-3 s) at
 their default settings (the experiments' integrator and Newton iterations), builds the library
@@ -17,6 +18,9 @@ steps) alternated, round by round (--rounds), with the median of ``forward_dynam
 from C in a loop (bench.c, 9 batches of 100000 calls), and the step in forward-dynamics
 calls: the ratio of the two, side by side in one run.
 One log sample every 20 steps in B and every 10 in A (log_dt / dt of the experiments).
+--sx: instead, the SX instructions (``Function.n_instructions``) of the four paper loops'
+rhs, implicit, outputs and control, and of the sdirk2_id/sdirk3_id Newton function
+(``rhs_newton_id``: the residual and W^-1), with torque and with tendon actuation.
 --newton-reuse K,...: each K in turn (SimOptions.newton_reuse), K > 1 through the library
 with the split step (built once) and its loop_run_reuse; "1s" is K = 1 through it.
 """
@@ -164,6 +168,25 @@ def _profile(exe, lib, case, ctrl, h, per_log, args, tmp, reuse,  # noqa: ANN001
         _timing(exe, bench, lib, fd_lib, h, per_log, reuse, args.rounds)
 
 
+def sx_counts() -> None:
+    """The --sx table: SX instructions of the paper loops' functions."""
+    from contirobot_casadi.experiments import PAPER_RUNS, default_model, setup
+    from contirobot_casadi.integrators import _id_newton
+
+    model = default_model()
+    names = ("rhs", "implicit", "outputs", "control")
+    print(f"{'loop':28s} " + " ".join(f"{k:>8s}" for k in names + ("newton",)))
+    for exp, ctrls in PAPER_RUNS.items():
+        for ctrl in ctrls:
+            for act in ("torque", "tendons"):
+                loop = setup(exp, ctrl, model=model, actuation=act)[1]
+                f = loop.functions
+                counts = [f[k].n_instructions() for k in names] \
+                    + [_id_newton(f["implicit"], loop.ns).n_instructions()]
+                print(f"{exp + ' ' + ctrl + ', ' + act:28s} "
+                      + " ".join(f"{c:8d}" for c in counts), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[1])
     ap.add_argument("--out", help="build folder for the libraries (default: a temporary one)")
@@ -177,7 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", default=None, help="integrator (default: the experiment's)")
     ap.add_argument("--newton-reuse", default=None,
                     help="comma-separated steps per Newton matrix (1s: 1 via the split step)")
+    ap.add_argument("--sx", action="store_true",
+                    help="only the SX instruction counts of the paper loops' functions")
     args = ap.parse_args(argv)
+    if args.sx:
+        sx_counts()
+        return 0
     import contirobot_casadi
     from contirobot_casadi import codegen, embedded
 
