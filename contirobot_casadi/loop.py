@@ -531,8 +531,8 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     # else.  rhs and implicit form M anyway (the forward dynamics' Cholesky, the residual's
     # M a): with torque actuation C xid + G cancel there exactly, as a compliance law's G
     # does (_split_law); else (the allocation's clipping between tau and the plant) M
-    # gamma, sharing M, is one more candidate for the shortest (cheapest).  A law without
-    # inverse dynamics is built once that way, as it always was.
+    # gamma, sharing M, is one more candidate for the shortest (cheapest); a law without
+    # inverse dynamics has no such candidate.
     tau, zdot, ctx = law("euler_lagrange")
     uses_id = ctx.used_inverse_dynamics
     split = _split_law(*law("deferred")) if allocation is None else None
