@@ -632,7 +632,8 @@ def gravity_vector(q: ca.SX, pv: SymbolicParams, lumped: LumpedInertia) -> ca.SX
 
 
 def euler_lagrange(xi: ca.SX, xid: ca.SX, xidd: ca.SX, pv: SymbolicParams,
-                   samples: ArcSamples, lumped: LumpedInertia) -> ca.SX:
+                   samples: ArcSamples, lumped: LumpedInertia, potential: bool = True
+                   ) -> ca.SX:
     """``M(xi) xidd + C(xi, xid) xid + G(xi)`` (2n,) [N m] without forming ``M``: the
     Euler-Lagrange operator ``d/dt dT/dxid - dT/dxi + dV/dxi`` along ``(xid, xidd)``.
 
@@ -644,36 +645,26 @@ def euler_lagrange(xi: ca.SX, xid: ca.SX, xidd: ca.SX, pv: SymbolicParams,
     inverse dynamics' O(n) form (the recursive Newton-Euler idea): `M xidd` costs about
     one ``C xid`` more, where forming ``M`` costs ``2n`` Jacobian columns per point and
     their products (BENCHMARKS.md, "the Euler-Lagrange residual").
+
+    ``potential=False``: the kinetic energy's operator alone, ``M xidd + C xid`` (no
+    ``-g``, no bending), what remains of the inverse dynamics where a law's ``G`` cancels
+    against the plant's (``loop.build_loop``); written so rather than as ``... - G``, which
+    would compute ``G`` twice to remove it.
     """
     ch = lumped.chain
-    forces = [[w * (ch.jtimes(x, xidd) + ch.jtimes(ch.jtimes(x, xid), xid) - pv.gravity)
-               for w, x in pts] for pts in lumped.section_points]
+
+    def point_force(w: ca.SX, x: ca.SX) -> ca.SX:
+        acc = ch.jtimes(x, xidd) + ch.jtimes(ch.jtimes(x, xid), xid)
+        return w * (acc - pv.gravity if potential else acc)
+
+    forces = [[point_force(w, x) for w, x in pts] for pts in lumped.section_points]
     out = generalized_forces(xi, lumped, forces)
     for w, length in lumped.tendons:
         grad = ca.jacobian(length, xi)
         out += w * grad.T * (ca.mtimes(grad, xidd) + _velocity_product(length, xi, xid))
-    return ch.finalize(out) + bending_forces(xi, pv) \
-        + rotational_forces(xi, xid, xidd, pv, samples, lumped)
-
-
-def inertial_forces(xi: ca.SX, xid: ca.SX, xidd: ca.SX, pv: SymbolicParams,
-                    samples: ArcSamples, lumped: LumpedInertia) -> ca.SX:
-    """``M(xi) xidd + C(xi, xid) xid`` (2n,) [N m] without forming ``M``: the Euler-Lagrange
-    operator of the kinetic energy alone, ``d/dt dT/dxid - dT/dxi`` along ``(xid, xidd)``.
-
-    :func:`euler_lagrange` without the potential's terms (the point forces without
-    ``-g``, no bending): what remains of the inverse dynamics where a law's ``G``
-    cancels against the plant's (``loop.build_loop``).  Written out rather than as
-    ``euler_lagrange - G``, which would compute ``G`` twice to remove it.
-    """
-    ch = lumped.chain
-    forces = [[w * (ch.jtimes(x, xidd) + ch.jtimes(ch.jtimes(x, xid), xid)) for w, x in pts]
-              for pts in lumped.section_points]
-    out = generalized_forces(xi, lumped, forces)
-    for w, length in lumped.tendons:
-        grad = ca.jacobian(length, xi)
-        out += w * grad.T * (ca.mtimes(grad, xidd) + _velocity_product(length, xi, xid))
-    return ch.finalize(out) + rotational_forces(xi, xid, xidd, pv, samples, lumped)
+    out = ch.finalize(out)
+    rotation = rotational_forces(xi, xid, xidd, pv, samples, lumped)
+    return out + bending_forces(xi, pv) + rotation if potential else out + rotation
 
 
 def kinetic_energy(q: ca.SX, qd: ca.SX, pv: SymbolicParams, samples: ArcSamples,

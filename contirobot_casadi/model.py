@@ -557,10 +557,11 @@ class _Expressions:
 
     @cached_property
     def inertial_xi(self) -> ca.SX:
-        """``M xidd + C xid`` in xi (2n,) without forming ``M`` (:func:`dynamics.inertial_forces`):
-        :attr:`euler_lagrange_xi` without gravity and elasticity ``G``."""
-        return dyn.inertial_forces(self.xi, self.xid, self.xidd, self.pv, self.samples,
-                                   self.lumped)
+        """``M xidd + C xid`` in xi (2n,) without forming ``M``: :attr:`euler_lagrange_xi`
+        without gravity and elasticity ``G`` (:func:`dynamics.euler_lagrange`,
+        ``potential=False``)."""
+        return dyn.euler_lagrange(self.xi, self.xid, self.xidd, self.pv, self.samples,
+                                  self.lumped, potential=False)
 
     @cached_property
     def inverse_dynamics_xi(self) -> ca.SX:
