@@ -124,8 +124,8 @@ class Chain:
         if not self.table.entries:
             return expr
         vals, d1, d2 = [], [], []
-        for _, sig, _, t2 in self.table.entries:
-            c = [None] + kin.even_family(t2, sig, 7)  # c[k] = c_k
+        for (_, sig, _, _), fam in zip(self.table.entries, self.table.families(7)):
+            c = [None] + fam  # c[k] = c_k
             s2 = sig * sig
             for k in (1, 2, 3):
                 vals.append(c[k])

@@ -98,14 +98,139 @@ def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
     where it is used, the series to a rounding of its own size where that is, in three
     operations where CasADi's ``if_else`` takes four and, in C, two branches (measured:
     -3 % instructions of the forward dynamics).
+
+    One ``sigma`` of :func:`even_families`, whose sine and cosine of ``u/2`` are the same
+    expressions, so that a common-subexpression pass merges them with that function's.
     """
+    return even_families(t2, (sigma,), count)[0]
+
+
+#: Longest chain of angle additions behind one derived sine/cosine (:func:`half_angle_plan`):
+#: each addition adds about 2 ulp, and the closed forms' upward recursion multiplies an
+#: error of sin(u/2) by up to ~1e5 in c_6 at u = FAMILY_THRESHOLD (its note), so chains
+#: stay short.
+MAX_ADDITION_DEPTH = 2
+#: Two arc fractions are the same angle for the additions if they differ by less than this
+#: (the Gauss-Legendre nodes are mirror pairs to the last bit or so).
+_SIGMA_MATCH = 4e-16
+
+
+def half_angle_plan(sigmas) -> list[tuple]:
+    """How to get ``sin, cos`` of ``sigma theta/2`` for every ``sigma`` from few ``sincos``.
+
+    Parameters
+    ----------
+    sigmas : iterable of float
+        Arc fractions of one section, in (0, 1].
+
+    Returns
+    -------
+    list of tuple
+        In evaluation order, ``(sigma, op, a, b, depth)``: ``op`` is ``"call"`` (a sine and a
+        cosine of ``sigma theta/2``; ``a = b = None``, depth 0) or ``"sum"`` / ``"diff"``
+        (the angle ``a + b`` / ``a - b`` of two fractions earlier in the list, by the
+        addition theorems; ``a = b`` doubles).  The section end ``sigma = 1``, wherever it
+        is asked for, comes first, so that each node ``s > 1/2`` whose mirror ``1 - s`` was
+        asked for is ``1 - (1 - s)``: no cancellation, since ``sin(s theta/2)`` is the larger
+        term.  Fractions are taken in increasing order; one is derived where an addition of
+        depth at most :data:`MAX_ADDITION_DEPTH` gives it, the shallowest first, else called.
+    """
+    want = sorted({float(s) for s in sigmas})
+    order = ([1.0] if 1.0 in want else []) + [s for s in want if s != 1.0]
+    plan: list[tuple] = []
+    depth: dict[float, int] = {}
+    for s in order:
+        best = None
+        for a, da in depth.items():
+            for b, db in depth.items():
+                d = max(da, db) + 1
+                if d > MAX_ADDITION_DEPTH or (best is not None and d >= best[-1]):
+                    continue
+                if a >= b and abs(a + b - s) < _SIGMA_MATCH:
+                    best = (s, "sum", a, b, d)
+                elif a > b and abs(a - b - s) < _SIGMA_MATCH:
+                    best = (s, "diff", a, b, d)
+        plan.append(best if best is not None else (s, "call", None, None, 0))
+        depth[s] = plan[-1][-1]
+    return plan
+
+
+def half_angle_sincos(half: ca.SX, sigmas) -> dict[float, tuple[ca.SX, ca.SX]]:
+    """``(sin, cos)`` of ``sigma half`` for every ``sigma``, by :func:`half_angle_plan`.
+
+    A called node's argument is ``sigma * half`` (``half`` itself at ``sigma = 1``), which is
+    bit for bit ``(sigma theta)/2`` when ``half = theta/2``.  The derived ones differ from
+    a direct ``sincos`` by a few ulp.
+    """
+    out: dict[float, tuple[ca.SX, ca.SX]] = {}
+    for s, op, a, b, _ in half_angle_plan(sigmas):
+        if op == "call":
+            arg = half if s == 1.0 else s * half
+            out[s] = (ca.sin(arg), ca.cos(arg))
+            continue
+        (sa, ca_), (sb, cb) = out[a], out[b]
+        if a == b:  # 1 - 2 sin^2: no cancellation while the half angle is small
+            out[s] = (2.0 * sa * ca_, 1.0 - 2.0 * sa * sa)
+        elif op == "sum":
+            out[s] = (sa * cb + ca_ * sb, ca_ * cb - sa * sb)
+        else:
+            out[s] = (sa * cb - ca_ * sb, ca_ * cb + sa * sb)
+    return out
+
+
+#: sin and cos of 1/2: the closed forms' half angle where the series is used (u = 1).
+_SIN_HALF, _COS_HALF = math.sin(0.5), math.cos(0.5)
+
+
+def even_families(t2: ca.SX, sigmas, count: int = 3) -> list[list[ca.SX]]:
+    """:func:`even_family` of one section at several arc fractions, sharing the trigonometry.
+
+    Parameters
+    ----------
+    t2 : SX
+        ``theta^2`` of the section [rad^2].
+    sigmas : sequence of float or SX
+        Arc fractions in [0, 1]; numeric ones get their ``sin, cos (u/2)`` from as few
+        ``sincos`` as :func:`half_angle_plan` finds (the disks at ``k/m`` and the mirror
+        pairs of Gauss-Legendre nodes by the addition theorems), symbolic ones a call each.
+    count : int
+        Members ``c_1 .. c_count`` per fraction.
+
+    Returns
+    -------
+    list of list of SX
+        Per fraction, ``[c_1, ..., c_count]``.
+
+    The additions run on the closed forms' own argument ``theta = sqrt(t2)`` (1 where
+    ``t2 < FAMILY_THRESHOLD^2``), every fraction at its true ``sigma theta``; where a
+    fraction's ``u`` is below the threshold its closed forms are then moved to ``u = 1``
+    by ``x + small (value at 1 - x)``, the same choice as for ``u`` itself, so that the
+    series switch, the values and the finiteness of every derivative are those of one
+    ``sincos`` per fraction.
+    """
+    theta = ca.sqrt(ca.if_else(t2 < FAMILY_THRESHOLD ** 2, 1.0, t2))
+    numeric = [float(s) for s in sigmas if isinstance(s, (int, float))]
+    trig = half_angle_sincos(0.5 * theta, numeric) if numeric else {}
+    out = []
+    for sigma in sigmas:
+        if isinstance(sigma, (int, float)):
+            sh, ch = trig[float(sigma)]
+        else:
+            sh, ch = ca.sin(0.5 * (sigma * theta)), ca.cos(0.5 * (sigma * theta))
+        out.append(_family(t2, sigma, count, theta, sh, ch))
+    return out
+
+
+def _family(t2: ca.SX, sigma, count: int, theta: ca.SX, sh: ca.SX, ch: ca.SX) -> list[ca.SX]:
+    """:func:`even_family` from ``theta`` (safe) and ``sin, cos`` of ``sigma theta / 2``."""
     u2 = sigma * sigma * t2
     small = u2 < FAMILY_THRESHOLD ** 2
-    u = sigma * ca.sqrt(ca.if_else(t2 < FAMILY_THRESHOLD ** 2, 1.0, t2))
+    u = sigma * theta
     u = u + small * (1.0 - u)
+    sh = sh + small * (_SIN_HALF - sh)  # sin, cos of u/2 at the substituted u = 1
+    ch = ch + small * (_COS_HALF - ch)
     inv_u = 1.0 / u  # one division: the others are products
     inv_uu = inv_u * inv_u
-    sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
     closed = [2.0 * sh * ch * inv_u, 2.0 * sh * sh * inv_uu]
     while len(closed) < count:
         k = len(closed) - 1  # c_{k+2} from c_k, k = 1, 2, ...
@@ -257,6 +382,21 @@ class FactorTable:
                                  t2))
         sym = self.entries[self._index[key]][2]
         return sym[0], sym[1], sym[2], 1.0 - sigma * sigma * t2 * sym[1]
+
+    def families(self, count: int) -> list[list[ca.SX]]:
+        """``[c_1 .. c_count]`` (:func:`even_family`) of every entry, in entry order.
+
+        The entries of one section share their trigonometry (:func:`even_families`).
+        """
+        by_section: dict[int, list[int]] = {}
+        for k, (i, _, _, _) in enumerate(self.entries):
+            by_section.setdefault(i, []).append(k)
+        out: list[list[ca.SX]] = [[] for _ in self.entries]
+        for ks in by_section.values():
+            t2 = self.entries[ks[0]][3]
+            for k, fam in zip(ks, even_families(t2, [self.entries[k][1] for k in ks], count)):
+                out[k] = fam
+        return out
 
 
 def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0,
