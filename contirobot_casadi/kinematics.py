@@ -21,6 +21,7 @@ an analytic function of ``xi`` (of ``theta^2``, never of ``sqrt``).
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import casadi as ca
@@ -105,11 +106,13 @@ def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
     return even_families(t2, (sigma,), count)[0]
 
 
-#: Longest chain of angle additions behind one derived sine/cosine (:func:`half_angle_plan`):
-#: each addition adds about 2 ulp, and the closed forms' upward recursion multiplies an
-#: error of sin(u/2) by up to ~1e5 in c_6 at u = FAMILY_THRESHOLD (its note), so chains
-#: stay short.
+#: Longest chain of angle additions behind one derived sine/cosine (:func:`half_angle_plan`).
 MAX_ADDITION_DEPTH = 2
+#: Largest estimated relative error of a derived sine, in units of a called one's
+#: (:func:`half_angle_plan`): the closed forms' upward recursion multiplies an error of
+#: sin(u/2) by ~1e5 in c_6 at u = FAMILY_THRESHOLD (its note), so a derived node costs
+#: up to this factor there (measured: c_6 1.6e-11 against 6e-12 relative at u = 0.3).
+MAX_ADDITION_ERROR = 3.5
 #: Two arc fractions are the same angle for the additions if they differ by less than this
 #: (the Gauss-Legendre nodes are mirror pairs to the last bit or so).
 _SIGMA_MATCH = 4e-16
@@ -126,32 +129,39 @@ def half_angle_plan(sigmas) -> list[tuple]:
     Returns
     -------
     list of tuple
-        In evaluation order, ``(sigma, op, a, b, depth)``: ``op`` is ``"call"`` (a sine and a
-        cosine of ``sigma theta/2``; ``a = b = None``, depth 0) or ``"sum"`` / ``"diff"``
-        (the angle ``a + b`` / ``a - b`` of two fractions earlier in the list, by the
-        addition theorems; ``a = b`` doubles).  The section end ``sigma = 1``, wherever it
-        is asked for, comes first, so that each node ``s > 1/2`` whose mirror ``1 - s`` was
-        asked for is ``1 - (1 - s)``: no cancellation, since ``sin(s theta/2)`` is the larger
-        term.  Fractions are taken in increasing order; one is derived where an addition of
-        depth at most :data:`MAX_ADDITION_DEPTH` gives it, the shallowest first, else called.
+        In evaluation order, ``(sigma, op, a, b, depth, err)``: ``op`` is ``"call"`` (a sine
+        and a cosine of ``sigma theta/2``; ``a = b = None``, depth 0, err 1) or ``"sum"`` /
+        ``"diff"`` (the angle ``a + b`` / ``a - b`` of two fractions earlier in the list, by
+        the addition theorems; ``a = b`` doubles).  ``err`` estimates the sine's relative
+        error in units of a called one's: the operands' errors, scaled by
+        ``(a + b) / sigma`` (a difference cancels, a sum does not, as the sines of angles
+        up to ``pi/2`` add), plus one for the products' rounding.
+
+    The section end ``sigma = 1`` comes first (wherever it is asked for), then the others
+    in increasing order, so that a node ``s > 1/2`` whose mirror ``1 - s`` was asked for
+    can be ``1 - (1 - s)``, the smaller angle subtracted.  A fraction is derived where an
+    addition of depth at most :data:`MAX_ADDITION_DEPTH` and error at most
+    :data:`MAX_ADDITION_ERROR` gives it (the most accurate one), else called.
     """
     want = sorted({float(s) for s in sigmas})
     order = ([1.0] if 1.0 in want else []) + [s for s in want if s != 1.0]
     plan: list[tuple] = []
-    depth: dict[float, int] = {}
+    known: dict[float, tuple[int, float]] = {}  # sigma -> (depth, err)
     for s in order:
-        best = None
-        for a, da in depth.items():
-            for b, db in depth.items():
-                d = max(da, db) + 1
-                if d > MAX_ADDITION_DEPTH or (best is not None and d >= best[-1]):
-                    continue
-                if a >= b and abs(a + b - s) < _SIGMA_MATCH:
-                    best = (s, "sum", a, b, d)
-                elif a > b and abs(a - b - s) < _SIGMA_MATCH:
-                    best = (s, "diff", a, b, d)
-        plan.append(best if best is not None else (s, "call", None, None, 0))
-        depth[s] = plan[-1][-1]
+        best = (s, "call", None, None, 0, 1.0)
+        for (a, (da, ea)), (b, (db, eb)) in itertools.product(known.items(), repeat=2):
+            if abs(a + b - s) < _SIGMA_MATCH and a >= b:
+                op = "sum"
+            elif abs(a - b - s) < _SIGMA_MATCH and a > b:
+                op = "diff"
+            else:
+                continue
+            depth, err = max(da, db) + 1, (a * ea + b * eb) / s + 1.0
+            if depth <= MAX_ADDITION_DEPTH and err <= MAX_ADDITION_ERROR \
+                    and (best[1] == "call" or err < best[-1]):
+                best = (s, op, a, b, depth, err)
+        plan.append(best)
+        known[s] = (best[4], best[5])
     return plan
 
 
@@ -163,7 +173,7 @@ def half_angle_sincos(half: ca.SX, sigmas) -> dict[float, tuple[ca.SX, ca.SX]]:
     a direct ``sincos`` by a few ulp.
     """
     out: dict[float, tuple[ca.SX, ca.SX]] = {}
-    for s, op, a, b, _ in half_angle_plan(sigmas):
+    for s, op, a, b, _, _ in half_angle_plan(sigmas):
         if op == "call":
             arg = half if s == 1.0 else s * half
             out[s] = (ca.sin(arg), ca.cos(arg))

@@ -314,3 +314,146 @@ def test_even_family_values_against_high_precision(sigma):
                                 / mpmath.factorial(2 * int(j) + k), [0, mpmath.inf])
             rel = 1e-13 if small or k <= 4 else 1e-11
             assert abs(c[k - 1] - float(exact)) <= rel * abs(float(exact)), (theta, k)
+
+
+# ------------------------------------------- shared trigonometry of a section's arc fractions
+def _samplings():
+    """Arc fractions of one section (with its end) for a few samplings: (n_quad, disks)."""
+    from contirobot_casadi.dynamics import ArcSamples
+
+    out = {}
+    for n_quad, disks in [(6, 5), (3, 4), (8, 10), (2, 0), (5, 3)]:
+        s = ArcSamples.build((disks,), n_quad)
+        out[(n_quad, disks)] = sorted({*map(float, s.quad_s[0]), *map(float, s.disk_s[0]), 1.0})
+    return out
+
+
+def test_half_angle_plan_relations():
+    # Every fraction is planned once, each derived one is a sum or difference of two
+    # fractions planned before it (to the bit, up to the nodes' own rounding), and
+    # the default sampling (six Gauss nodes, five disks) needs 5 sincos, not 11: the end,
+    # the first disk and the three Gauss nodes below 1/2.
+    from contirobot_casadi.kinematics import MAX_ADDITION_DEPTH, half_angle_plan
+
+    for key, sigmas in _samplings().items():
+        plan = half_angle_plan(sigmas)
+        assert sorted(r[0] for r in plan) == sigmas, key
+        seen = set()
+        for s, op, a, b, depth, _ in plan:
+            if op != "call":
+                assert a in seen and b in seen and depth <= MAX_ADDITION_DEPTH, (key, s)
+                assert abs((a + b if op == "sum" else a - b) - s) < 1e-15, (key, s)
+            seen.add(s)
+    calls = [r[0] for r in half_angle_plan(_samplings()[(6, 5)]) if r[1] == "call"]
+    assert len(calls) == 5 and 1.0 in calls and 0.2 in calls
+    assert all(s < 0.5 for s in calls if s not in (1.0, 0.2))
+
+
+@pytest.mark.parametrize("key", [(6, 5), (8, 10), (5, 3)])
+def test_even_families_against_high_precision(key):
+    # The families of all of a section's fractions at once (sines and cosines by angle
+    # addition) against the defining series in 40-digit arithmetic, and their first and
+    # second derivatives in t2 = theta^2 (automatic differentiation, which the Newton
+    # matrices of the integrators take) against the identity
+    # dc_k/d(u^2) = (k c_{k+2} - c_{k+1})/2 in the same arithmetic.  theta: 0, the
+    # section's switch, each fraction's own switch, large bends.  Below a fraction's
+    # switch everything is the series, exact to rounding; above it the addition's few ulp
+    # are multiplied by the closed forms' recursion (FAMILY_THRESHOLD's note), at most
+    # ~2.5 times a direct sincos's error (measured: c_6 2.7e-11 against 1.3e-11).
+    mpmath = pytest.importorskip("mpmath")
+    import casadi as ca
+
+    from contirobot_casadi.kinematics import FAMILY_THRESHOLD, even_families
+
+    mpmath.mp.dps = 40
+    sigmas = _samplings()[key]
+    t2 = ca.SX.sym("t2")
+    fams = even_families(t2, sigmas, 7)
+    low = ca.vertcat(*[ca.vertcat(*f[:3]) for f in fams])
+    d1 = ca.jacobian(low, t2)
+    fn = ca.Function("f", [t2], [ca.vertcat(*[ca.vertcat(*f) for f in fams]), d1,
+                                 ca.jacobian(d1, t2)])
+
+    def exact(u, k):  # c_k(u), its series to far below double precision
+        return sum((-1) ** j * u ** (2 * j) / mpmath.factorial(2 * j + k) for j in range(60))
+
+    thr = FAMILY_THRESHOLD
+    # relative bounds above a fraction's switch: c_1 .. c_6, d/dt2 and d^2/dt2^2 of c_1 .. c_3
+    above = [2e-15, 3e-15, 2e-13, 3e-13, 2e-11, 6e-11]
+    above_d1, above_d2 = [2e-13, 5e-13, 5e-11], [2e-10, 2e-10, 3e-8]
+    for g, sig in enumerate(sigmas):
+        for theta in sorted({0.0, 1e-8, 0.1, 0.999 * thr, 1.001 * thr,
+                             min(0.999 * thr / sig, 6.0), min(1.001 * thr / sig, 6.2),
+                             1.0, 2.0, math.pi, 6.2}):
+            c, dc, ddc = (np.array(v).ravel() for v in fn(theta * theta))
+            assert np.all(np.isfinite(c)) and np.all(np.isfinite(dc)) and np.all(np.isfinite(ddc))
+            u = mpmath.mpf(sig) * mpmath.mpf(theta)
+            ex = [None] + [exact(u, k) for k in range(1, 12)]
+            small = sig * theta < thr
+            s2 = mpmath.mpf(sig) ** 2
+            for k in range(1, 8 if small else 7):
+                rel = 2e-15 if small else above[k - 1]
+                assert abs(c[7 * g + k - 1] - float(ex[k])) <= rel * abs(float(ex[k])), \
+                    (sig, theta, k)
+            for k in (1, 2, 3):
+                e1 = float(s2 * (k * ex[k + 2] - ex[k + 1]) / 2)
+                e2 = float(s2 ** 2 * (k * (k + 2) * ex[k + 4] - (2 * k + 1) * ex[k + 3]
+                                      + ex[k + 2]) / 4)
+                r1, r2 = (2e-15, 2e-15) if small else (above_d1[k - 1], above_d2[k - 1])
+                assert abs(dc[3 * g + k - 1] - e1) <= r1 * abs(e1), (sig, theta, k)
+                assert abs(ddc[3 * g + k - 1] - e2) <= r2 * abs(e2), (sig, theta, k)
+    # straight: exactly the series' values 1/k!
+    c0 = np.array(fn(0.0)[0]).ravel()
+    assert list(c0[:3]) == [1.0, 0.5, 1 / 6]
+
+
+def test_shared_trigonometry_changes_dynamics_at_rounding_level(monkeypatch):
+    # The dynamics with the shared sines and cosines against the same dynamics with one
+    # sincos per fraction (no additions allowed): mass matrix, forward dynamics and its
+    # Jacobian (the integrators' Newton matrix) agree to the level a 1-ulp change of the
+    # state moves them (measured ~2e-14 of the largest entry), at straight sections,
+    # at the switches and at large bends.
+    import casadi as ca
+
+    from contirobot_casadi import kinematics as kin
+    from contirobot_casadi.kinematics import FAMILY_THRESHOLD as thr
+
+    def functions():
+        m = build_model(RobotParams())
+        fd = m.functions["forward_dynamics_xi"]
+        xi, xid = ca.SX.sym("xi", 4), ca.SX.sym("xid", 4)
+        tau, fe = ca.SX.sym("tau", 4), ca.SX.sym("f", 6)
+        out = fd(xi, xid, tau, fe, m.p)
+        return ca.Function("F", [xi, xid, tau, fe], [
+            m.functions["mass_matrix_xi"](xi, m.p), out,
+            ca.jacobian(out, ca.vertcat(xi, xid))])
+
+    shared = functions()
+    monkeypatch.setattr(kin, "MAX_ADDITION_DEPTH", 0)
+    direct = functions()
+    assert kin.half_angle_plan([0.2, 0.4, 1.0])[1][1] == "call"  # the patch took
+    rng = np.random.default_rng(7)
+    for t1, t2 in itertools.product([0.0, 1e-7, thr, 0.3 / 0.8 * 1.001, 0.76, math.pi],
+                                    [0.0, 0.5, 1.6, 3.0]):
+        a1, a2 = rng.uniform(-math.pi, math.pi, 2)
+        args = (np.array([t1 * math.cos(a1), t1 * math.sin(a1), t2 * math.cos(a2),
+                          t2 * math.sin(a2)]), rng.normal(size=4), rng.normal(size=4) * 1e-3,
+                rng.normal(size=6) * 0.1)
+        for name, got, ref in zip(("M", "xidd", "d xidd / d(xi, xid)"), shared(*args),
+                                  direct(*args)):
+            got, ref = np.array(got), np.array(ref)
+            assert np.all(np.isfinite(got)), name
+            assert_close(got, ref, 1e-13, name)
+
+
+def test_trig_calls_in_generated_dynamics(model2, tmp_path, monkeypatch):
+    # The generated C of the forward dynamics calls sin and cos 14 times each: 5 per
+    # section for the 11 arc fractions (half_angle_plan) and 4 of the tendons' angles,
+    # which are parameters.  One sincos per fraction was 26; a regression shows here.
+    import re
+
+    monkeypatch.chdir(tmp_path)  # generate writes into the working folder
+    model2.functions["forward_dynamics_xi"].generate("fd_trig.c")
+    src = (tmp_path / "fd_trig.c").read_text()
+    assert len(re.findall(r"\bsin\(", src)) == 14
+    assert len(re.findall(r"\bcos\(", src)) == 14
