@@ -236,9 +236,11 @@ def _family(t2: ca.SX, sigma, count: int, theta: ca.SX, sh: ca.SX, ch: ca.SX) ->
     u2 = sigma * sigma * t2
     small = u2 < FAMILY_THRESHOLD ** 2
     u = sigma * theta
-    u = u + small * (1.0 - u)
-    sh = sh + small * (_SIN_HALF - sh)  # sin, cos of u/2 at the substituted u = 1
-    ch = ch + small * (_COS_HALF - ch)
+    if not (isinstance(sigma, (int, float)) and sigma == 1.0):
+        # (at sigma = 1, small is theta's own switch: u is 1 already)
+        u = u + small * (1.0 - u)
+        sh = sh + small * (_SIN_HALF - sh)  # sin, cos of u/2 at the substituted u = 1
+        ch = ch + small * (_COS_HALF - ch)
     inv_u = 1.0 / u  # one division: the others are products
     inv_uu = inv_u * inv_u
     closed = [2.0 * sh * ch * inv_u, 2.0 * sh * sh * inv_uu]
