@@ -111,7 +111,8 @@ MAX_ADDITION_DEPTH = 2
 #: Largest estimated relative error of a derived sine, in units of a called one's
 #: (:func:`half_angle_plan`): the closed forms' upward recursion multiplies an error of
 #: sin(u/2) by ~1e5 in c_6 at u = FAMILY_THRESHOLD (its note), so a derived node costs
-#: up to this factor there (measured: c_6 1.6e-11 against 6e-12 relative at u = 0.3).
+#: about this factor there (measured over u in [0.3, 1.2] at the default samples: c_6 at
+#: most 2.7e-11 relative, against 1.3e-11 with one sincos per fraction).
 MAX_ADDITION_ERROR = 3.5
 #: Two arc fractions are the same angle for the additions if they differ by less than this
 #: (the Gauss-Legendre nodes are mirror pairs to the last bit or so).
