@@ -21,6 +21,7 @@ an analytic function of ``xi`` (of ``theta^2``, never of ``sqrt``).
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import casadi as ca
@@ -98,14 +99,151 @@ def even_family(t2: ca.SX, sigma: float = 1.0, count: int = 3) -> list[ca.SX]:
     where it is used, the series to a rounding of its own size where that is, in three
     operations where CasADi's ``if_else`` takes four and, in C, two branches (measured:
     -3 % instructions of the forward dynamics).
+
+    One ``sigma`` of :func:`even_families`, whose sine and cosine of ``u/2`` are the same
+    expressions, so that a common-subexpression pass merges them with that function's.
     """
+    return even_families(t2, (sigma,), count)[0]
+
+
+#: Longest chain of angle additions behind one derived sine/cosine (:func:`half_angle_plan`).
+MAX_ADDITION_DEPTH = 2
+#: Largest estimated relative error of a derived sine, in units of a called one's
+#: (:func:`half_angle_plan`): the closed forms' upward recursion multiplies an error of
+#: sin(u/2) by ~1e5 in c_6 at u = FAMILY_THRESHOLD (its note), so a derived node costs
+#: about this factor there (measured over u in [0.3, 1.2] at the default samples: c_6 at
+#: most 2.7e-11 relative, against 1.3e-11 with one sincos per fraction).
+MAX_ADDITION_ERROR = 3.5
+#: Two arc fractions are the same angle for the additions if they differ by less than this
+#: (the Gauss-Legendre nodes are mirror pairs to the last bit or so).
+_SIGMA_MATCH = 4e-16
+
+
+def half_angle_plan(sigmas) -> list[tuple]:
+    """How to get ``sin, cos`` of ``sigma theta/2`` for every ``sigma`` from few ``sincos``.
+
+    Parameters
+    ----------
+    sigmas : iterable of float
+        Arc fractions of one section, in (0, 1].
+
+    Returns
+    -------
+    list of tuple
+        In evaluation order, ``(sigma, op, a, b, depth, err)``: ``op`` is ``"call"`` (a sine
+        and a cosine of ``sigma theta/2``; ``a = b = None``, depth 0, err 1) or ``"sum"`` /
+        ``"diff"`` (the angle ``a + b`` / ``a - b`` of two fractions earlier in the list, by
+        the addition theorems; ``a = b`` doubles).  ``err`` estimates the sine's relative
+        error in units of a called one's: the operands' errors, scaled by
+        ``(a + b) / sigma`` (a difference cancels, a sum does not, as the sines of angles
+        up to ``pi/2`` add), plus one for the products' rounding.
+
+    The section end ``sigma = 1`` comes first (wherever it is asked for), then the others
+    in increasing order, so that a node ``s > 1/2`` whose mirror ``1 - s`` was asked for
+    can be ``1 - (1 - s)``, the smaller angle subtracted.  A fraction is derived where an
+    addition of depth at most :data:`MAX_ADDITION_DEPTH` and error at most
+    :data:`MAX_ADDITION_ERROR` gives it (the most accurate one), else called.
+    """
+    want = sorted({float(s) for s in sigmas})
+    order = ([1.0] if 1.0 in want else []) + [s for s in want if s != 1.0]
+    plan: list[tuple] = []
+    known: dict[float, tuple[int, float]] = {}  # sigma -> (depth, err)
+    for s in order:
+        best = (s, "call", None, None, 0, 1.0)
+        for (a, (da, ea)), (b, (db, eb)) in itertools.product(known.items(), repeat=2):
+            if abs(a + b - s) < _SIGMA_MATCH and a >= b:
+                op = "sum"
+            elif abs(a - b - s) < _SIGMA_MATCH and a > b:
+                op = "diff"
+            else:
+                continue
+            depth, err = max(da, db) + 1, (a * ea + b * eb) / s + 1.0
+            if depth <= MAX_ADDITION_DEPTH and err <= MAX_ADDITION_ERROR \
+                    and (best[1] == "call" or err < best[-1]):
+                best = (s, op, a, b, depth, err)
+        plan.append(best)
+        known[s] = (best[4], best[5])
+    return plan
+
+
+def half_angle_sincos(half: ca.SX, sigmas) -> dict[float, tuple[ca.SX, ca.SX]]:
+    """``(sin, cos)`` of ``sigma half`` for every ``sigma``, by :func:`half_angle_plan`.
+
+    A called node's argument is ``sigma * half`` (``half`` itself at ``sigma = 1``), which is
+    bit for bit ``(sigma theta)/2`` when ``half = theta/2``.  The derived ones differ from
+    a direct ``sincos`` by a few ulp.
+    """
+    out: dict[float, tuple[ca.SX, ca.SX]] = {}
+    for s, op, a, b, _, _ in half_angle_plan(sigmas):
+        if op == "call":
+            arg = half if s == 1.0 else s * half
+            out[s] = (ca.sin(arg), ca.cos(arg))
+            continue
+        (sa, ca_), (sb, cb) = out[a], out[b]
+        if a == b:  # 1 - 2 sin^2: no cancellation while the half angle is small
+            out[s] = (2.0 * sa * ca_, 1.0 - 2.0 * sa * sa)
+        elif op == "sum":
+            out[s] = (sa * cb + ca_ * sb, ca_ * cb - sa * sb)
+        else:
+            out[s] = (sa * cb - ca_ * sb, ca_ * cb + sa * sb)
+    return out
+
+
+#: sin and cos of 1/2: the closed forms' half angle where the series is used (u = 1).
+_SIN_HALF, _COS_HALF = math.sin(0.5), math.cos(0.5)
+
+
+def even_families(t2: ca.SX, sigmas, count: int = 3) -> list[list[ca.SX]]:
+    """:func:`even_family` of one section at several arc fractions, sharing the trigonometry.
+
+    Parameters
+    ----------
+    t2 : SX
+        ``theta^2`` of the section [rad^2].
+    sigmas : sequence of float or SX
+        Arc fractions in [0, 1]; numeric ones get their ``sin, cos (u/2)`` from as few
+        ``sincos`` as :func:`half_angle_plan` finds (the disks at ``k/m`` and the mirror
+        pairs of Gauss-Legendre nodes by the addition theorems), symbolic ones a call each.
+    count : int
+        Members ``c_1 .. c_count`` per fraction.
+
+    Returns
+    -------
+    list of list of SX
+        Per fraction, ``[c_1, ..., c_count]``.
+
+    The additions run on the closed forms' own argument ``theta = sqrt(t2)`` (1 where
+    ``t2 < FAMILY_THRESHOLD^2``), every fraction at its true ``sigma theta``; where a
+    fraction's ``u`` is below the threshold its closed forms are then moved to ``u = 1``
+    by ``x + small (value at 1 - x)``, the same choice as for ``u`` itself, so that the
+    series switch, the values and the finiteness of every derivative are those of one
+    ``sincos`` per fraction.
+    """
+    theta = ca.sqrt(ca.if_else(t2 < FAMILY_THRESHOLD ** 2, 1.0, t2))
+    numeric = [float(s) for s in sigmas if isinstance(s, (int, float))]
+    trig = half_angle_sincos(0.5 * theta, numeric) if numeric else {}
+    out = []
+    for sigma in sigmas:
+        if isinstance(sigma, (int, float)):
+            sh, ch = trig[float(sigma)]
+        else:
+            sh, ch = ca.sin(0.5 * (sigma * theta)), ca.cos(0.5 * (sigma * theta))
+        out.append(_family(t2, sigma, count, theta, sh, ch))
+    return out
+
+
+def _family(t2: ca.SX, sigma, count: int, theta: ca.SX, sh: ca.SX, ch: ca.SX) -> list[ca.SX]:
+    """:func:`even_family` from ``theta`` (safe) and ``sin, cos`` of ``sigma theta / 2``."""
     u2 = sigma * sigma * t2
     small = u2 < FAMILY_THRESHOLD ** 2
-    u = sigma * ca.sqrt(ca.if_else(t2 < FAMILY_THRESHOLD ** 2, 1.0, t2))
-    u = u + small * (1.0 - u)
+    u = sigma * theta
+    if not (isinstance(sigma, (int, float)) and sigma == 1.0):
+        # (at sigma = 1, small is theta's own switch: u is 1 already)
+        u = u + small * (1.0 - u)
+        sh = sh + small * (_SIN_HALF - sh)  # sin, cos of u/2 at the substituted u = 1
+        ch = ch + small * (_COS_HALF - ch)
     inv_u = 1.0 / u  # one division: the others are products
     inv_uu = inv_u * inv_u
-    sh, ch = ca.sin(0.5 * u), ca.cos(0.5 * u)
     closed = [2.0 * sh * ch * inv_u, 2.0 * sh * sh * inv_uu]
     while len(closed) < count:
         k = len(closed) - 1  # c_{k+2} from c_k, k = 1, 2, ...
@@ -257,6 +395,21 @@ class FactorTable:
                                  t2))
         sym = self.entries[self._index[key]][2]
         return sym[0], sym[1], sym[2], 1.0 - sigma * sigma * t2 * sym[1]
+
+    def families(self, count: int) -> list[list[ca.SX]]:
+        """``[c_1 .. c_count]`` (:func:`even_family`) of every entry, in entry order.
+
+        The entries of one section share their trigonometry (:func:`even_families`).
+        """
+        by_section: dict[int, list[int]] = {}
+        for k, (i, _, _, _) in enumerate(self.entries):
+            by_section.setdefault(i, []).append(k)
+        out: list[list[ca.SX]] = [[] for _ in self.entries]
+        for ks in by_section.values():
+            t2 = self.entries[ks[0]][3]
+            for k, fam in zip(ks, even_families(t2, [self.entries[k][1] for k in ks], count)):
+                out[k] = fam
+        return out
 
 
 def xi_section_transform(xi_i: ca.SX, length: ca.SX, sigma: ca.SX | float = 1.0,
