@@ -134,8 +134,10 @@ def _sizes(model) -> tuple[int, int, int]:  # noqa: ANN001 - Model
 def _residual_terms(model) -> ca.Function:  # noqa: ANN001 - Model
     """``(xi, f_tendon, F_tip, M_tip, p) -> (residual, scale, tip, l)`` as one SX Function.
 
-    ``scale`` is the largest entry of any of the four generalised forces, the
-    yardstick of :data:`RESIDUAL_TOLERANCE`.  Each term is one reverse sweep (a
+    ``scale`` is the largest entry of any of the generalised forces — bending, gravity,
+    tendons, tip force, tip moment — the yardstick of :data:`RESIDUAL_TOLERANCE`.  Bending
+    and gravity are separate terms: under gravity alone they balance each other, and a
+    yardstick of their sum would be the residual itself.  Each term is one reverse sweep (a
     gradient of a scalar) rather than a Jacobian: ``(dL/dxi)^T f = d(f.L)/dxi``,
     ``J^T F = d(F.x_tip)/dxi`` and, for the moment, ``J_w^T M = d/dxi of
     -tr([M]x R(xi) Rbar^T) / 2`` at ``Rbar = R`` held fixed (for a skew
@@ -149,6 +151,8 @@ def _residual_terms(model) -> ca.Function:  # noqa: ANN001 - Model
     moment = ca.SX.sym("M_tip", 3)
     p = ca.SX.sym("p", n_p)
     v = model.functions["potential_energy_xi"](xi, p)
+    # p ends with gravity (parameters.param_names): V without it is the bending energy.
+    v_bend = model.functions["potential_energy_xi"](xi, ca.vertcat(p[:-3], ca.SX.zeros(3)))
     lengths = model.functions["tendon_lengths_xi"](xi, p)
     tip = model.functions["fk_xi"](xi, p)[nq // 2 * 3 - 3:]
     rot = tip_rotation_xi(xi)
@@ -156,9 +160,10 @@ def _residual_terms(model) -> ca.Function:  # noqa: ANN001 - Model
     m_cross = ca.skew(moment)
     work_moment = -0.5 * ca.trace(ca.mtimes([m_cross, rot, rot_bar.T]))
     moment_term = ca.substitute(ca.gradient(work_moment, xi), ca.vec(rot_bar), ca.vec(rot))
-    terms = [ca.gradient(v, xi), ca.gradient(ca.dot(f, lengths), xi),
+    terms = [ca.gradient(v_bend, xi), ca.gradient(v - v_bend, xi),
+             ca.gradient(ca.dot(f, lengths), xi),
              -ca.gradient(ca.dot(force, tip), xi), -moment_term]
-    residual = terms[0] + terms[1] + terms[2] + terms[3]
+    residual = terms[0] + terms[1] + terms[2] + terms[3] + terms[4]
     scale = ca.mmax(ca.vertcat(*[ca.fabs(t) for t in terms]))
     return ca.Function("statics_terms", [xi, f, force, moment, p],
                        [residual, scale, tip, lengths],

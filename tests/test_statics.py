@@ -185,6 +185,25 @@ def test_a_tip_force_that_carries_the_weight_leaves_it_straight():
     assert sol.tip[1] > 0  # it sags along gravity
 
 
+@pytest.mark.parametrize("disk_mass", np.linspace(0.048, 0.053, 8))
+def test_sagging_under_gravity_alone_converges(disk_mass):
+    """Under gravity alone, bending and weight balance: the sum of their generalised forces
+    cannot be its own yardstick (it would accept only an exactly zero residual, which
+    rounding gives or not depending on the disk's mass).  The equilibrium is checked with
+    the dynamics' ``G`` (bending and gravity from the dynamics code, not the statics')."""
+    sec = SectionParams.with_backbone(
+        BackboneParams.round(1.4e-3, count=1, youngs_modulus=54e9, density=1e-9),
+        length=0.2, n_disks=1, pitch_radius=0.01, disk_mass=float(disk_mass),
+        disk_inertia=0.0)
+    rb = RobotParams(sections=(sec,), gravity=(0.0, 9.81, 0.0), tendons=())
+    model = build_model(rb)
+    sol = solve_statics(model, [])
+    weight_moment = disk_mass * 9.81 * sec.length  # the weight's moment scale [N m]
+    g_q = np.array(model.functions["gravity"](sol.q, model.p)).ravel()
+    assert np.max(np.abs(g_q)) <= 1e-9 * weight_moment
+    assert sol.tip[1] > 0
+
+
 def test_solution_reports_tip_lengths_and_residual(one_arc_tendon):
     model, alpha = one_arc_tendon
     sol = solve_statics(model, [2.0])
