@@ -282,6 +282,21 @@ def _compiler_id(cc: str) -> str:
         return cc
 
 
+def toolchain(cflags: Sequence[str] | None = None) -> tuple[str, tuple[str, ...], str]:
+    """``(compiler, flags, compiler identity)`` that :func:`build` uses with ``cflags``.
+
+    The identity (the first line of ``cc --version``) and the flags are what a build's key
+    holds besides the sources: a caller that indexes builds keys them the same way.
+
+    Raises
+    ------
+    CompilerNotFound
+        If no C compiler is available.
+    """
+    cc = find_compiler()
+    return cc, default_cflags(cc) if cflags is None else tuple(cflags), _compiler_id(cc)
+
+
 class BuildFolderError(RuntimeError):
     """A build folder that cannot be used: not writable without a valid build, or unsafe."""
 
@@ -556,10 +571,9 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
         file is a symbolic link.
     """
     t0 = time.perf_counter()
-    cc = find_compiler()
-    cflags = default_cflags(cc) if cflags is None else tuple(cflags)
+    cc, cflags, cc_id = toolchain(cflags)
     h = hashlib.sha256()
-    for part in (code.digest, _compiler_id(cc), " ".join(cflags)):
+    for part in (code.digest, cc_id, " ".join(cflags)):
         h.update(part.encode())
         h.update(b"\0")
     key = h.hexdigest()
@@ -624,7 +638,7 @@ def build(code: GeneratedCode, out_dir: str | os.PathLike | None = None, *,
             os.replace(tmp_lib, lib)
         _link_versioned(lib, sha)
         manifest = {"key": key, "sha256": sha, "name": code.name,
-                    "casadi": ca.__version__, "compiler": _compiler_id(cc),
+                    "casadi": ca.__version__, "compiler": cc_id,
                     "cflags": list(cflags), "functions": dict(code.signatures)}
         _atomic_write(out / "manifest.json", json.dumps(manifest, indent=1))
     finally:
