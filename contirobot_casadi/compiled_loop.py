@@ -6,15 +6,22 @@
 :class:`CompiledLoop` holds the chunk function :func:`~contirobot_casadi.simulation.simulate`
 calls.  Without a compiler (or with ``compiled=False``) the same chunk runs on
 CasADi's virtual machine.
+
+A process that finds its library in the cache does not generate C again: a small index
+entry per library key (:func:`index_key`) names the build folder, checked against that
+folder's manifest before it is loaded; anything else (no entry, a damaged or rebuilt
+folder) generates and builds as the first process did, then writes the entry.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import sys
 import threading
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -201,6 +208,102 @@ def library_key(loop: ClosedLoop, options: SimOptions) -> tuple:
             options.control_rate is not None, options.split)
 
 
+#: Folder of the library index, beside the builds it names (the cache folder, or an
+#: explicit build folder): one ``<index_key>.json`` per library.
+INDEX_DIR = "loop_index"
+#: Layout of an index entry; an entry of another version is a miss.
+_INDEX_VERSION = 1
+
+
+@functools.lru_cache(maxsize=None)
+def package_source_digest() -> str:
+    """SHA-256 of this package's own sources: every ``.py`` and ``runtime/*.c``/``*.h``.
+
+    The generated C is a function of this code (loop, integrators, drivers, embedded);
+    in the index key, an edited or upgraded package misses and generates again.
+    Computed once per process (a few milliseconds).
+    """
+    root = Path(__file__).resolve().parent
+    files = [*root.rglob("*.py"), *(root / "runtime").glob("*.c"),
+             *(root / "runtime").glob("*.h")]
+    h = hashlib.sha256()
+    for f in sorted(f for f in files if f.is_file()):
+        data = f.read_bytes()
+        h.update(f"{f.relative_to(root).as_posix()}\0{len(data)}\0".encode())
+        h.update(data)
+    return h.hexdigest()
+
+
+def index_key(loop: ClosedLoop, options: SimOptions, explicit: bool = False) -> str:
+    """The key of a loop library's index entry: everything its build depends on.
+
+    :func:`library_key` (structure, model fingerprint, integrator), the library name,
+    this package's sources (:func:`package_source_digest`), CasADi's version and the
+    compiler and flags :func:`codegen.build` would use (:func:`codegen.toolchain`);
+    ``explicit``: the entry of a build folder given by the caller, not the cache's.
+
+    Raises
+    ------
+    codegen.CompilerNotFound
+        If no C compiler is available (nothing can be built or indexed).
+    """
+    _, cflags, cc_id = codegen.toolchain()
+    parts = (_INDEX_VERSION, library_key(loop, options), LIBRARY_NAME,
+             package_source_digest(), ca.__version__, cc_id, cflags, explicit)
+    return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+
+def _index_file(base: Path, key: str) -> Path:
+    return base / INDEX_DIR / f"{key}.json"
+
+
+def _indexed_build(base: Path, key: str, build_dir: Path | None) -> codegen.BuildResult | None:
+    """The build the index entry ``key`` in ``base`` names, if it is provably still there.
+
+    The entry holds the build folder (in the cache: its name; an explicit build folder is
+    ``base`` itself), the build's key (:func:`codegen.build`: the sources' digest, the
+    compiler and flags) and the library's SHA-256.  A hit needs the folder's manifest to
+    hold that key and SHA-256 and the library to match it (:func:`_looks_built`): a folder
+    rebuilt since, for another loop or compiler, or a damaged one, is a miss.  Any
+    unreadable or malformed entry or manifest is a miss too (None).
+    """
+    t0 = time.perf_counter()
+    try:
+        entry = json.loads(_index_file(base, key).read_text())
+        if entry.get("version") != _INDEX_VERSION or entry.get("key") != key:
+            return None
+        build_key, sha, folder = entry["build_key"], entry["sha256"], entry["folder"]
+        if build_dir is not None:
+            out = build_dir
+        elif isinstance(folder, str) and codegen._BUILD_DIR_RE.fullmatch(folder):
+            out = base / folder  # a plain folder name: nothing outside the cache
+        else:
+            return None
+        manifest = json.loads((out / "manifest.json").read_text())
+        if (not isinstance(build_key, str) or not isinstance(sha, str) or not sha
+                or manifest.get("key") != build_key or manifest.get("sha256") != sha
+                or not _looks_built(out, LIBRARY_NAME)):
+            return None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return codegen.BuildResult(out, out / "lib" / f"lib{LIBRARY_NAME}.so",
+                               out / "include" / f"{LIBRARY_NAME}.h", True,
+                               time.perf_counter() - t0, build_key, sha)
+
+
+def _write_index(base: Path, key: str, res: codegen.BuildResult) -> None:
+    """Record ``res`` as the build of ``key``: one small file, written through a temporary
+    file and a rename (:func:`codegen._atomic_write`), so a concurrent reader sees the old
+    entry or the new one, never half of one.  A cache that cannot be written keeps no
+    entry (the next process generates again, as without an index)."""
+    entry = {"version": _INDEX_VERSION, "key": key, "folder": res.out_dir.name,
+             "build_key": res.key, "sha256": res.sha256}
+    try:
+        codegen._atomic_write(_index_file(base, key), json.dumps(entry, indent=1))
+    except OSError:
+        pass
+
+
 def _looks_built(out: Path, name: str) -> bool:
     """A complete build is in ``out`` (its manifest's checksum matches the library)."""
     try:
@@ -233,7 +336,10 @@ def compile_loop(loop: ClosedLoop, options: SimOptions = SimOptions(), *,
 
     One library serves every ``dt``, ``log_dt``, ``control_rate`` and
     ``chunk`` (and every gain, wall and reference): only the structure
-    (:func:`library_key`) is compiled, once per process and machine.  With
+    (:func:`library_key`) is compiled, once per process and machine; a later process
+    finds the build through the cache's index (:func:`index_key`) without generating C
+    (with ``build_dir``: the index in that folder, a hit only if the folder still holds
+    the very build the entry names).  With
     ``compiled=False`` (or no C compiler) the chunk runs on CasADi's virtual
     machine: the same numbers, slower.  ``announce`` prints one line on stderr
     before a compile (a string names the loop in it, e.g. ``"impedance/A"``).
@@ -298,20 +404,33 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
                    announce: bool | str
                    ) -> tuple[LoopRunner | AdaptiveRunner, OutputsRunner, codegen.BuildResult]:
     sampled = options.control_rate is not None
-    code = embedded.generate(LIBRARY_NAME, loop=loop, method=options.method,
-                             newton_iters=options.newton_iters, sampled=sampled,
-                             split=options.split)
-    out = Path(build_dir) if build_dir is not None else \
-        codegen.default_cache_dir() / f"loop_{loop.controller.kind}-{code.digest[:16]}"
-    if isinstance(announce, str):
-        label = announce
-    else:
-        walls = ",".join(str(w.component) for w in loop.environment.walls) or "none"
-        label = f"{loop.controller.kind}/walls on {walls}"
-    what = (f"the closed loop for {label} ({options.method}"
-            f"{', sampled-data' if sampled else ''}{', split Newton' if options.split else ''})")
-    res = build_announced(code, out, what, announce=bool(announce))
-    lib = load_build(res)[1]
+    explicit = None if build_dir is None else Path(build_dir).expanduser()
+    base = codegen.default_cache_dir() if explicit is None else explicit
+    key = index_key(loop, options, explicit is not None)  # no compiler: raises, as build does
+    res = _indexed_build(base, key, explicit)
+    lib = None
+    if res is not None:  # built by an earlier process: no C generated, nothing compiled
+        try:
+            lib = load_build(res)[1]
+        except (RuntimeError, OSError):  # replaced since it was checked: build as below
+            res = None
+    if res is None:
+        code = embedded.generate(LIBRARY_NAME, loop=loop, method=options.method,
+                                 newton_iters=options.newton_iters, sampled=sampled,
+                                 split=options.split)
+        out = explicit if explicit is not None else \
+            base / f"loop_{loop.controller.kind}-{code.digest[:16]}"
+        if isinstance(announce, str):
+            label = announce
+        else:
+            walls = ",".join(str(w.component) for w in loop.environment.walls) or "none"
+            label = f"{loop.controller.kind}/walls on {walls}"
+        what = (f"the closed loop for {label} ({options.method}"
+                f"{', sampled-data' if sampled else ''}"
+                f"{', split Newton' if options.split else ''})")
+        res = build_announced(code, out, what, announce=bool(announce))
+        lib = load_build(res)[1]
+        _write_index(base, key, res)
     if options.adaptive:
         runner = AdaptiveRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs)
     else:
