@@ -34,6 +34,7 @@ import argparse
 import io
 import json
 import os
+import re
 import shutil
 import statistics
 import subprocess
@@ -124,8 +125,10 @@ def check(r: Revision) -> None:
 
 
 def cache_builds(cache: Path) -> int:
-    """Build folders in a cache folder (0 if it does not exist)."""
-    return sum(1 for p in cache.iterdir() if p.is_dir()) if cache.is_dir() else 0
+    """Build folders (``<name>-<16 hex>``) in a cache folder (0 if it does not exist)."""
+    build = re.compile(r".+-[0-9a-f]{16}")
+    return sum(1 for p in cache.iterdir() if p.is_dir() and build.fullmatch(p.name)) \
+        if cache.is_dir() else 0
 
 
 def simulation_meta(out: Path) -> dict[str, dict]:

@@ -309,6 +309,8 @@ def test_dt_log_dt_and_chunk_are_runtime_inputs(monkeypatch):
         return real(code, *a, **kw)
 
     monkeypatch.setattr(compiled_loop, "_LIBRARIES", {})  # forget what this process built
+    # and what the cache's index says (it would find the library without codegen.build)
+    monkeypatch.setattr(compiled_loop, "_indexed_build", lambda *a: None)
     monkeypatch.setattr(codegen, "build", counting)
     e, loop, opt, _ = setup("B", "impedance_force")
     s0 = loop.initial_state(e.q0)
