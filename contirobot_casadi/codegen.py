@@ -247,6 +247,28 @@ def code_digest(header: str, sources: Mapping[str, str], prefix: str = "") -> st
     return h.hexdigest()
 
 
+@functools.lru_cache(maxsize=None)
+def package_source_digest() -> str:
+    """SHA-256 of this package's own sources: every ``.py`` and ``runtime/*.c``/``*.h``.
+
+    Every expression and every line of generated C is a function of this code (the
+    model, loop, integrators, drivers, embedded); in a key (the model's
+    :attr:`~contirobot_casadi.model.Model.fingerprint`, the compiled loop's index), an
+    edited or upgraded package misses and builds again.  Here, beside the build cache,
+    because both the model and the compiled loop read it and codegen imports neither.
+    Computed once per process (a few milliseconds).
+    """
+    root = Path(__file__).resolve().parent
+    files = [*root.rglob("*.py"), *(root / "runtime").glob("*.c"),
+             *(root / "runtime").glob("*.h")]
+    h = hashlib.sha256()
+    for f in sorted(f for f in files if f.is_file()):
+        data = f.read_bytes()
+        h.update(f"{f.relative_to(root).as_posix()}\0{len(data)}\0".encode())
+        h.update(data)
+    return h.hexdigest()
+
+
 def generate_model(model, name: str = "contirobot") -> GeneratedCode:  # noqa: ANN001 - Model
     """Generate the C library of every function of a :class:`~contirobot_casadi.model.Model`."""
     title = (f"PCC continuum robot model, {model.n_sections} section(s), disks "

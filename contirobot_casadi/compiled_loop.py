@@ -16,7 +16,6 @@ folder) generates and builds as the first process did, then writes the entry.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import sys
@@ -215,30 +214,11 @@ INDEX_DIR = "loop_index"
 _INDEX_VERSION = 1
 
 
-@functools.lru_cache(maxsize=None)
-def package_source_digest() -> str:
-    """SHA-256 of this package's own sources: every ``.py`` and ``runtime/*.c``/``*.h``.
-
-    The generated C is a function of this code (loop, integrators, drivers, embedded);
-    in the index key, an edited or upgraded package misses and generates again.
-    Computed once per process (a few milliseconds).
-    """
-    root = Path(__file__).resolve().parent
-    files = [*root.rglob("*.py"), *(root / "runtime").glob("*.c"),
-             *(root / "runtime").glob("*.h")]
-    h = hashlib.sha256()
-    for f in sorted(f for f in files if f.is_file()):
-        data = f.read_bytes()
-        h.update(f"{f.relative_to(root).as_posix()}\0{len(data)}\0".encode())
-        h.update(data)
-    return h.hexdigest()
-
-
 def index_key(loop: ClosedLoop, options: SimOptions, explicit: bool = False) -> str:
     """The key of a loop library's index entry: everything its build depends on.
 
     :func:`library_key` (structure, model fingerprint, integrator), the library name,
-    this package's sources (:func:`package_source_digest`), CasADi's version and the
+    this package's sources (:func:`codegen.package_source_digest`), CasADi's version and the
     compiler and flags :func:`codegen.build` would use (:func:`codegen.toolchain`);
     ``explicit``: the entry of a build folder given by the caller, not the cache's.
 
@@ -249,7 +229,7 @@ def index_key(loop: ClosedLoop, options: SimOptions, explicit: bool = False) -> 
     """
     _, cflags, cc_id = codegen.toolchain()
     parts = (_INDEX_VERSION, library_key(loop, options), LIBRARY_NAME,
-             package_source_digest(), ca.__version__, cc_id, cflags, explicit)
+             codegen.package_source_digest(), ca.__version__, cc_id, cflags, explicit)
     return hashlib.sha256(repr(parts).encode()).hexdigest()
 
 

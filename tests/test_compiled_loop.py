@@ -142,7 +142,7 @@ def test_a_second_process_finds_the_library_without_generating(cache):
 
 # --------------------------------------------------------------------------- misses
 def test_another_package_source_misses_and_generates(cache, monkeypatch):
-    monkeypatch.setattr(compiled_loop, "package_source_digest", lambda: "an edited package")
+    monkeypatch.setattr(codegen, "package_source_digest", lambda: "an edited package")
     cl, res = cache.run()
     assert cache.generated == 2  # generated again (the same code: the build is reused)
     assert cl.build.cached and len(cache.index_files()) == 2
