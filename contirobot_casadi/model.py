@@ -13,6 +13,7 @@ numpy methods evaluate them at the model's own robot.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -23,10 +24,11 @@ from typing import Callable, Iterator, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from . import codegen
 from . import dynamics as dyn
 from . import kinematics as kin
 from . import tendons as tdn
-from .parameters import RobotParams, SymbolicParams, n_params
+from .parameters import RobotParams, SectionParams, SymbolicParams, n_params
 
 #: Gauss-Legendre points per section: the smallest order whose successor changes
 #: M and G of the default robot by < 1e-9 relative (tests/test_dynamics.py shows it).
@@ -53,6 +55,47 @@ def as_vector(name: str, value: object, size: int) -> np.ndarray:
         bad = int(np.flatnonzero(~np.isfinite(arr))[0])
         raise ValueError(f"{name}[{bad}] is not finite ({arr[bad]!r})")
     return arr
+
+
+#: Layout of :attr:`Model.fingerprint`'s hashed tuple; a new layout changes every key.
+_FINGERPRINT_VERSION = 1
+#: Fields of the robot that enter ``p`` (:meth:`RobotParams.to_vector`,
+#: :func:`~contirobot_casadi.parameters.param_names`): blanked in :func:`expression_inputs`.
+_RUNTIME_FIELDS: dict[type, frozenset[str]] = {
+    SectionParams: frozenset(SectionParams.RUNTIME_FIELDS),
+    RobotParams: frozenset({"gravity"}),
+}
+
+
+def expression_inputs(robot: RobotParams) -> tuple:
+    """The robot as the model's expressions see it: every field but the runtime ones.
+
+    A nested tuple of ``(field, value)`` pairs of ``robot`` and of each of its
+    sections and tendons, the fields of ``p`` (:data:`SectionParams.RUNTIME_FIELDS`,
+    ``gravity``) left out and every other field kept, so a field added later is
+    keyed until it is declared runtime.  The paper's rods (:attr:`RobotParams.
+    has_paper_rods`) stand as ``"paper_rods"``: their angles ``-j beta`` follow the
+    runtime ``tendon_spacing`` there, and the rest of each rod is fixed by the
+    section it belongs to; any other tendon's angle and radius are constants of the
+    expressions and are kept.
+    """
+    def value(obj: object) -> object:
+        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            blank = _RUNTIME_FIELDS.get(type(obj), frozenset())
+            return (type(obj).__name__,) + tuple(
+                (f.name, value(getattr(obj, f.name))) for f in dataclasses.fields(obj)
+                if f.name not in blank)
+        if isinstance(obj, (tuple, list)):
+            return tuple(value(v) for v in obj)
+        if obj is None or isinstance(obj, (bool, int, float, str)):
+            return obj  # repr of a float is exact (round-trips)
+        raise TypeError(f"expression_inputs cannot key a {type(obj).__name__}: {obj!r}")
+
+    keyed = value(robot)
+    if robot.has_paper_rods:
+        keyed = tuple(("tendons", "paper_rods") if isinstance(kv, tuple) and kv[0] == "tendons"
+                      else kv for kv in keyed)
+    return keyed
 
 
 @dataclass(frozen=True)
@@ -129,12 +172,21 @@ class Model:
 
     @cached_property
     def fingerprint(self) -> str:
-        """Hash of the expressions of all functions (changes if the model code changes)."""
-        h = hashlib.sha256()
-        for name in sorted(self.functions):
-            h.update(name.encode())
-            h.update(self.functions[name].serialize().encode())
-        return h.hexdigest()
+        """Hash of what determines the expressions of all functions, built without them.
+
+        Two models of equal fingerprint have the same expressions, so a compiled loop
+        library keyed by it (:meth:`ClosedLoop.structure_digest`) serves both, their
+        physical values passed at run time in ``p``.  Hashed: this package's sources
+        (:func:`codegen.package_source_digest`: the code that builds the expressions),
+        CasADi's version, ``n_quad``, ``subdivisions`` and the modelled robot
+        (:func:`expression_inputs`): every field but those that enter ``p``.  A field
+        kept that does not shape the expressions (the robot's ``name``) costs at most a
+        recompile; a runtime field kept would cost one per parameter value.  Building
+        every function to hash it took seconds (the dynamics); this takes microseconds.
+        """
+        parts = (_FINGERPRINT_VERSION, codegen.package_source_digest(), ca.__version__,
+                 self.n_quad, self.subdivisions, expression_inputs(self.robot))
+        return hashlib.sha256(repr(parts).encode()).hexdigest()
 
     # ----------------------------------------------------------------- numpy API
     def _call(self, name: str, *args: np.ndarray) -> list[np.ndarray]:

@@ -112,3 +112,165 @@ def test_function_groups_build_once_under_threads():
     assert model.functions.built_groups() == ["dynamics"]
     with pytest.raises(KeyError):
         model.functions["no_such_function"]
+
+
+# ------------------------------------------------------------------ fingerprint
+# Model.fingerprint keys compiled loop libraries without building the functions; it must
+# change whenever an expression does (never under-key: a shared library would compute the
+# wrong robot) and should not change with the runtime values in p (one library per value).
+
+def _serialised(model):
+    """Every function's serialised expression but ``default_params``, whose output is the
+    robot's ``p`` itself (a constant by design, and no part of a compiled loop)."""
+    return {name: model.functions[name].serialize() for name in model.functions
+            if name != "default_params"}
+
+
+def _custom_tendons_robot():
+    """Two unlike sections and four tendons of every kind, path, span and radius."""
+    from contirobot_casadi.parameters import TendonParams
+
+    secs = (SectionParams(), SectionParams(length=0.04, n_disks=3, pitch_radius=2.5e-3))
+    tendons = (TendonParams(angle_deg=0.0, end_section=2),
+               TendonParams(angle_deg=120.0, end_section=1, radius=2e-3),
+               TendonParams(angle_deg=240.0, start_section=2, end_section=2, kind="rod"),
+               TendonParams(angle_deg=45.0, end_section=2, path="arc"))
+    return RobotParams(sections=secs, tendons=tendons, name="custom")
+
+
+def _perturbed_p(robot, rng):
+    """``robot``'s p with every entry moved at random, within the fields' validity."""
+    names = robot.param_names()
+    p = robot.to_vector().copy()
+    scale = {"length": (0.7, 1.3), "pitch_radius": (0.5, 1.3)}
+    for k, name in enumerate(names):
+        field = name.split(".")[-1]
+        if name.startswith("gravity"):
+            p[k] = rng.normal(0.0, 5.0)
+        elif field == "tendon_spacing":
+            p[k] = rng.uniform(0.3, 3.0)
+        elif field.startswith("damping"):
+            p[k] = rng.uniform(1e-4, 1e-2)
+        elif field != "disk_polar_inertia":
+            p[k] *= rng.uniform(*scale.get(field, (0.5, 2.0)))
+    for k, name in enumerate(names):  # a rigid disk: I_p <= 2 I_D of its (new) I_D
+        if name.endswith("disk_polar_inertia"):
+            p[k] = rng.uniform(0.2, 1.9) * p[names.index(name.replace("polar_", ""))]
+    assert np.all(p != robot.to_vector())  # every runtime value differs
+    return p
+
+
+def test_runtime_values_change_neither_the_fingerprint_nor_an_expression(model2, rng):
+    """Robots that differ in every runtime field and gravity share the fingerprint, and
+    every function serialises byte for byte the same: those fields really live in p."""
+    paper = model2.robot
+    p = _perturbed_p(paper, rng)
+    # The paper's rods follow the new tendon_spacing (tendons=None), as a robot of these
+    # sections written down anew would have them.
+    moved = RobotParams(sections=paper.with_vector(p).sections, gravity=tuple(p[-3:]),
+                        name=paper.name)
+    assert moved.has_paper_rods and moved.to_vector().tolist() == p.tolist()
+    custom = _custom_tendons_robot()
+    pairs = [(model2, build_model(moved)),
+             (build_model(custom), build_model(custom.with_vector(_perturbed_p(custom, rng))))]
+    for base, other in pairs:
+        assert not np.array_equal(base.p, other.p)
+        assert other.fingerprint == base.fingerprint
+        assert _serialised(other) == _serialised(base)
+        assert np.array_equal(np.ravel(other.functions["default_params"]()["p"]), other.p)
+
+
+def test_every_structural_field_changes_the_fingerprint(model2):
+    """Each field that is not in p changes the key (sections, disks, backbones, quadrature,
+    subdivisions, the tendons' every field and order, whether the rods are the paper's)."""
+    import dataclasses
+
+    from contirobot_casadi.parameters import TendonParams
+
+    paper = model2.robot
+    sec = paper.sections[0]
+    custom = _custom_tendons_robot()
+    t = custom.tendons
+    swap = lambda k, **kw: RobotParams(  # noqa: E731 - custom with tendon k changed
+        sections=custom.sections, name=custom.name,
+        tendons=t[:k] + (dataclasses.replace(t[k], **kw),) + t[k + 1:])
+    variants = {
+        "n_sections": build_model(RobotParams.uniform(3)),
+        "n_disks": build_model(dataclasses.replace(paper, sections=(
+            dataclasses.replace(sec, n_disks=4), sec), tendons=None)),
+        "n_disks zero": build_model(dataclasses.replace(paper, sections=(
+            sec, dataclasses.replace(sec, n_disks=0)), tendons=None)),
+        "backbone_count": build_model(dataclasses.replace(paper, sections=(
+            sec, dataclasses.replace(sec, backbone_count=1)), tendons=None)),
+        "n_quad": build_model(paper, n_quad=7),
+        "subdivisions": build_model(paper, subdivisions=5),
+        # The same tendons at the old angles: no longer the paper's rods (their angles are
+        # then constants, not -j tendon_spacing).
+        "paper rods kept at another tendon_spacing": build_model(paper.with_vector(
+            np.where(np.char.endswith(paper.param_names(), "tendon_spacing"), 2.0, model2.p))),
+        "no tendons": build_model(dataclasses.replace(paper, tendons=())),
+        "custom tendons": build_model(custom),
+        "angle_deg": build_model(swap(0, angle_deg=10.0)),
+        "radius None -> value": build_model(swap(0, radius=2e-3)),
+        "radius value": build_model(swap(1, radius=1e-3)),
+        "kind": build_model(swap(0, kind="rod")),
+        "path": build_model(swap(0, path="arc")),
+        "start_section": build_model(swap(0, start_section=2)),
+        "end_section": build_model(swap(1, end_section=2)),
+        "tendon order": build_model(dataclasses.replace(custom, tendons=t[1:] + t[:1])),
+        "one tendon fewer": build_model(dataclasses.replace(custom, tendons=t[:-1])),
+        "one tendon more": build_model(dataclasses.replace(custom, tendons=t + (
+            TendonParams(angle_deg=300.0, end_section=1),))),
+        # Changes the key, not an expression (test below): the robot's name.
+        "name": build_model(dataclasses.replace(paper, name="renamed")),
+    }
+    assert variants["paper rods kept at another tendon_spacing"].robot.has_paper_rods is False
+    prints = {name: m.fingerprint for name, m in variants.items()}
+    prints["paper"] = model2.fingerprint
+    assert len(set(prints.values())) == len(prints), prints
+    # Not built to be keyed: the whole point.
+    assert all(m.functions.built_groups() == [] for m in variants.values())
+
+
+def test_fields_that_key_but_do_not_shape_the_expressions(model2):
+    """Fields that change the fingerprint and not an expression (one recompile at most):
+    the robot's ``name``; ``subdivisions`` as such (``k`` on a robot and ``1`` on its
+    :meth:`subdivided` ``(k)`` build the same expressions).  Everything else the
+    fingerprint keys (the previous test) shapes the expressions."""
+    renamed = build_model(RobotParams(sections=model2.robot.sections, name="renamed"))
+    assert renamed.fingerprint != model2.fingerprint
+    assert _serialised(renamed) == _serialised(model2)
+    one = RobotParams.uniform(1, SectionParams(n_disks=2))
+    a, b = build_model(one, subdivisions=2), build_model(one.subdivided(2))
+    assert a.robot == b.robot and a.fingerprint != b.fingerprint
+    assert _serialised(a) == _serialised(b)
+
+
+def test_fingerprint_follows_the_package_sources_and_casadi(monkeypatch):
+    import casadi as ca
+
+    from contirobot_casadi import codegen
+
+    robot = RobotParams.uniform(1)
+    base = build_model(robot).fingerprint
+    assert build_model(robot).fingerprint == base
+    with monkeypatch.context() as m:
+        m.setattr(codegen, "package_source_digest", lambda: "an edited package")
+        assert build_model(robot).fingerprint != base
+    with monkeypatch.context() as m:
+        m.setattr(ca, "__version__", "0.0.0")
+        assert build_model(robot).fingerprint != base
+    assert build_model(robot).fingerprint == base
+
+
+def test_fingerprint_builds_no_function():
+    """Keying an eight-section model (its dynamics alone take about a minute) builds none
+    of its functions and takes no time."""
+    import time
+
+    start = time.perf_counter()
+    model = build_model(RobotParams.uniform(8))
+    fp = model.fingerprint
+    elapsed = time.perf_counter() - start
+    assert model.functions.built_groups() == []
+    assert len(fp) == 64 and elapsed < 1.0, elapsed
