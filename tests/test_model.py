@@ -232,15 +232,17 @@ def test_every_structural_field_changes_the_fingerprint(model2):
     assert all(m.functions.built_groups() == [] for m in variants.values())
 
 
-def test_fields_that_key_but_do_not_shape_the_expressions(model2):
+def test_fields_that_key_but_do_not_shape_the_expressions():
     """Fields that change the fingerprint and not an expression (one recompile at most):
     the robot's ``name``; ``subdivisions`` as such (``k`` on a robot and ``1`` on its
     :meth:`subdivided` ``(k)`` build the same expressions).  Everything else the
     fingerprint keys (the previous test) shapes the expressions."""
-    renamed = build_model(RobotParams(sections=model2.robot.sections, name="renamed"))
-    assert renamed.fingerprint != model2.fingerprint
-    assert _serialised(renamed) == _serialised(model2)
+    import dataclasses
+
     one = RobotParams.uniform(1, SectionParams(n_disks=2))
+    named, renamed = build_model(one), build_model(dataclasses.replace(one, name="renamed"))
+    assert renamed.fingerprint != named.fingerprint
+    assert _serialised(renamed) == _serialised(named)
     a, b = build_model(one, subdivisions=2), build_model(one.subdivided(2))
     assert a.robot == b.robot and a.fingerprint != b.fingerprint
     assert _serialised(a) == _serialised(b)
