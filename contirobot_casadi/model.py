@@ -87,8 +87,12 @@ def expression_inputs(robot: RobotParams) -> tuple:
                 if f.name not in blank)
         if isinstance(obj, (tuple, list)):
             return tuple(value(v) for v in obj)
-        if obj is None or isinstance(obj, (bool, int, float, str)):
-            return obj  # repr of a float is exact (round-trips)
+        if obj is None or isinstance(obj, (bool, np.bool_, str)):
+            return obj if not isinstance(obj, np.bool_) else bool(obj)
+        if isinstance(obj, (int, np.integer)):
+            return int(obj)  # numpy's own ints (n_disks may be one) key as Python's
+        if isinstance(obj, (float, np.floating)):
+            return float(obj)  # repr of a float is exact (round-trips)
         raise TypeError(f"expression_inputs cannot key a {type(obj).__name__}: {obj!r}")
 
     keyed = value(robot)

@@ -225,6 +225,11 @@ def test_every_structural_field_changes_the_fingerprint(model2):
         "name": build_model(dataclasses.replace(paper, name="renamed")),
     }
     assert variants["paper rods kept at another tendon_spacing"].robot.has_paper_rods is False
+    # numpy's integers are the same structure (validation accepts them, and keeps them)
+    as_numpy = RobotParams(sections=tuple(dataclasses.replace(
+        s, n_disks=np.int64(s.n_disks), backbone_count=np.int32(s.backbone_count))
+        for s in paper.sections), name=paper.name)
+    assert build_model(as_numpy, n_quad=np.int64(6)).fingerprint == model2.fingerprint
     prints = {name: m.fingerprint for name, m in variants.items()}
     prints["paper"] = model2.fingerprint
     assert len(set(prints.values())) == len(prints), prints
