@@ -204,7 +204,7 @@ def actuated(loop: ClosedLoop, options: SimOptions) -> ClosedLoop:
 def library_key(loop: ClosedLoop, options: SimOptions) -> tuple:
     """What a compiled loop depends on: structure and integrator, not dt or gains."""
     return (loop.structure_digest(), options.method, options.newton_iters,
-            options.control_rate is not None, options.split)
+            options.control_rate is not None, options.split, loop.code_classes)
 
 
 #: Folder of the library index, beside the builds it names (the cache folder, or an
@@ -386,8 +386,10 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
     sampled = options.control_rate is not None
     explicit = None if build_dir is None else Path(build_dir).expanduser()
     base = codegen.default_cache_dir() if explicit is None else explicit
-    key = index_key(loop, options, explicit is not None)  # no compiler: raises, as build does
-    res = _indexed_build(base, key, explicit)
+    # A law or environment of the user's code is not in the package's sources: only the
+    # generated code's digest identifies its library (ClosedLoop.package_code).
+    key = index_key(loop, options, explicit is not None) if loop.package_code else None
+    res = None if key is None else _indexed_build(base, key, explicit)
     lib = None
     if res is not None:  # built by an earlier process: no C generated, nothing compiled
         try:
@@ -410,7 +412,8 @@ def _build_library(loop: ClosedLoop, options: SimOptions, build_dir: str | Path 
                 f"{', split Newton' if options.split else ''})")
         res = build_announced(code, out, what, announce=bool(announce))
         lib = load_build(res)[1]
-        _write_index(base, key, res)
+        if key is not None:
+            _write_index(base, key, res)
     if options.adaptive:
         runner = AdaptiveRunner(lib, LIBRARY_NAME, loop.ns, loop.n_outputs)
     else:

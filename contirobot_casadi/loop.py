@@ -204,6 +204,23 @@ class ClosedLoop:
             y_out[:, a + 1:a + nq:2] = t_big_phi.T
         return out_s, y_out
 
+    @property
+    def code_classes(self) -> tuple[type, ...]:
+        """The classes whose methods write this loop's expressions besides the model's
+        (:func:`code_classes`)."""
+        return code_classes(self.controller, self.environment, self.allocation)
+
+    @property
+    def package_code(self) -> bool:
+        """Whether every class of :attr:`code_classes` is this package's own, so that the
+        package's sources (``codegen.package_source_digest``) identify the code that built
+        the expressions.  A controller or environment class of the user's is identified by
+        its class object within a process only; its compiled library is found by the
+        generated code's digest, never by a key (``compiled_loop.index_key``): an edited law
+        must not run a library built from the old one."""
+        return all(c.__module__ == _PACKAGE or c.__module__.startswith(_PACKAGE + ".")
+                   for c in self.code_classes)
+
     def structure_digest(self) -> str:
         """Hash of what the generated code depends on (not the runtime values)."""
         h = hashlib.sha256()
@@ -396,6 +413,25 @@ def _unwrap_pi(p: np.ndarray) -> np.ndarray:
     up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
     return up
 
+_PACKAGE = __name__.split(".")[0]
+
+
+def code_classes(controller: Controller, environment: Environment,
+                 allocation: TensionAllocation | None = None) -> tuple[type, ...]:
+    """The classes whose methods write a loop's expressions besides the model's: the
+    controller's and those of the controllers inside it (``inner``), the environment's and
+    the tension allocation's.  In-process memos of loops and libraries are keyed by these
+    class objects, so a class defined again (an edited law in a notebook) is built again."""
+    classes, c = [], controller
+    while c is not None:
+        classes.append(type(c))
+        c = getattr(c, "inner", None)
+    classes.append(type(environment))
+    if allocation is not None:
+        classes.append(type(allocation))
+    return tuple(classes)
+
+
 def _structure(controller: Controller, environment: Environment, nx: int) -> tuple:
     """What the symbolic loop depends on besides the model: not gains, positions or times."""
     inner = getattr(controller, "inner", None)
@@ -491,6 +527,7 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     if allocation is not None:
         allocation.bounds(model)  # the bounds fit the tendons: checked before building
     key = (id(model), model.fingerprint, _structure(controller, environment, nx),
+           code_classes(controller, environment, allocation),
            None if allocation is None else allocation.sweeps)
     cached = _LOOPS.get(key)
     if cached is not None:

@@ -227,3 +227,55 @@ def test_an_explicit_build_dir_rebuilt_for_another_loop_misses(tmp_path, small, 
     assert c.generated == 3 and not cl.build.cached
     assert np.array_equal(res.q, first.q) and not np.array_equal(res.q, second.q)
     assert_close(res.q, c.vm_q, EXACT, "q after the folder was rebuilt for another loop")
+
+
+# ------------------------------------------------------------------ the user's own code
+def _user_compliance(gain: float) -> type:
+    """A controller class of the user's (defined outside the package), as a notebook
+    defines it again after editing its law: the same name, another law (``gain tau``)."""
+
+    class UserCompliance(Compliance):
+        def law(self, ctx, g, x_ref):
+            tau, zdot = super().law(ctx, g, x_ref)
+            return gain * tau, zdot
+
+    return UserCompliance
+
+
+def test_an_edited_user_law_never_runs_the_old_library(small, monkeypatch):
+    """The package's sources identify the package's laws, not the user's: a law edited
+    between processes (or a class defined again in one) must run its own code, checked
+    against the package's compliance law scaled by the edit's gain."""
+    from contirobot_casadi import loop as loop_module
+
+    loop0, opt, s0 = small[0], small[1], small[2]
+    indexed, write_index = [], compiled_loop._write_index
+
+    def recording(*a):
+        indexed.append(a)
+        write_index(*a)
+
+    monkeypatch.setattr(compiled_loop, "_write_index", recording)
+    args = (0.3, np.r_[s0[:2] + 0.05, s0[2:] - 0.1], loop0.param_vector())
+    tau0 = np.array(loop0.functions["control"](*args)[0]).ravel()
+    assert np.abs(tau0).max() > 1e-3 and loop0.package_code
+
+    def run(gain):
+        loop = build_loop(loop0.model, _user_compliance(gain)(Kp=40.0, Kv=100.0),
+                          Environment(), loop0.reference)
+        assert not loop.package_code
+        tau = np.array(loop.functions["control"](*args)[0]).ravel()
+        assert_close(tau, gain * tau0, EXACT, f"the symbolic loop of the law with gain {gain}")
+        return loop
+
+    first = simulate(compile_loop(run(1.0), opt), DURATION, s0)
+    # A fresh process (nothing memoised) with the edited law, then the class defined again.
+    monkeypatch.setattr(compiled_loop, "_LIBRARIES", {})
+    monkeypatch.setattr(loop_module, "_LOOPS", {})
+    edited = run(0.5)
+    again = simulate(compile_loop(edited, opt), DURATION, s0)
+    vm = simulate(compile_loop(edited, opt, compiled=False), DURATION, s0)
+    assert_close(again.q, vm.q, EXACT, "the edited law's library vs its virtual machine")
+    assert np.abs(again.q - first.q).max() > 1e-4  # the edit shows in the run
+    run(0.25)  # defined again in the same process: built again, not the memoised loop
+    assert not indexed  # no key names a library built from the user's code
