@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 from benchsupport import ACCURACY, LOG_DT, OURS  # noqa: E402
 from contirobot_casadi.drivers import AdaptiveSettings  # noqa: E402
 from contirobot_casadi.experiments import run_experiment, setup  # noqa: E402
-from contirobot_casadi.results import result_from_log  # noqa: E402
+from contirobot_casadi.results import SimulationDiverged, result_from_log  # noqa: E402
 from contirobot_casadi.simulation import (SimOptions, compile_loop, cvodes_integrators,  # noqa: E402
                                           reference_solution, run_integrators, simulate)
 
@@ -131,8 +131,12 @@ def main() -> None:
                 break
         fixed_opt = SimOptions(method="sdirk3", log_dt=lp.log_dt, chunk=100000, **lp.fixed)
         fixed_cl = compile_loop(lp.loop, fixed_opt)
-        fixed_res = simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)
-        fixed_err = float(np.abs(fixed_res.x[:, 3:] - lp.ref).max())
+        try:  # the fixed step at the suite's loose settings: inaccurate, or diverging
+            fixed_res = simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)
+            fixed_err = float(np.abs(fixed_res.x[:, 3:] - lp.ref).max())
+        except SimulationDiverged as exc:
+            print(f"{lp.name}: fixed sdirk3 {lp.fixed}: {exc}", flush=True)
+            fixed_cl, fixed_err = None, float("inf")
         if ours is None or cv is None:
             print(f"{lp.name}: no decade reached {ACCURACY:g} m", flush=True)
             continue
@@ -152,7 +156,8 @@ def main() -> None:
                "driver": lambda: lp.run_states(cl, opt, True),
                "cvodes": lambda: run_integrators(cv[1], lp.s0, lp.params),
                "cvodes_result": cv_result,
-               "fixed": lambda: simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params),
+               **({} if fixed_cl is None else {
+                   "fixed": lambda: simulate(fixed_cl, lp.exp.duration, lp.s0, lp.params)}),
                "run_exp": lambda: run_experiment(lp.exp_name, lp.ctrl, **run_kw),
                "run_exp_task": lambda: run_experiment(lp.exp_name, lp.ctrl, outputs="task",
                                                       **run_kw)}
@@ -166,7 +171,7 @@ def main() -> None:
                      float(np.median(t["cvodes"] / t["ours"])),
                      float(np.median(t["cvodes"] / t["states"])),
                      float(np.median(t["cvodes_result"] / t["ours"])), meta, fixed_err,
-                     float(np.median(t["fixed"] / t["ours"])),
+                     float(np.median(t["fixed"] / t["ours"])) if "fixed" in t else None,
                      float(np.median(t["cvodes"] / t["run_exp"])),
                      float(np.median(t["cvodes"] / t["run_exp_task"]))))
         print(rows[-1], flush=True)
@@ -183,8 +188,9 @@ def main() -> None:
               f"{med['ours'] * 1e3:.2f} ms | {med['driver'] * 1e3:.2f} ms | "
               f"{med['states'] * 1e3:.2f} ms | "
               f"{med['cvodes'] * 1e3:.2f} ms | {med['cvodes_result'] * 1e3:.2f} ms | "
-              f"{r_res:.2f}×, {r_st:.2f}× | {r_eq:.2f}× | {r_fix:.1f}× "
-              f"({ferr:.1e} m) | {m['steps']} ({m['rejected_steps']}, {m['newton_failures']}) | "
+              f"{r_res:.2f}×, {r_st:.2f}× | {r_eq:.2f}× | "
+              f"{'diverged' if r_fix is None else f'{r_fix:.1f}× ({ferr:.1e} m)'} | "
+              f"{m['steps']} ({m['rejected_steps']}, {m['newton_failures']}) | "
               f"{m['rhs_calls']}, {m['jacobian_calls']}, {m['factorizations']} | "
               f"{med['run_exp'] * 1e3:.2f}, {med['run_exp_task'] * 1e3:.2f} ms | "
               f"{r_run:.2f}×, **{r_task:.2f}×** |")
