@@ -163,7 +163,7 @@ def _residual_terms(model) -> ca.Function:  # noqa: ANN001 - Model
     terms = [ca.gradient(v_bend, xi), ca.gradient(v - v_bend, xi),
              ca.gradient(ca.dot(f, lengths), xi),
              -ca.gradient(ca.dot(force, tip), xi), -moment_term]
-    residual = terms[0] + terms[1] + terms[2] + terms[3] + terms[4]
+    residual = sum(terms[1:], terms[0])
     scale = ca.mmax(ca.vertcat(*[ca.fabs(t) for t in terms]))
     return ca.Function("statics_terms", [xi, f, force, moment, p],
                        [residual, scale, tip, lengths],
