@@ -35,7 +35,13 @@ def overshoot_pct(y: np.ndarray, target: float) -> float:
 
 def rms(v: np.ndarray) -> float:
     """Root mean square over time of the Euclidean norm of the rows of ``v``."""
-    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else float("nan")
+    return _rms_of_squares(np.sum(v * v, axis=1))
+
+
+def _rms_of_squares(r2: np.ndarray) -> float:
+    """:func:`rms` from the rows' squared norms ``r2`` (N,): ``np.mean``'s own arithmetic
+    (one pairwise sum, divided by N), without its call overhead."""
+    return float(np.sqrt(np.add.reduce(r2) / r2.size)) if r2.size else float("nan")
 
 
 def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
@@ -50,13 +56,17 @@ def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
     ``contact_spike_N`` (:func:`contact_spike`); with tendon actuation
     ``peak_tension_N`` and ``time_saturated_s`` (:func:`tension_metrics`).
     """
-    t, c = res.t, exp.force_component
-    f = res.f_ext[:, c]
+    t, c, f_ext = res.t, exp.force_component, res.f_ext
+    f = f_ext[:, c]
     err = res.x - res.x_d
-    m: dict = {"peak_force_N": float(np.max(f)), "final_force_N": float(f[-1])}
+    # Each sample's squared error, once: the run's RMS and every phase's read it (a row's
+    # sum does not depend on the other rows: the values rms(err[sel]) sums).
+    err2 = np.sum(err * err, axis=1)
+    peak = float(f.max())
+    m: dict = {"peak_force_N": peak, "final_force_N": float(f[-1])}
     target = exp.force_target
     if target is not None:
-        m["overshoot_pct"] = overshoot_pct(f, target)
+        m["overshoot_pct"] = float(max(0.0, 100.0 * (peak - target) / target))  # overshoot_pct
         m["settling_time_s"] = settling_time(t, f, target)
         m["ss_force_error_N"] = float(target - f[-1])
         wall = next(w for w in exp.walls if w.component == c)
@@ -67,20 +77,29 @@ def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
         m["settling_time_s"] = None
         m["ss_force_error_N"] = None
         m["ss_position_error_m"] = float(np.linalg.norm(err[-1]))
-    m["rms_path_error_m"] = rms(err)
+    m["rms_path_error_m"] = _rms_of_squares(err2)
     edges = [t[0], *exp.phases, t[-1] + 1e-9]
     if exp.phases:
         for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
             sel = (t >= a) & (t < b)
-            m[f"rms_path_error_phase{k + 1}_m"] = rms(err[sel])
+            m[f"rms_path_error_phase{k + 1}_m"] = _rms_of_squares(err2[sel])
+    first = len(t)  # the first sample with a wall force > 0, of any wall
     for w in exp.walls:
-        m[f"peak_force_component{w.component}_N"] = float(np.max(res.f_ext[:, w.component]))
-    contact = np.flatnonzero(np.any(res.f_ext[:, [w.component for w in exp.walls]] > 0, axis=1))
-    m["first_contact_s"] = float(t[contact[0]]) if contact.size else None
+        col = f_ext[:, w.component]
+        m[f"peak_force_component{w.component}_N"] = peak if w.component == c else \
+            float(col.max())
+        first = min(first, _first_true(col > 0, first))
+    m["first_contact_s"] = float(t[first]) if first < len(t) else None
     m["contact_spike_N"] = contact_spike(t, f)
     if getattr(res, "tensions", None) is not None:
         m.update(tension_metrics(res))
     return m
+
+
+def _first_true(mask: np.ndarray, default: int) -> int:
+    """The index of the first True of ``mask`` (1-D), else ``default``."""
+    i = int(mask.argmax()) if mask.size else 0  # (argmax of booleans: the first True)
+    return i if mask.size and mask[i] else default
 
 
 #: Relative mismatch ``|tau - tau_c| / max(|tau_c|, TAU_FLOOR)`` above which the
@@ -131,10 +150,9 @@ def contact_spike(t: np.ndarray, f: np.ndarray, window: float = SPIKE_WINDOW) ->
     ``max(F on [t_c, t_c + window]) - F(t_c + window)``, ``t_c`` the first
     sample with ``F > 0``; 0 for a force that only grows, ``None`` without contact.
     """
-    on = np.flatnonzero(f > 0)
-    if on.size == 0:
+    i0 = _first_true(f > 0, -1)
+    if i0 < 0:
         return None
-    i0 = int(on[0])
     i1 = int(np.searchsorted(t, t[i0] + window))
     if i1 >= len(t):
         return None
