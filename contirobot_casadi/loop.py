@@ -164,22 +164,31 @@ class ClosedLoop:
         for ``tau`` and the commanded ``tau_c``.
         """
         nq = self.model.nq
-        s = np.array(states, dtype=float, ndmin=2)
+        # (read only: no copy of the caller's array)
+        s = np.atleast_2d(np.asarray(states, dtype=float))
         # Sections along axis 0 and time along axis 1: each elementwise operation then runs
         # over contiguous rows (on (N, 2) column views numpy is ~10x slower).
         w = s[:, :2 * nq].T.copy()
         x, y, xd, yd = w[0:nq:2], w[1:nq:2], w[nq:2 * nq:2], w[nq + 1:2 * nq:2]
         straight = (x == 0) & (y == 0)
+        any_straight = bool(straight.any())
         # the line of the bending plane, mod pi, carried over straight rows, then unwrapped
-        line = np.where(straight, np.nan, np.arctan2(y, x))
+        line = np.arctan2(y, x)
+        if any_straight:
+            line[straight] = np.nan
         big_phi = _carried_planes(line)
         c, sn = np.cos(big_phi), np.sin(big_phi)
-        theta = c * x + sn * y
-        thetad = c * xd + sn * yd
-        tang = -sn * xd + c * yd
-        big_phid = tang / np.where(straight, 1.0, theta)
-        if straight.any():  # a straight section turns with the previous one: phid_i = 0
-            big_phid = _from_previous(big_phid, straight, axis=0)
+        theta = c * x
+        theta += sn * y
+        thetad = c * xd
+        thetad += sn * yd
+        # (c yd - sn xd is -sn xd + c yd bit for bit: IEEE addition commutes, -(a b) = (-a) b)
+        tang = c * yd
+        tang -= sn * xd
+        if any_straight:  # a straight section turns with the previous one: phid_i = 0
+            big_phid = _from_previous(tang / np.where(straight, 1.0, theta), straight, axis=0)
+        else:
+            big_phid = tang / theta
         out = np.empty((s.shape[1], len(s)))
         out[0:nq:2], out[nq:2 * nq:2] = theta, thetad
         # phi_i = Phi_i - Phi_{i-1} (Phi_0 = 0), likewise the rates
@@ -399,17 +408,21 @@ def _unwrap_pi(p: np.ndarray) -> np.ndarray:
     period = np.pi
     high = period / 2
     low = -high
-    dd = np.diff(p, axis=1)
-    jump = ~(np.abs(dd) < high)  # (NaN steps too, as numpy's)
-    up = np.array(p, dtype=float)
-    if not jump.any():
-        up[:, 1:] += 0.0  # numpy adds the zero corrections: -0.0 becomes 0.0
+    dd = p[:, 1:] - p[:, :-1]  # (np.diff's own arithmetic)
+    # The usual row has no jump: one reduction says so (a NaN step propagates to the
+    # maximum and fails the test, as it counts as a jump in numpy's)
+    if dd.size == 0 or np.abs(dd).max() < high:
+        up = np.empty_like(p, dtype=float)
+        up[:, :1] = p[:, :1]
+        np.add(p[:, 1:], 0.0, out=up[:, 1:])  # numpy adds the zero corrections: -0.0 -> 0.0
         return up
+    jump = ~(np.abs(dd) < high)  # (NaN steps too, as numpy's)
     d = dd[jump]
     ddmod = np.mod(d - low, period) + low
     np.copyto(ddmod, high, where=(ddmod == low) & (d > 0))
     correct = np.zeros_like(dd)
     correct[jump] = ddmod - d
+    up = np.array(p, dtype=float)
     up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
     return up
 
