@@ -28,6 +28,10 @@ ADAPTIVE_STATS = ("accepted", "rejected", "newton_failures", "rhs_calls", "jacob
 
 _DPTR = ctypes.POINTER(ctypes.c_double)
 _INT = ctypes.c_longlong
+#: A ``double *`` argument given as the address of a numpy array (``a.ctypes.data``, an int;
+#: None: NULL): half the cost of ``a.ctypes.data_as(_DPTR)``.  The caller keeps the array
+#: alive (a local) for the call.
+_ADDR = ctypes.c_void_p
 
 
 def check_newton_reuse(newton_reuse: object, split: bool) -> int:
@@ -47,6 +51,13 @@ def _work_sizes(lib: ctypes.CDLL, symbol: str) -> tuple[int, int, int, int]:
     sizes = [_INT() for _ in range(4)]
     getattr(lib, symbol + "_work")(*[ctypes.byref(s) for s in sizes])
     return tuple(max(int(s.value), 1) for s in sizes)  # type: ignore[return-value]
+
+
+def _work_types(sizes: tuple[int, int, int, int]) -> tuple[type, type, type, int]:
+    """The ctypes array types of the work arrays ``arg``, ``res``, ``iw`` and ``n_w``: fixed
+    per runner, so made once; each call instantiates its own arrays of them."""
+    n_arg, n_res, n_iw, n_w = sizes
+    return _DPTR * n_arg, _DPTR * n_res, _INT * n_iw, n_w
 
 
 class OutputsRunner:
@@ -70,10 +81,11 @@ class OutputsRunner:
         self.symbol = f"{name}_loop_outputs_log"
         fn = getattr(lib, self.symbol)
         fn.restype = ctypes.c_int
-        fn.argtypes = [_INT, _DPTR, _DPTR, _INT, _DPTR, ctypes.POINTER(_DPTR),
-                       ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _DPTR]
+        fn.argtypes = [_INT, _ADDR, _ADDR, _INT, _ADDR, ctypes.POINTER(_DPTR),
+                       ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _ADDR]
         self._fn = fn
         self._sizes = _work_sizes(lib, self.symbol)
+        self._work = _work_types(self._sizes)
         n_out = getattr(lib, f"{name}_loop_outputs_n_out")
         n_out.restype = _INT
         sp = getattr(lib, f"{name}_loop_outputs_sparsity_out")
@@ -96,12 +108,10 @@ class OutputsRunner:
         params = np.ascontiguousarray(params, dtype=float)
         n = ts_log.shape[0]
         y = np.empty((n, 3 * self.nx if task else self.ny))
-        n_arg, n_res, n_iw, n_w = self._sizes
-        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
-        iw, w = (_INT * n_iw)(), np.empty(n_w)
-        rc = self._fn(n, ts_log.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR),
-                      int(bool(task)), y.ctypes.data_as(_DPTR), arg, res, iw,
-                      w.ctypes.data_as(_DPTR))
+        arg_t, res_t, iw_t, n_w = self._work
+        w = np.empty(n_w)
+        rc = self._fn(n, ts_log.ctypes.data, params.ctypes.data, int(bool(task)), y.ctypes.data,
+                      arg_t(), res_t(), iw_t(), w.ctypes.data)
         if rc:
             raise RuntimeError(f"{self.symbol} returned an error ({rc})")
         return y
@@ -132,12 +142,13 @@ class LoopRunner:
         self.split = split
         fn = getattr(lib, self.symbol)
         fn.restype = ctypes.c_int
-        fn.argtypes = ([_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _INT, ctypes.c_double]
+        fn.argtypes = ([_ADDR, _ADDR, ctypes.c_double, _INT, _INT, _INT, ctypes.c_double]
                        + ([_INT] if split else [])
-                       + [_DPTR, _DPTR, ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR),
-                          ctypes.POINTER(_INT), _DPTR])
+                       + [_ADDR, _ADDR, ctypes.POINTER(_DPTR), ctypes.POINTER(_DPTR),
+                          ctypes.POINTER(_INT), _ADDR])
         self._fn = fn
         self._sizes = _work_sizes(lib, self.symbol)
+        self._work = _work_types(self._sizes)
         self.ns, self.ny = ns, ny
 
     def __call__(self, ts0: np.ndarray, params: np.ndarray, h: float, substeps: int,
@@ -155,15 +166,13 @@ class LoopRunner:
         params = np.ascontiguousarray(params, dtype=float)
         ts_log = np.empty((n_log, self.ns + 1))
         y_log = np.empty((n_log, self.ny)) if outputs else None
-        n_arg, n_res, n_iw, n_w = self._sizes
-        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
-        iw, w = (_INT * n_iw)(), np.empty(n_w)
-        n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(h),
+        arg_t, res_t, iw_t, n_w = self._work
+        w = np.empty(n_w)
+        n = self._fn(ts0.ctypes.data, params.ctypes.data, float(h),
                      int(substeps), int(ticks_per_log), int(n_log), float(state_bound),
                      *([int(newton_reuse)] if self.split else []),
-                     ts_log.ctypes.data_as(_DPTR),
-                     y_log.ctypes.data_as(_DPTR) if outputs else None, arg, res, iw,
-                     w.ctypes.data_as(_DPTR))
+                     ts_log.ctypes.data, y_log.ctypes.data if outputs else None,
+                     arg_t(), res_t(), iw_t(), w.ctypes.data)
         if n < 0:
             raise RuntimeError(f"{self.symbol} returned an error ({n})")
         return ts_log[:n].T, (y_log[:n].T if outputs else None)
@@ -218,11 +227,13 @@ class AdaptiveRunner:
         self.symbol = f"{name}_loop_run_adaptive"
         fn = getattr(lib, self.symbol)
         fn.restype = ctypes.c_int
-        fn.argtypes = [_DPTR, _DPTR, ctypes.c_double, _INT, _INT, _DPTR, _DPTR, _INT, _DPTR,
-                       ctypes.POINTER(_INT), _DPTR, _DPTR, ctypes.POINTER(_DPTR),
-                       ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _DPTR]
+        fn.argtypes = [_ADDR, _ADDR, ctypes.c_double, _INT, _INT, _ADDR, _ADDR, _INT, _ADDR,
+                       ctypes.POINTER(_INT), _ADDR, _ADDR, ctypes.POINTER(_DPTR),
+                       ctypes.POINTER(_DPTR), ctypes.POINTER(_INT), _ADDR]
         self._fn = fn
         self._sizes = _work_sizes(lib, self.symbol)
+        self._work = _work_types(self._sizes)
+        self._stats_t = _INT * len(ADAPTIVE_STATS)
         self.ns, self.ny = ns, ny
 
     def __call__(self, ts0: np.ndarray, params: np.ndarray, log_dt: float, k0: int,
@@ -243,18 +254,15 @@ class AdaptiveRunner:
         brk = np.ascontiguousarray(np.asarray(breaks, dtype=float).ravel())
         brk_buf = brk if brk.size else np.zeros(1)
         h_io = np.array([float(h), 0.0])
-        stats = (_INT * len(ADAPTIVE_STATS))()
+        stats = self._stats_t()
         ts_log = np.empty((n_log, self.ns + 1))
         y_log = np.empty((n_log, self.ny)) if outputs else None
-        n_arg, n_res, n_iw, n_w = self._sizes
-        arg, res = (_DPTR * n_arg)(), (_DPTR * n_res)()
-        iw, w = (_INT * n_iw)(), np.empty(n_w)
-        n = self._fn(ts0.ctypes.data_as(_DPTR), params.ctypes.data_as(_DPTR), float(log_dt),
-                     int(k0), int(n_log), opts.ctypes.data_as(_DPTR),
-                     brk_buf.ctypes.data_as(_DPTR), int(brk.size), h_io.ctypes.data_as(_DPTR),
-                     stats, ts_log.ctypes.data_as(_DPTR),
-                     y_log.ctypes.data_as(_DPTR) if outputs else None, arg, res, iw,
-                     w.ctypes.data_as(_DPTR))
+        arg_t, res_t, iw_t, n_w = self._work
+        w = np.empty(n_w)
+        n = self._fn(ts0.ctypes.data, params.ctypes.data, float(log_dt), int(k0), int(n_log),
+                     opts.ctypes.data, brk_buf.ctypes.data, int(brk.size), h_io.ctypes.data,
+                     stats, ts_log.ctypes.data, y_log.ctypes.data if outputs else None,
+                     arg_t(), res_t(), iw_t(), w.ctypes.data)
         if n < 0:
             raise RuntimeError(f"{self.symbol} returned an error ({n})")
         info = {k: int(stats[i]) for i, k in enumerate(ADAPTIVE_STATS)}
