@@ -13,7 +13,6 @@ inputs of the driver: one build per loop structure and integrator serves them al
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 import warnings
@@ -200,10 +199,12 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                          f"may take: at most {MAX_STEPS * cl.options.dt:g} s at dt = "
                          f"{cl.options.dt:g} s")
     loop, opt = cl.loop, cl.options
-    own = loop.param_vector()
-    prm = own if params is None else np.asarray(params, dtype=float)
-    if prm.size != own.size:
-        raise ValueError(f"params must have {own.size} entries, got {prm.size}"
+    # (the size of P from the loop's functions: building the loop's own P only to count it
+    # was a tenth of the Python of an adaptive run)
+    n_p = loop.functions["rhs"].nnz_in(3)
+    prm = loop.param_vector() if params is None else np.asarray(params, dtype=float)
+    if prm.size != n_p:
+        raise ValueError(f"params must have {n_p} entries, got {prm.size}"
                          + ("" if loop.allocation is None else
                             " (the tendon-actuated loop's P ends with f_min and f_max)"))
     s0 = as_vector("s0", s0, loop.ns)
@@ -211,16 +212,17 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     per_call = opt.samples_per_call
     n_chunks = int(np.ceil(n_logs / per_call))
     ts = np.concatenate([[0.0], s0])
-    ts_rows, y_rows = [ts[None, :]], [cl.outputs(ts, prm, task)]
+    ts_rows, y_rows = [ts[None, :]], []
+    # the first sample's outputs: with the first chunk's when the driver logs the states
+    # only (one C call fewer), else on their own after the run
+    y0 = None
     label = progress if isinstance(progress, str) else "simulating"
     t_start = time.perf_counter()
     failure = None
     too_small = None  # adaptive: (the time it stopped, why) when not diverged
     stats: dict[str, int] = {}
     if opt.adaptive:
-        settings = AdaptiveSettings(rtol=opt.rtol, atol=opt.atol,
-                                    h_max=np.inf if opt.h_max is None else opt.h_max,
-                                    state_bound=state_bound)
+        h_max = np.inf if opt.h_max is None else opt.h_max
         # The right-hand side jumps at the wall switch times: a step ends on each.
         breaks = sorted({ts_ for w in loop.environment.walls for ts_ in w.switch_times
                          if 0 < ts_ < n_logs * opt.log_dt})
@@ -233,10 +235,11 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             # the step attempts left of the run's MAX_STEPS
             left = MAX_STEPS - sum(stats.get(k, 0) for k in ("accepted", "rejected",
                                                              "newton_failures"))
+            settings = AdaptiveSettings(rtol=opt.rtol, atol=opt.atol, h_max=h_max,
+                                        state_bound=state_bound,
+                                        max_steps=float(max(left, 1)))
             ts_log, y_log, h, t_reached, st = cl.adaptive(
-                ts, prm, opt.log_dt, k * per_call, n_k, h,
-                dataclasses.replace(settings, max_steps=float(max(left, 1))), breaks,
-                not task)
+                ts, prm, opt.log_dt, k * per_call, n_k, h, settings, breaks, not task)
             for key, v in st.items():
                 stats[key] = stats.get(key, 0) + v
             stopped = st["status"] in (2, 3)
@@ -248,7 +251,10 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             stopped = False
         # (the virtual machine's chunk is always per_call samples: none past t_final)
         ts_log = np.asarray(ts_log).T[:n_k]
-        if y_log is None:  # states only: the chunk's task outputs in one more C call
+        if y_log is None and y0 is None:  # (k = 0: ts is the first sample)
+            y_log = cl.outputs(np.vstack([ts[None, :], ts_log]), prm, True)
+            y0, y_log = y_log[:1], y_log[1:]
+        elif y_log is None:  # states only: the chunk's task outputs in one more C call
             y_log = cl.outputs(ts_log, prm, True)
         else:  # (the virtual machine's chunk computes every output: task's are the first)
             y_log = np.asarray(y_log).T[:n_k, :3 * loop.model.nx if task else None]
@@ -281,8 +287,10 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
             _progress(label, (k + 1) / n_chunks, t_start)
         k += 1
     wall = time.perf_counter() - t_start
+    if y0 is None:
+        y0 = cl.outputs(ts_rows[0][0], prm, task)
     tsa = np.vstack(ts_rows)[: n_logs + 1]
-    ya = np.vstack(y_rows)[: n_logs + 1]
+    ya = np.vstack([y0, *y_rows])[: n_logs + 1]
     result = result_from_log(loop, tsa, ya, outputs)
     result.meta.update({"controller": loop.controller.kind, "method": opt.method,
                         "dt": opt.dt, "newton_iters": opt.newton_iters,
