@@ -69,16 +69,21 @@ def _all_within(ts_log: np.ndarray, y_log: np.ndarray, nq: int, state_bound: flo
                 rate_bound: float) -> bool:
     """True only if no row of ``ts_log`` / ``y_log`` fails :func:`_first_divergence`'s tests.
 
-    A sufficient test (False sends the caller to the row-by-row one): every entry finite,
-    the largest state entry ``m`` within ``state_bound``, and the rates within
-    ``rate_bound`` -- cheaply so when ``1.5 m <= rate_bound``, since ``|xid_i| <= sqrt(2) m``
-    (hypot is correctly rounded to 1 ulp: far inside the margin), else by the rates
-    themselves.  NaN fails every comparison, and the state maximum propagates it.
+    A sufficient test (False sends the caller to the row-by-row one), by the maximum and
+    minimum of each whole array (contiguous: a column slice reduces several times slower):
+    every entry finite, the largest magnitude ``m`` in ``ts_log`` within ``state_bound``
+    (the time column included: only stricter), and the rates within ``rate_bound`` --
+    cheaply so when ``1.5 m <= rate_bound``, since ``|xid_i| <= sqrt(2) m`` (hypot is
+    correctly rounded to 1 ulp: far inside the margin), else by the rates themselves.
+    NaN propagates into a maximum and a minimum and fails every comparison.
     """
-    if not (np.isfinite(ts_log[:, 0]).all() and np.isfinite(y_log).all()):
+    hi, lo = float(ts_log.max()), float(ts_log.min())
+    if not (-np.inf < lo and hi < np.inf):
         return False
-    m = float(np.abs(ts_log[:, 1:]).max(initial=0.0))
-    if not (m <= state_bound and m < np.inf):
+    if y_log.size and not (-np.inf < float(y_log.min()) and float(y_log.max()) < np.inf):
+        return False
+    m = max(hi, -lo)
+    if not m <= state_bound:
         return False
     if 1.5 * m <= rate_bound:
         return True

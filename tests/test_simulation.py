@@ -686,7 +686,8 @@ def test_first_divergence_finds_the_first_row_past_a_bound():
     nq, ns, ny = 4, 10, 22
     for trial in range(3000):
         n = int(rng.integers(1, 30))
-        ts = np.c_[np.arange(n) * 0.01, rng.normal(size=(n, ns))]
+        # (every fifth chunk at times beyond the bounds: the time is not a state)
+        ts = np.c_[np.arange(n) * (0.01 if trial % 5 else 1e3), rng.normal(size=(n, ns))]
         y = rng.normal(size=(n, ny))
         sb, rb = [(1e6, 2e3), (3.0, 2.5), (np.inf, 1.0), (2.0, np.inf)][trial % 4]
         for _ in range(int(rng.integers(0, 3))):
