@@ -336,11 +336,25 @@ def controller_gains(controller: Controller, n_task: int) -> Mapping[str, np.nda
     return memoised(_GAINS, (key, n_task), shared)  # type: ignore[return-value]
 
 
-#: Per thread, ``{id(function): (function, buffer, evaluate)}``: CasADi's buffered call of
-#: ``xi_from_q`` (the same virtual machine, ~10x less call overhead).  A buffer holds the
-#: pointers of one call, so each thread has its own; the function is kept with it (its id
-#: is not reused while the entry lives).
+#: Per thread, ``{id(function): (function, (buffer, evaluate, inputs, outputs))}``: CasADi's
+#: buffered call of ``xi_from_q`` (the same virtual machine, ~10x less call overhead) with
+#: its input and output arrays bound once (binding an array is most of a call's cost).  A
+#: buffer holds the pointers of one call, so each thread has its own; the function is kept
+#: with it (its id is not reused while the entry lives).
 _XI_BUFFERS = threading.local()
+
+
+def _bound_buffer(fn: ca.Function) -> tuple:
+    """``(buffer, evaluate, inputs, outputs)``: ``fn``'s buffered call, bound to arrays of
+    its sizes; a call writes the inputs, evaluates and reads the outputs."""
+    buf, evaluate = fn.buffer()
+    ins = [np.zeros(fn.nnz_in(k)) for k in range(fn.n_in())]
+    outs = [np.zeros(fn.nnz_out(k)) for k in range(fn.n_out())]
+    for k, a in enumerate(ins):
+        buf.set_arg(k, memoryview(a))
+    for k, o in enumerate(outs):
+        buf.set_res(k, memoryview(o))
+    return buf, evaluate, ins, outs  # (the buffer too: it holds the pointers)
 
 
 def _xi_from_q(model: Model, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -352,15 +366,12 @@ def _xi_from_q(model: Model, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray,
     table = getattr(_XI_BUFFERS, "table", None)
     if table is None:
         table = _XI_BUFFERS.table = {}
-    buf, evaluate = memoised(table, id(fn), fn.buffer, owner=fn, size=16)  # type: ignore
-    args = [np.ascontiguousarray(a, dtype=float) for a in (q, qd, model.p)]
-    outs = [np.empty(fn.nnz_out(k)) for k in range(2)]
-    for k, a in enumerate(args):
-        buf.set_arg(k, memoryview(a))
-    for k, o in enumerate(outs):
-        buf.set_res(k, memoryview(o))
+    _, evaluate, ins, outs = memoised(table, id(fn), lambda: _bound_buffer(fn), owner=fn,
+                                      size=16)  # type: ignore[misc]
+    for a, v in zip(ins, (q, qd, model.p)):
+        np.copyto(a, v)  # (same shapes: q and qd checked by the caller)
     evaluate()
-    return outs[0], outs[1]
+    return outs[0].copy(), outs[1].copy()  # (the bound arrays are the next call's)
 
 
 def _from_previous(values: np.ndarray, gap: np.ndarray, axis: int,
