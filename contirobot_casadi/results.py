@@ -274,7 +274,7 @@ def result_from_log(loop, ts: np.ndarray, y: np.ndarray,  # noqa: ANN001 - Close
     nq, nx = loop.model.nq, loop.model.nx
     if outputs == "task":
         s, _ = loop.to_paper(ts[:, 1:])
-        x, x_d, f_ext = np.split(y, [nx, 2 * nx], axis=1)
+        x, x_d, f_ext = y[:, :nx], y[:, nx:2 * nx], y[:, 2 * nx:]  # (np.split's views)
         return SimResult(t=ts[:, 0], q=s[:, :nq], qd=s[:, nq:2 * nq], z=s[:, 2 * nq:], x=x,
                          x_d=x_d, f_ext=f_ext, tau=None)
     nt = getattr(loop, "n_tendons", 0)
