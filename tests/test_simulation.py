@@ -545,6 +545,13 @@ def test_a_bound_only_the_kept_matrix_crosses_is_a_fallback_not_a_divergence(com
     for what in ("x", "f_ext"):
         assert_close(getattr(res, what), getattr(fresh, what), EXACT, what)
     assert_close(_xi(res), _xi(fresh), EXACT, "xi")
+    # the task outputs only: the same fallback (in the first chunk, whose first attempt
+    # also gave the first sample's outputs), the same samples
+    with pytest.warns(RuntimeWarning, match="newton_reuse = 8 diverged"):
+        task = simulate(cl, t_final, s0, rate_bound=bound, outputs="task")
+    assert task.meta["newton_reuse_fallback_s"] == 0.0 and task.tau is None
+    for what in ("t", "q", "qd", "z", "x", "x_d", "f_ext"):
+        assert np.array_equal(getattr(task, what), getattr(res, what)), what
 
 
 @pytest.mark.parametrize("kw", [{}, {"control_rate": 1000.0, "dt": 5e-4}],
