@@ -397,6 +397,14 @@ def _carried_planes(line: np.ndarray) -> np.ndarray:
     as one section at a time.
     """
     gap = np.isnan(line)
+    if not gap.any():
+        # No gap: the seed is each section's first angle, a zero first step, so the row
+        # is np.unwrap's of ``line`` itself; without a jump that is ``line + 0.0`` (the
+        # zero corrections added: -0.0 -> 0.0), the usual case, in one operation.
+        dd = line[:, 1:] - line[:, :-1]
+        if dd.size == 0 or np.abs(dd).max() < np.pi / 2:
+            return line + 0.0
+        return _unwrap_pi(np.hstack([line[:, :1], line]))[:, 1:]
     first = line[:, 0]
     if gap[:, 0].any():
         # the previous section's first angle went through np.unwrap's "+ 0" (-0.0 -> 0.0)
