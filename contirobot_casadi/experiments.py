@@ -320,6 +320,11 @@ def _robot_with(base: RobotParams, changes: Mapping[str, object]) -> RobotParams
     return RobotParams(sections=tuple(secs), gravity=tuple(grav))  # type: ignore[arg-type]
 
 
+#: :func:`setup`'s results by (name, value of the controller, id of the model, value of the
+#: overrides), the model the entry's owner (:func:`loop.memoised`).
+_SETUPS: dict = {}
+
+
 def setup(name: str, controller: str | Controller, **overrides: object
           ) -> tuple[Experiment, ClosedLoop, SimOptions, dict]:
     """The experiment, its closed loop and options with overrides applied (no run).
@@ -328,7 +333,31 @@ def setup(name: str, controller: str | Controller, **overrides: object
     wall overrides, and ``run["params"]`` is the runtime parameter vector ``P``
     of the loop with the wall and robot overrides in it (robot parameters are
     runtime inputs: no rebuild).
+
+    Memoised when :func:`loop.value_key` vouches for the controller and every override
+    (the model, frozen, by identity): a sweep's or benchmark's repeated set-up is then a
+    lookup, where building and validating it was a tenth of a short adaptive run.  Each
+    call gets its own experiment dicts (as :func:`experiment`), ``run`` dict and
+    ``params``; the loop and the options are immutable and shared.  Bad input raises
+    every time (failures are not stored).
     """
+    model = overrides.get("model")
+    base = default_model() if model is None else model
+    ov = value_key(tuple((k, v) for k, v in overrides.items() if k != "model"))
+    ctrl_key = value_key(controller)
+    if type(name) is not str or not isinstance(base, Model) or ov is None or ctrl_key is None:
+        return _setup(name, controller, **overrides)
+    exp, loop, options, run = memoised(  # type: ignore[misc]
+        _SETUPS, (name, ctrl_key, id(base), ov), lambda: _setup(name, controller, **overrides),
+        owner=base)
+    exp = dataclasses.replace(exp, controllers=dict(exp.controllers),
+                              paper={k: dict(v) for k, v in exp.paper.items()})
+    return exp, loop, options, {**run, "params": run["params"].copy()}
+
+
+def _setup(name: str, controller: str | Controller, **overrides: object
+           ) -> tuple[Experiment, ClosedLoop, SimOptions, dict]:
+    """:func:`setup` without the memo."""
     model = overrides.pop("model", None)
     base = default_model() if model is None else model
     if not isinstance(base, Model):

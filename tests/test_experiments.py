@@ -160,3 +160,44 @@ def test_override_options_memo_keys_every_value():
     for _ in range(2):
         with pytest.raises(ValueError, match="rtol"):
             override_options(base, {"method": "esdirk3", "rtol": -1.0})
+
+
+def test_setup_memo_hands_out_fresh_mutables_and_keys_every_value():
+    # A memoised set-up is what an unmemoised one builds, for every override value; what a
+    # caller may change (the experiment's dicts, run, its params) is its own each call.
+    import dataclasses
+
+    from contirobot_casadi.experiments import _setup
+    from contirobot_casadi.model import build_model
+    from contirobot_casadi.parameters import RobotParams
+
+    def same(a, b):
+        ea, la, oa, ra = a
+        eb, lb, ob, rb = b
+        assert ea == eb and oa == ob and la.controller == lb.controller
+        assert la.environment == lb.environment and la.reference == lb.reference
+        assert ra.keys() == rb.keys() and np.array_equal(ra["params"], rb["params"])
+
+    kw = dict(integrator="esdirk3", rtol=1e-3, outputs="task")
+    a, b = setup("B", "impedance_force", **kw), setup("B", "impedance_force", **kw)
+    same(a, b)
+    same(a, _setup("B", "impedance_force", **kw))
+    assert a[0].controllers is not b[0].controllers and a[3] is not b[3]
+    a[3]["params"][:] = 0.0  # a caller's change does not reach the next call
+    a[0].controllers.clear()
+    same(setup("B", "impedance_force", **kw), _setup("B", "impedance_force", **kw))
+    for over in ({"Dd": 40.0}, {"Dd": 41.0}, {"wall.stiffness": 5e3}, {"gravity[2]": -9.0},
+                 {"q0": (0.1, 0.0, 0.2, 0.0)}, {"q0": [0.1, 0.0, 0.2, 0.0]},
+                 {"force": np.float64(0.4)}, {"atol": 1e-6}):
+        same(setup("B", "impedance_force", **kw, **over),
+             _setup("B", "impedance_force", **kw, **over))
+    stiff = setup("B", "impedance_force", **{"wall.stiffness": 5e3})
+    assert stiff[0].walls[0].stiffness == 5e3
+    assert setup("B", "impedance_force")[0].walls[0].stiffness == 1e4
+    # another model (another object, another robot): its own set-up
+    other = build_model(dataclasses.replace(RobotParams.paper(), gravity=(0.0, 0.0, -1.0)))
+    assert not np.array_equal(setup("B", "admittance", model=other)[3]["params"],
+                              setup("B", "admittance")[3]["params"])
+    for _ in range(2):  # refused every time
+        with pytest.raises(ValueError, match="unknown override"):
+            setup("B", "impedance_force", nonsense=1.0)
