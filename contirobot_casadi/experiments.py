@@ -445,23 +445,7 @@ def override_options(base: SimOptions, opts: Mapping[str, object]) -> SimOptions
     1e-4 s diverges at 0.02 s with a fresh matrix (as at dt = 1e-5 s); with
     newton_reuse = 4 or 8 it stays below the state bound and is reported by the rate
     bound only (BENCHMARKS.md, third pass).  Asked for, it is used.
-
-    Memoised by value (:func:`loop.value_key` of ``base`` and of every override; a value it
-    cannot vouch for is computed afresh): the options are immutable, so one object serves
-    every equal call, and building them (their validation) was a third of :func:`setup`.
     """
-    key = value_key((base, tuple(opts.items())))  # (another order: another entry)
-    if key is None:
-        return _override_options(base, opts)
-    return memoised(_OPTIONS, key, lambda: _override_options(base, opts))  # type: ignore
-
-
-#: :func:`override_options` by the value of its arguments (:func:`loop.memoised`).
-_OPTIONS: dict = {}
-
-
-def _override_options(base: SimOptions, opts: Mapping[str, object]) -> SimOptions:
-    """:func:`override_options` without the memo."""
     opts = dict(opts)
     if "newton_reuse" not in opts and (
             opts.get("method", base.method) not in REUSABLE

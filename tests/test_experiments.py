@@ -137,31 +137,6 @@ def test_bad_gains_are_refused_on_every_run():
             setup("A", "compliance", Kp=-1.0)
 
 
-def test_override_options_memo_keys_every_value():
-    # The memo returns one object for equal overrides, and never another call's options: a
-    # different value, a value of another type (stored as given), a numpy value (no key) or
-    # a refused value (raised every time, nothing stored) each gets what a fresh replace of
-    # the experiment's options gives.
-    import dataclasses
-
-    from contirobot_casadi.experiments import experiment, override_options
-
-    base = experiment("B").options
-    a = override_options(base, {"method": "esdirk3", "rtol": 1e-3})
-    assert override_options(base, {"method": "esdirk3", "rtol": 1e-3}) is a
-    assert a == dataclasses.replace(base, method="esdirk3", rtol=1e-3, newton_reuse=1)
-    b = override_options(base, {"method": "esdirk3", "rtol": 1e-4})
-    assert b.rtol == 1e-4 and a.rtol == 1e-3
-    for chunk in (7, 8, np.int64(9)):
-        assert override_options(base, {"chunk": chunk}).chunk == chunk
-    assert override_options(base, {"dt": np.float64(2e-4)}).dt == 2e-4
-    assert override_options(base, {"newton_reuse": 2}).newton_reuse == 2
-    assert override_options(base, {}).newton_reuse == base.newton_reuse
-    for _ in range(2):
-        with pytest.raises(ValueError, match="rtol"):
-            override_options(base, {"method": "esdirk3", "rtol": -1.0})
-
-
 def test_setup_memo_hands_out_fresh_mutables_and_keys_every_value():
     # A memoised set-up is what an unmemoised one builds, for every override value; what a
     # caller may change (the experiment's dicts, run, its params) is its own each call.
