@@ -497,7 +497,7 @@ def run_experiment(name: str, controller: str | Controller, **overrides: object)
         cl = compile_loop(loop, options, compiled=compiled,  # type: ignore[arg-type]
                           build_dir=run.get("build_dir"), announce=label)
         _COMPILED[key] = cl
-    else:
+    elif cl.loop is not loop:  # (a memoised set-up hands out the same loop)
         cl = dataclasses.replace(cl, loop=loop)
     s0 = loop.initial_state(q0)  # type: ignore[arg-type]
     res = simulate(cl, duration, s0, run["params"],  # type: ignore[arg-type]
