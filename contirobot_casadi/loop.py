@@ -143,7 +143,20 @@ class ClosedLoop:
                                *[gains[k].ravel() for k in gains], *bounds])
 
     def initial_state(self, q0: Sequence[float], qd0: Sequence[float] | None = None) -> np.ndarray:
-        """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``."""
+        """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``.
+
+        Memoised by the loop (frozen: its model's functions and ``p``, its controller) and
+        the value of ``q0`` and ``qd0`` when :func:`value_key` vouches for them (tuples of
+        numbers, as an experiment's ``q0``); each call gets its own array.
+        """
+        key = value_key((q0, qd0))
+        if key is None:
+            return self._initial_state(q0, qd0)
+        return memoised(_INITIAL_STATES, (id(self), key),  # type: ignore[union-attr]
+                        lambda: self._initial_state(q0, qd0), owner=self).copy()
+
+    def _initial_state(self, q0: Sequence[float], qd0: Sequence[float] | None) -> np.ndarray:
+        """:meth:`initial_state` without the memo."""
         q = as_vector("q0", q0, self.model.nq)
         qd = np.zeros(self.model.nq) if qd0 is None else as_vector("qd0", qd0, self.model.nq)
         xi, xid = _xi_from_q(self.model, q, qd)
@@ -310,6 +323,10 @@ def _dataclass_key(obj: object) -> tuple:
         names = _FIELD_NAMES.setdefault(t, tuple(f.name for f in dataclasses.fields(t)))
     return (t, *[_key(getattr(obj, n)) for n in names])
 
+
+#: :meth:`ClosedLoop.initial_state` by (id of the loop, value of q0 and qd0), the loop the
+#: entry's owner (:func:`memoised`).
+_INITIAL_STATES: dict = {}
 
 #: ``controller.gains(n_task)`` by (:func:`value_key` of the controller, n_task)
 #: (:func:`memoised`).

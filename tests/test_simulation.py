@@ -716,3 +716,24 @@ def test_first_divergence_finds_the_first_row_past_a_bound():
         want = _first_bad_row(ts, y, nq, sb, rb)
         got = _first_divergence(ts, y, nq, sb, rb)
         assert (got if got is None else got[0]) == want, (trial, got, want)
+
+
+def test_initial_state_memo_is_the_casadi_call_and_each_callers_own():
+    # Tuples of numbers (an experiment's q0) are memoised by value: the virtual machine's
+    # own numbers for each, -0.0 and 0.0 told apart, and an array a caller may change.
+    _, loop, _, _ = setup("B", "admittance")
+    f, p = loop.model.functions["xi_from_q"], loop.model.p
+    z0 = loop.controller.initial_state()
+    cases = [((0.1, 0.2, 0.3, 0.4), None), ((0.1, 0.2, 0.3, 0.4), (1.0, 0.0, 0.0, 0.5)),
+             ((0.0, -0.0, 0.0, 0.0), None), ((0.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, -1.0)),
+             ((0, 1, 0, 2), None)]
+    for _ in range(2):
+        for q0, qd0 in cases:
+            got = loop.initial_state(q0, qd0)
+            xi, xid = f(q0, (0.0,) * 4 if qd0 is None else qd0, p)
+            want = np.concatenate([np.array(xi).ravel(), np.array(xid).ravel(), z0])
+            assert np.array_equal(got, want) and np.array_equal(np.signbit(got),
+                                                               np.signbit(want)), q0
+            got[:] = np.nan  # the caller's own: the next call is not changed
+    with pytest.raises(ValueError, match="q0"):
+        loop.initial_state((0.1, 0.2, 0.3))
