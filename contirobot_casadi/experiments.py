@@ -336,7 +336,7 @@ def setup(name: str, controller: str | Controller, **overrides: object
 
     Memoised when :func:`loop.value_key` vouches for the controller and every override
     (the model, frozen, by identity): a sweep's or benchmark's repeated set-up is then a
-    lookup, where building and validating it was a tenth of a short adaptive run.  Each
+    lookup, where building and validating it was 5-10 % of a short adaptive run.  Each
     call gets its own experiment dicts (as :func:`experiment`), ``run`` dict and
     ``params``; the loop and the options are immutable and shared.  Bad input raises
     every time (failures are not stored).
