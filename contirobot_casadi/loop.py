@@ -143,7 +143,20 @@ class ClosedLoop:
                                *[gains[k].ravel() for k in gains], *bounds])
 
     def initial_state(self, q0: Sequence[float], qd0: Sequence[float] | None = None) -> np.ndarray:
-        """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``."""
+        """``s0 = [xi0; xid0; z0]`` from the paper's configuration ``q0`` [rad] and rate ``qd0``.
+
+        Memoised by the loop (frozen: its model's functions and ``p``, its controller) and
+        the value of ``q0`` and ``qd0`` when :func:`value_key` vouches for them (tuples of
+        numbers, as an experiment's ``q0``); each call gets its own array.
+        """
+        key = value_key((q0, qd0))
+        if key is None:
+            return self._initial_state(q0, qd0)
+        return memoised(_INITIAL_STATES, (id(self), key),  # type: ignore[union-attr]
+                        lambda: self._initial_state(q0, qd0), owner=self).copy()
+
+    def _initial_state(self, q0: Sequence[float], qd0: Sequence[float] | None) -> np.ndarray:
+        """:meth:`initial_state` without the memo."""
         q = as_vector("q0", q0, self.model.nq)
         qd = np.zeros(self.model.nq) if qd0 is None else as_vector("qd0", qd0, self.model.nq)
         xi, xid = _xi_from_q(self.model, q, qd)
@@ -164,22 +177,31 @@ class ClosedLoop:
         for ``tau`` and the commanded ``tau_c``.
         """
         nq = self.model.nq
-        s = np.array(states, dtype=float, ndmin=2)
+        # (read only: no copy of the caller's array)
+        s = np.atleast_2d(np.asarray(states, dtype=float))
         # Sections along axis 0 and time along axis 1: each elementwise operation then runs
         # over contiguous rows (on (N, 2) column views numpy is ~10x slower).
         w = s[:, :2 * nq].T.copy()
         x, y, xd, yd = w[0:nq:2], w[1:nq:2], w[nq:2 * nq:2], w[nq + 1:2 * nq:2]
         straight = (x == 0) & (y == 0)
+        any_straight = bool(straight.any())
         # the line of the bending plane, mod pi, carried over straight rows, then unwrapped
-        line = np.where(straight, np.nan, np.arctan2(y, x))
+        line = np.arctan2(y, x)
+        if any_straight:
+            line[straight] = np.nan
         big_phi = _carried_planes(line)
         c, sn = np.cos(big_phi), np.sin(big_phi)
-        theta = c * x + sn * y
-        thetad = c * xd + sn * yd
-        tang = -sn * xd + c * yd
-        big_phid = tang / np.where(straight, 1.0, theta)
-        if straight.any():  # a straight section turns with the previous one: phid_i = 0
-            big_phid = _from_previous(big_phid, straight, axis=0)
+        theta = c * x
+        theta += sn * y
+        thetad = c * xd
+        thetad += sn * yd
+        # (c yd - sn xd is -sn xd + c yd bit for bit: IEEE addition commutes, -(a b) = (-a) b)
+        tang = c * yd
+        tang -= sn * xd
+        if any_straight:  # a straight section turns with the previous one: phid_i = 0
+            big_phid = _from_previous(tang / np.where(straight, 1.0, theta), straight, axis=0)
+        else:
+            big_phid = tang / theta
         out = np.empty((s.shape[1], len(s)))
         out[0:nq:2], out[nq:2 * nq:2] = theta, thetad
         # phi_i = Phi_i - Phi_{i-1} (Phi_0 = 0), likewise the rates
@@ -302,6 +324,10 @@ def _dataclass_key(obj: object) -> tuple:
     return (t, *[_key(getattr(obj, n)) for n in names])
 
 
+#: :meth:`ClosedLoop.initial_state` by (id of the loop, value of q0 and qd0), the loop the
+#: entry's owner (:func:`memoised`).
+_INITIAL_STATES: dict = {}
+
 #: ``controller.gains(n_task)`` by (:func:`value_key` of the controller, n_task)
 #: (:func:`memoised`).
 _GAINS: dict = {}
@@ -327,11 +353,25 @@ def controller_gains(controller: Controller, n_task: int) -> Mapping[str, np.nda
     return memoised(_GAINS, (key, n_task), shared)  # type: ignore[return-value]
 
 
-#: Per thread, ``{id(function): (function, buffer, evaluate)}``: CasADi's buffered call of
-#: ``xi_from_q`` (the same virtual machine, ~10x less call overhead).  A buffer holds the
-#: pointers of one call, so each thread has its own; the function is kept with it (its id
-#: is not reused while the entry lives).
+#: Per thread, ``{id(function): (function, (buffer, evaluate, inputs, outputs))}``: CasADi's
+#: buffered call of ``xi_from_q`` (the same virtual machine, ~10x less call overhead) with
+#: its input and output arrays bound once (binding an array is most of a call's cost).  A
+#: buffer holds the pointers of one call, so each thread has its own; the function is kept
+#: with it (its id is not reused while the entry lives).
 _XI_BUFFERS = threading.local()
+
+
+def _bound_buffer(fn: ca.Function) -> tuple:
+    """``(buffer, evaluate, inputs, outputs)``: ``fn``'s buffered call, bound to arrays of
+    its sizes; a call writes the inputs, evaluates and reads the outputs."""
+    buf, evaluate = fn.buffer()
+    ins = [np.zeros(fn.nnz_in(k)) for k in range(fn.n_in())]
+    outs = [np.zeros(fn.nnz_out(k)) for k in range(fn.n_out())]
+    for k, a in enumerate(ins):
+        buf.set_arg(k, memoryview(a))
+    for k, o in enumerate(outs):
+        buf.set_res(k, memoryview(o))
+    return buf, evaluate, ins, outs  # (the buffer too: it holds the pointers)
 
 
 def _xi_from_q(model: Model, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -343,15 +383,12 @@ def _xi_from_q(model: Model, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray,
     table = getattr(_XI_BUFFERS, "table", None)
     if table is None:
         table = _XI_BUFFERS.table = {}
-    buf, evaluate = memoised(table, id(fn), fn.buffer, owner=fn, size=16)  # type: ignore
-    args = [np.ascontiguousarray(a, dtype=float) for a in (q, qd, model.p)]
-    outs = [np.empty(fn.nnz_out(k)) for k in range(2)]
-    for k, a in enumerate(args):
-        buf.set_arg(k, memoryview(a))
-    for k, o in enumerate(outs):
-        buf.set_res(k, memoryview(o))
+    _, evaluate, ins, outs = memoised(table, id(fn), lambda: _bound_buffer(fn), owner=fn,
+                                      size=16)  # type: ignore[misc]
+    for a, v in zip(ins, (q, qd, model.p)):
+        np.copyto(a, v)  # (same shapes: q and qd checked by the caller)
     evaluate()
-    return outs[0], outs[1]
+    return outs[0].copy(), outs[1].copy()  # (the bound arrays are the next call's)
 
 
 def _from_previous(values: np.ndarray, gap: np.ndarray, axis: int,
@@ -377,6 +414,14 @@ def _carried_planes(line: np.ndarray) -> np.ndarray:
     as one section at a time.
     """
     gap = np.isnan(line)
+    if not gap.any():
+        # No gap: the seed is each section's first angle, a zero first step, so the row
+        # is np.unwrap's of ``line`` itself; without a jump that is ``line + 0.0`` (the
+        # zero corrections added: -0.0 -> 0.0), the usual case, in one operation.
+        dd = line[:, 1:] - line[:, :-1]
+        if dd.size == 0 or np.abs(dd).max() < np.pi / 2:
+            return line + 0.0
+        return _unwrap_pi(np.hstack([line[:, :1], line]))[:, 1:]
     first = line[:, 0]
     if gap[:, 0].any():
         # the previous section's first angle went through np.unwrap's "+ 0" (-0.0 -> 0.0)
@@ -399,17 +444,21 @@ def _unwrap_pi(p: np.ndarray) -> np.ndarray:
     period = np.pi
     high = period / 2
     low = -high
-    dd = np.diff(p, axis=1)
-    jump = ~(np.abs(dd) < high)  # (NaN steps too, as numpy's)
-    up = np.array(p, dtype=float)
-    if not jump.any():
-        up[:, 1:] += 0.0  # numpy adds the zero corrections: -0.0 becomes 0.0
+    dd = p[:, 1:] - p[:, :-1]  # (np.diff's own arithmetic)
+    # The usual row has no jump: one reduction says so (a NaN step propagates to the
+    # maximum and fails the test, as it counts as a jump in numpy's)
+    if dd.size == 0 or np.abs(dd).max() < high:
+        up = np.empty_like(p, dtype=float)
+        up[:, :1] = p[:, :1]
+        np.add(p[:, 1:], 0.0, out=up[:, 1:])  # numpy adds the zero corrections: -0.0 -> 0.0
         return up
+    jump = ~(np.abs(dd) < high)  # (NaN steps too, as numpy's)
     d = dd[jump]
     ddmod = np.mod(d - low, period) + low
     np.copyto(ddmod, high, where=(ddmod == low) & (d > 0))
     correct = np.zeros_like(dd)
     correct[jump] = ddmod - d
+    up = np.array(p, dtype=float)
     up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
     return up
 

@@ -545,6 +545,13 @@ def test_a_bound_only_the_kept_matrix_crosses_is_a_fallback_not_a_divergence(com
     for what in ("x", "f_ext"):
         assert_close(getattr(res, what), getattr(fresh, what), EXACT, what)
     assert_close(_xi(res), _xi(fresh), EXACT, "xi")
+    # the task outputs only: the same fallback (in the first chunk, whose first attempt
+    # also gave the first sample's outputs), the same samples
+    with pytest.warns(RuntimeWarning, match="newton_reuse = 8 diverged"):
+        task = simulate(cl, t_final, s0, rate_bound=bound, outputs="task")
+    assert task.meta["newton_reuse_fallback_s"] == 0.0 and task.tau is None
+    for what in ("t", "q", "qd", "z", "x", "x_d", "f_ext"):
+        assert np.array_equal(getattr(task, what), getattr(res, what)), what
 
 
 @pytest.mark.parametrize("kw", [{}, {"control_rate": 1000.0, "dt": 5e-4}],
@@ -686,7 +693,8 @@ def test_first_divergence_finds_the_first_row_past_a_bound():
     nq, ns, ny = 4, 10, 22
     for trial in range(3000):
         n = int(rng.integers(1, 30))
-        ts = np.c_[np.arange(n) * 0.01, rng.normal(size=(n, ns))]
+        # (every fifth chunk at times beyond the bounds: the time is not a state)
+        ts = np.c_[np.arange(n) * (0.01 if trial % 5 else 1e3), rng.normal(size=(n, ns))]
         y = rng.normal(size=(n, ny))
         sb, rb = [(1e6, 2e3), (3.0, 2.5), (np.inf, 1.0), (2.0, np.inf)][trial % 4]
         for _ in range(int(rng.integers(0, 3))):
@@ -708,3 +716,24 @@ def test_first_divergence_finds_the_first_row_past_a_bound():
         want = _first_bad_row(ts, y, nq, sb, rb)
         got = _first_divergence(ts, y, nq, sb, rb)
         assert (got if got is None else got[0]) == want, (trial, got, want)
+
+
+def test_initial_state_memo_is_the_casadi_call_and_each_callers_own():
+    # Tuples of numbers (an experiment's q0) are memoised by value: the virtual machine's
+    # own numbers for each, -0.0 and 0.0 told apart, and an array a caller may change.
+    _, loop, _, _ = setup("B", "admittance")
+    f, p = loop.model.functions["xi_from_q"], loop.model.p
+    z0 = loop.controller.initial_state()
+    cases = [((0.1, 0.2, 0.3, 0.4), None), ((0.1, 0.2, 0.3, 0.4), (1.0, 0.0, 0.0, 0.5)),
+             ((0.0, -0.0, 0.0, 0.0), None), ((0.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, -1.0)),
+             ((0, 1, 0, 2), None)]
+    for _ in range(2):
+        for q0, qd0 in cases:
+            got = loop.initial_state(q0, qd0)
+            xi, xid = f(q0, (0.0,) * 4 if qd0 is None else qd0, p)
+            want = np.concatenate([np.array(xi).ravel(), np.array(xid).ravel(), z0])
+            assert np.array_equal(got, want) and np.array_equal(np.signbit(got),
+                                                               np.signbit(want)), q0
+            got[:] = np.nan  # the caller's own: the next call is not changed
+    with pytest.raises(ValueError, match="q0"):
+        loop.initial_state((0.1, 0.2, 0.3))
