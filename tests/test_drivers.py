@@ -211,6 +211,26 @@ def test_breakpoint_is_hit_exactly(runner):
     assert np.abs(states - exact).max() < 20 * 1e-7 * np.abs(exact).max()
 
 
+@pytest.mark.parametrize("m", [STIFF, OSC], ids=["stiff", "oscillator"])
+def test_a_step_after_a_breakpoint_starts_afresh(runner, m):
+    """At rest until the jump at t_s, so the steps before it grow long; the transient after
+    it must then be as accurate as the same transient from a fresh start (the jump at
+    t = 0), both against the closed form.  A step as long as the last one before the
+    jump can pass the W^-1-filtered error test with the transient wrong: at rtol 1e-2
+    that gave 8x (oscillator) and 60x (stiff) the fresh start's error."""
+    g, t_s, zero = np.array([2.0, -1.0, 0.5]), 20.0, np.zeros(NS)
+    for rtol in (1e-2, 1e-3, 1e-4):
+        t, after, st = _run(runner, m, zero, t_s + 10.0, 0.05, rtol, g=g, t_s=t_s,
+                            breaks=[t_s])
+        exact = _closed_form(m, zero, t, g, t_s)
+        err = np.abs(after - exact).max() / np.abs(exact).max()
+        t0, fresh, _ = _run(runner, m, zero, 10.0, 0.05, rtol, g=g, t_s=0.0)
+        exact0 = _closed_form(m, zero, t0, g, 0.0)
+        err0 = np.abs(fresh - exact0).max() / np.abs(exact0).max()
+        assert err < 1.2 * err0, f"rtol {rtol:g}: {err:.2e} after the jump, {err0:.2e} fresh"
+        assert st["rejected"] < st["accepted"]
+
+
 def test_chunks_continue_the_same_trajectory(runner):
     t1, one, _ = _run(runner, OSC, S0, 4.0, 0.05, 1e-6)
     t2, many, _ = _run(runner, OSC, S0, 4.0, 0.05, 1e-6, chunk=7)

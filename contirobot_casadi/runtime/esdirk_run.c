@@ -21,7 +21,10 @@
  * measured in the weighted RMS norm, weights atol + rtol max(|y_n|, |y_n+1|).
  * Steps never cross a breakpoint (wall switch times: the right-hand side
  * jumps there) nor the chunk's last sample; log samples in between are cubic
- * Hermite interpolants from the step's end values and slopes.
+ * Hermite interpolants from the step's end values and slopes.  The first step
+ * after a breakpoint is sized afresh from the new slope (one more rhs), as at
+ * the start of a run: the last segment's long steps would step over the new
+ * transient, whose error the W^-1 filter then underestimates.
  *
  * Re-entrant: no global or static mutable state, no allocation; every call
  * works in the arrays its caller passes.
@@ -167,7 +170,7 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
   casadi_int* piv;
   casadi_int i, j, m, n_out = 0, next_break = 0;
   casadi_real t = ts0[0], h = h_io[0], hg_lu = 0, eta = 1.0;
-  int need_f = 1, need_jac = 1, rejected = 0;
+  int need_f = 1, need_jac = 1, rejected = 0, restart = 0;
   casadi_int jac_age = 0;
   const casadi_real t_end = (casadi_real)(k0 + n_log) * log_dt;
 
@@ -201,6 +204,27 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
       if (cr_rhs(t, y, P, k, arg, res, iw, sub_w)) return -1;
       stats[CR_ST_RHS]++;
       need_f = 0;
+    }
+    if (restart) {
+      /* After a jump of the right-hand side the solution starts a new transient:
+         the step is chosen afresh (Hairer, Norsett & Wanner I, II.4), never larger
+         than the one the last segment ended with. */
+      casadi_real d0, d1, d2, h0, h1;
+      for (i = 0; i < CR_NS; ++i) wt[i] = atol + rtol * fabs(y[i]);
+      d0 = cr_wrms(y, wt);
+      d1 = cr_wrms(k, wt);
+      h0 = (d0 < 1e-5 || d1 < 1e-5) ? 1e-6 : 0.01 * d0 / d1;
+      if (h0 > h) h0 = h;
+      for (i = 0; i < CR_NS; ++i) y_new[i] = y[i] + h0 * k[i];
+      if (cr_rhs(t + h0, y_new, P, fz, arg, res, iw, sub_w)) return -1;
+      stats[CR_ST_RHS]++;
+      for (i = 0; i < CR_NS; ++i) e[i] = (fz[i] - k[i]) / h0;
+      d2 = cr_wrms(e, wt);
+      if (d2 < d1) d2 = d1;
+      h1 = d2 <= 1e-15 ? fmax(1e-6, 1e-3 * h0) : pow(0.01 / d2, 1.0 / 3.0);
+      if (h1 > 100 * h0) h1 = 100 * h0;
+      if (h1 < h) h = h1;
+      restart = 0;
     }
     /* where this step must stop: the next breakpoint or the chunk's last sample (or,
        with log_stops, the next sample: no interpolation) */
@@ -362,6 +386,7 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
     ++jac_age;
     if (landing && on_break) {  /* the right-hand side jumps here: restart */
       need_jac = 1;
+      restart = 1;
       while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
     } else if (jac_age >= jac_age_max) {
       need_jac = 1;
