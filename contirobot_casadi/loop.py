@@ -14,6 +14,7 @@ the dynamics are analytic at the straight pose: its state is ``s = [xi; xid; z]`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import threading
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from .controllers import ControlContext, Controller
 from .dynamics import cholesky_solve
 from .environment import Environment
 from .integrators import cheapest
-from .model import Model, as_vector
+from .model import LazyFunctions, Model, as_vector
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,9 @@ class ClosedLoop:
     environment : Environment
     reference : Reference
     functions : Mapping[str, casadi.Function]
+        Built at the first lookup (:class:`~contirobot_casadi.model.LazyFunctions`: once
+        per loop structure and process, thread-safe; a run whose compiled library is in
+        the cache's index never builds them).
         ``rhs(t, s, u, P)`` (continuous closed loop, ``u`` an unused scalar),
         ``plant(t, s_plant, u, P)``, ``control(t, s, P) -> (u, zdot)`` and
         ``outputs(t, s, P) -> (x, x_d, f_ext, tau)``; ``implicit(t, s, u, P, a)`` and
@@ -442,9 +446,56 @@ def _structure(controller: Controller, environment: Environment, nx: int) -> tup
 
 
 #: Symbolic loops by (model, structure): gains and positions are runtime
-#: parameters, so a loop is built once per structure (building one with cse
-#: takes a quarter of a second).
+#: parameters, so a loop's functions are built once per structure (with the model's
+#: dynamics and cse, seconds), and only when first used.
 _LOOPS: dict = {}
+_LOOPS_LOCK = threading.Lock()
+
+#: The names of :attr:`ClosedLoop.functions`.
+LOOP_FUNCTIONS = ("rhs", "plant", "implicit", "plant_implicit", "control", "outputs")
+
+#: ``(rows, cols)`` of each model quantity a law reads through its context, from (nq, nx).
+_PROBE_SHAPES = {"fk": lambda nq, nx: (nx, 1), "jacobian": lambda nq, nx: (nx, nq),
+                 "jacobian_dot": lambda nq, nx: (nx, nq), "mass_matrix": lambda nq, nx: (nq, nq),
+                 "coriolis": lambda nq, nx: (nq, 1), "gravity": lambda nq, nx: (nq, 1)}
+
+
+@dataclass
+class _ProbeContext(ControlContext):
+    """A law's context whose model quantities are free symbols of their shapes: the law
+    evaluated in it shows its structure (the walls it needs, its state count) at the cost
+    of a few SX operations, without building the model.  A quantity it does not know (a
+    law reading ``ctx.model.functions`` itself) is the model's own."""
+
+    def _f(self, name: str, *args: ca.SX) -> ca.SX:
+        shape = _PROBE_SHAPES.get(name)
+        if shape is None:
+            return super()._f(name, *args)
+        return ca.SX.sym(f"probe_{name}", *shape(self.q.numel(), self.model.nx))
+
+
+def _probe_law(model: Model, controller: Controller, environment: Environment,
+               gains: Mapping[str, np.ndarray]) -> None:
+    """Evaluate ``controller.law`` in a :class:`_ProbeContext`; raises what the law raises
+    (e.g. a wall it needs is missing) and ``ValueError`` if its state count is not
+    ``controller.n_states``."""
+    nq, nx, nz = model.nq, model.nx, controller.n_states
+    t = ca.SX.sym("t")
+    env_p = ca.SX.sym("env", environment.n_params)
+    ctx = _ProbeContext(model=model, t=t, q=ca.SX.sym("xi", nq), qd=ca.SX.sym("xid", nq),
+                        z=ca.SX.sym("z", nz), p=ca.SX.sym("p", model.np),
+                        f_ext=ca.SX.sym("f_ext", nx), walls=environment.symbolic(env_p, t),
+                        x_d=ca.SX.sym("x_d", nx), coordinates="regular",
+                        inverse_dynamics_form="deferred")
+    g_sym = {k: ca.SX.sym(k, v.size) for k, v in gains.items()}
+    _, zdot = controller.law(ctx, g_sym, ctx.x_d)
+    _check_state_count(controller, zdot, nz)
+
+
+def _check_state_count(controller: Controller, zdot: ca.SX, nz: int) -> None:
+    if zdot.numel() != nz:
+        raise ValueError(f"{type(controller).__name__}.law returned {zdot.numel()} "
+                         f"state derivatives for {nz} states")
 
 
 def inverse_dynamics_forms(model: Model, xi: ca.SX, xid: ca.SX, xidd: ca.SX, f_ext: ca.SX,
@@ -495,7 +546,11 @@ def _split_law(tau: ca.SX, zdot: ca.SX, ctx: ControlContext
 def build_loop(model: Model, controller: Controller, environment: Environment,
                reference: Reference, allocation: TensionAllocation | None = None
                ) -> ClosedLoop:
-    """Assemble the closed-loop functions symbolically (once).
+    """The closed loop of ``model``, ``controller``, ``environment`` and ``reference``.
+
+    Its functions are assembled symbolically once per structure, at their first use
+    (:attr:`ClosedLoop.functions`); the controller's law is checked at once, on symbols,
+    so that its errors are raised here.
 
     ``allocation`` None: the controller's generalised force acts on the robot
     (torque actuation, the paper's setting); a :class:`TensionAllocation`: it is
@@ -506,8 +561,9 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     ------
     ValueError
         On a wall on a component the robot does not have, a controller whose
-        contact component has no wall, gains of the wrong size, or tension bounds
-        that do not fit the robot's tendons.
+        contact component has no wall, gains of the wrong size, tension bounds
+        that do not fit the robot's tendons, or a law whose state count is not the
+        controller's ``n_states``.
     """
     if not isinstance(controller, Controller):
         raise ValueError(f"controller must be a Controller, got {controller!r}")
@@ -523,16 +579,34 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
     gains = controller_gains(controller, nx)
     if allocation is not None and not isinstance(allocation, TensionAllocation):
         raise ValueError(f"allocation must be a TensionAllocation or None, got {allocation!r}")
-    nt = 0 if allocation is None else n_tendons(model)
     if allocation is not None:
         allocation.bounds(model)  # the bounds fit the tendons: checked before building
     key = (id(model), model.fingerprint, _structure(controller, environment, nx),
            code_classes(controller, environment, allocation),
            None if allocation is None else allocation.sweeps)
-    cached = _LOOPS.get(key)
-    if cached is not None:
-        return ClosedLoop(model=model, controller=controller, environment=environment,
-                          reference=reference, functions=cached, allocation=allocation)
+    with _LOOPS_LOCK:
+        fns = _LOOPS.get(key)
+    if fns is None:
+        # The law's structure is checked now, on symbols (no model built): a missing wall
+        # or a wrong state count is build_loop's error, as it always was.  The functions
+        # themselves, most of a loop's set-up, are built at their first use
+        # (LazyFunctions: once, under a lock), which a run whose library is already in
+        # the cache's index never makes.
+        _probe_law(model, controller, environment, gains)
+        with _LOOPS_LOCK:  # one holder per structure, whichever thread got here first
+            fns = _LOOPS.setdefault(key, LazyFunctions({"loop": (
+                LOOP_FUNCTIONS,
+                functools.partial(_assemble, model, controller, environment, allocation, gains))}))
+    return ClosedLoop(model=model, controller=controller, environment=environment,
+                      reference=reference, functions=fns, allocation=allocation)
+
+
+def _assemble(model: Model, controller: Controller, environment: Environment,
+              allocation: TensionAllocation | None, gains: Mapping[str, np.ndarray]
+              ) -> list[ca.Function]:
+    """The functions of :attr:`ClosedLoop.functions` (:data:`LOOP_FUNCTIONS`), built."""
+    nq, nx = model.nq, model.nx
+    nt = 0 if allocation is None else n_tendons(model)
     nz = controller.n_states
     n_env = environment.n_params
 
@@ -558,9 +632,7 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
                              walls=walls, x_d=x_d, coordinates="regular",
                              inverse_dynamics_form=form)
         tau, zdot = controller.law(ctx, g_sym, x_d)
-        if zdot.numel() != nz:
-            raise ValueError(f"{type(controller).__name__}.law returned {zdot.numel()} "
-                             f"state derivatives for {nz} states")
+        _check_state_count(controller, zdot, nz)
         return tau, zdot, ctx
 
     # A computed-torque law's M gamma + C xid + G (ControlContext.inverse_dynamics) is
@@ -651,9 +723,9 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
                       ["t", "s", "P"],
                       ["x", "x_d", "f_ext", "tau"] + (["f", "tau_c"] if extra else [])),
     }
-    _LOOPS[key] = fns
-    return ClosedLoop(model=model, controller=controller, environment=environment,
-                      reference=reference, functions=fns, allocation=allocation)
+    return [fns[name] for name in LOOP_FUNCTIONS]
+
+
 
 
 __all__ = ["Reference", "ClosedLoop", "build_loop", "inverse_dynamics_forms"]

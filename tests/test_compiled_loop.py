@@ -130,6 +130,10 @@ def test_a_second_process_finds_the_library_without_generating(cache):
         cl = compile_loop(loop, opt)
         assert cl.build.cached
         np.save(sys.argv[1], simulate(cl, %r, s0).q)
+        # nor any symbolic function of the loop, nor the model's dynamics (built at
+        # their first use, which a run on an indexed library never makes)
+        assert loop.functions.built_groups() == [], loop.functions.built_groups()
+        assert "dynamics" not in model.functions.built_groups()
         """ % DURATION)
     out = cache.root.parent / "q.npy"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(

@@ -196,6 +196,7 @@ def _no_split_loop(base, alloc, monkeypatch):
         mp.setattr(loop_mod, "_split_law", lambda *args: None)
         ref = loop_mod.build_loop(base.model, base.controller, base.environment,
                                   base.reference, alloc)
+        ref.functions["rhs"]  # built at first use: now, while _split_law refuses
     monkeypatch.setattr(loop_mod, "_LOOPS", {})
     return ref
 
@@ -286,6 +287,7 @@ def test_split_refuses_what_does_not_cancel_exactly(monkeypatch):
     monkeypatch.setattr(loop_mod, "_split_law", lambda tau, zdot, ctx: (
         "gravity", None, ca.substitute(tau, ctx.deferred[0][1], ca.SX.zeros(nq))))
     wrong = loop_mod.build_loop(model, scaled, base.environment, base.reference)
+    wrong.functions["rhs"]  # built at first use: now, with the forced split
     monkeypatch.setattr(loop_mod, "_split_law", real)
     with pytest.raises(AssertionError):
         _assert_loops_equal(wrong, ref, run["params"], np.random.default_rng(10))
@@ -429,3 +431,70 @@ def test_memoised_gains_are_the_controllers_and_read_only():
     for _ in range(2):  # a failure is raised every time, never stored
         with pytest.raises(ValueError, match="Kp"):
             controller_gains(bad, 6)
+
+
+# --------------------------------------------------------------------------- lazy functions
+def _fresh_small_model():
+    from contirobot_casadi import RobotParams, SectionParams, build_model
+
+    return build_model(RobotParams(sections=(SectionParams(n_disks=1),)))
+
+
+def test_functions_are_built_at_first_use_once_across_threads(monkeypatch):
+    # build_loop builds no function (nor the model's dynamics); the first lookups, from
+    # four threads at once, build them once: every thread gets the same objects, equal
+    # to a loop built afresh.
+    import threading
+
+    from contirobot_casadi import loop as loop_mod
+    from contirobot_casadi.controllers import Impedance
+    from contirobot_casadi.environment import Environment, Wall
+
+    monkeypatch.setattr(loop_mod, "_LOOPS", {})
+    model = _fresh_small_model()
+    args = (Impedance(), Environment((Wall(0, (0.01,)),)),
+            loop_mod.Reference(q_start=(0.3, 0.1)))
+    lp = loop_mod.build_loop(model, *args)
+    assert lp.functions.built_groups() == [] and model.functions.built_groups() == []
+    got, start = [None] * 4, threading.Barrier(4)
+
+    def first_use(k):
+        start.wait()
+        got[k] = {name: lp.functions[name] for name in loop_mod.LOOP_FUNCTIONS}
+
+    threads = [threading.Thread(target=first_use, args=(k,)) for k in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert all(g[name] is got[0][name] for g in got for name in loop_mod.LOOP_FUNCTIONS)
+    assert sorted(lp.functions) == sorted(loop_mod.LOOP_FUNCTIONS)
+    monkeypatch.setattr(loop_mod, "_LOOPS", {})
+    again = loop_mod.build_loop(model, *args)
+    t, s, prm = 0.3, np.linspace(-0.2, 0.3, lp.ns), lp.param_vector()
+    for name in ("rhs", "outputs"):
+        f = lp.functions[name]
+        call = [t, s, prm] if f.n_in() == 3 else [t, s, 0.0, prm]
+        assert np.array_equal(np.concatenate([np.array(o).ravel() for o in f.call(call)]),
+                              np.concatenate([np.array(o).ravel()
+                                              for o in again.functions[name].call(call)]))
+
+
+def test_a_bad_law_is_refused_by_build_loop_before_anything_is_built(monkeypatch):
+    # The law is checked at once on symbols (loop._probe_law): its own errors are
+    # build_loop's, and the model is not built for them.
+    import casadi as ca
+
+    from contirobot_casadi import loop as loop_mod
+    from contirobot_casadi.environment import Environment
+
+    monkeypatch.setattr(loop_mod, "_LOOPS", {})
+    model = _fresh_small_model()
+    two_states = _compliance_variant("TwoStateCompliance",
+                                     lambda ctx, f: (ca.mtimes(ctx.J.T, f) + ctx.G,
+                                                     ca.SX.zeros(2)))
+    with pytest.raises(ValueError, match="TwoStateCompliance.law returned 2 state "
+                                         "derivatives for 0 states"):
+        loop_mod.build_loop(model, two_states, Environment(),
+                            loop_mod.Reference(q_start=(0.3, 0.1)))
+    assert model.functions.built_groups() == []
