@@ -477,8 +477,8 @@ class _ProbeContext(ControlContext):
 def _probe_law(model: Model, controller: Controller, environment: Environment,
                gains: Mapping[str, np.ndarray]) -> None:
     """Evaluate ``controller.law`` in a :class:`_ProbeContext`; raises what the law raises
-    (e.g. a wall it needs is missing) and ``ValueError`` if its state count is not
-    ``controller.n_states``."""
+    (e.g. a wall it needs is missing) and ``ValueError`` if its ``tau`` is not (nq, 1) or
+    its state count is not ``controller.n_states``."""
     nq, nx, nz = model.nq, model.nx, controller.n_states
     t = ca.SX.sym("t")
     env_p = ca.SX.sym("env", environment.n_params)
@@ -488,7 +488,11 @@ def _probe_law(model: Model, controller: Controller, environment: Environment,
                         x_d=ca.SX.sym("x_d", nx), coordinates="regular",
                         inverse_dynamics_form="deferred")
     g_sym = {k: ca.SX.sym(k, v.size) for k, v in gains.items()}
-    _, zdot = controller.law(ctx, g_sym, ctx.x_d)
+    tau, zdot = controller.law(ctx, g_sym, ctx.x_d)
+    if tau.shape != (nq, 1):
+        raise ValueError(f"{type(controller).__name__}.law returned tau of shape "
+                         f"{tau.shape}, not ({nq}, 1): one generalised force per "
+                         "coordinate")
     _check_state_count(controller, zdot, nz)
 
 
@@ -592,11 +596,19 @@ def build_loop(model: Model, controller: Controller, environment: Environment,
         # themselves, most of a loop's set-up, are built at their first use
         # (LazyFunctions: once, under a lock), which a run whose library is already in
         # the cache's index never makes.
-        _probe_law(model, controller, environment, gains)
+        fns = LazyFunctions({"loop": (LOOP_FUNCTIONS, functools.partial(
+            _assemble, model, controller, environment, allocation, gains))})
+        try:
+            _probe_law(model, controller, environment, gains)
+        except ValueError:  # the context's or the probe's own refusal: definitive
+            raise
+        except Exception:
+            # Free symbols can fail a law that the model's quantities pass (one that
+            # wraps ctx.J in a Function of q): then the real build decides, now, and
+            # raises its own error if it has one.
+            fns["rhs"]
         with _LOOPS_LOCK:  # one holder per structure, whichever thread got here first
-            fns = _LOOPS.setdefault(key, LazyFunctions({"loop": (
-                LOOP_FUNCTIONS,
-                functools.partial(_assemble, model, controller, environment, allocation, gains))}))
+            fns = _LOOPS.setdefault(key, fns)
     return ClosedLoop(model=model, controller=controller, environment=environment,
                       reference=reference, functions=fns, allocation=allocation)
 

@@ -480,6 +480,7 @@ class LazyFunctions(Mapping):
             raise RuntimeError(f"function group {group!r} built {sorted(made)}, "
                                f"declared {sorted(names)}")
         self._built.update(made)
+        self._groups[group] = (names, None)  # built: what the builder holds can go
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._group_of)

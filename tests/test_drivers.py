@@ -219,15 +219,17 @@ def test_a_step_after_a_breakpoint_starts_afresh(runner, m):
     jump can pass the W^-1-filtered error test with the transient wrong: at rtol 1e-2
     that gave 8x (oscillator) and 60x (stiff) the fresh start's error."""
     g, t_s, zero = np.array([2.0, -1.0, 0.5]), 20.0, np.zeros(NS)
-    for rtol in (1e-2, 1e-3, 1e-4):
+    # chunk 400: the jump on the last sample of a call, the next call starts on it
+    for rtol, chunk in ((1e-2, None), (1e-3, None), (1e-4, None), (1e-2, 400), (1e-3, 200)):
         t, after, st = _run(runner, m, zero, t_s + 10.0, 0.05, rtol, g=g, t_s=t_s,
-                            breaks=[t_s])
+                            breaks=[t_s], chunk=chunk)
         exact = _closed_form(m, zero, t, g, t_s)
         err = np.abs(after - exact).max() / np.abs(exact).max()
         t0, fresh, _ = _run(runner, m, zero, 10.0, 0.05, rtol, g=g, t_s=0.0)
         exact0 = _closed_form(m, zero, t0, g, 0.0)
         err0 = np.abs(fresh - exact0).max() / np.abs(exact0).max()
-        assert err < 1.2 * err0, f"rtol {rtol:g}: {err:.2e} after the jump, {err0:.2e} fresh"
+        assert err < 1.2 * err0, (f"rtol {rtol:g}, chunk {chunk}: {err:.2e} after the jump, "
+                                  f"{err0:.2e} fresh")
         assert st["rejected"] < st["accepted"]
 
 

@@ -153,11 +153,13 @@ def test_computed_torque_loops_equal_their_mass_matrix_form(experiment, controll
     alloc = TensionAllocation(f_min=0.0, f_max=3.0) if tendons else None
     new = loop_mod.build_loop(base.model, base.controller, base.environment, base.reference,
                               alloc)
+    new.functions["rhs"]  # built at first use: now, before the patch
     monkeypatch.setattr(loop_mod, "_LOOPS", {})
     monkeypatch.setattr(ControlContext, "inverse_dynamics",
                         lambda ctx, a: ctx.M @ a + ctx.C_qd + ctx.G)
     ref = loop_mod.build_loop(base.model, base.controller, base.environment, base.reference,
                               alloc)
+    ref.functions["rhs"]  # and this one with it
     _assert_loops_equal(new, ref, run["params"], np.random.default_rng(8))
     if not tendons:  # C xid + G cancel: rhs and implicit lose a third of their length
         for name in ("rhs", "implicit"):
@@ -493,8 +495,40 @@ def test_a_bad_law_is_refused_by_build_loop_before_anything_is_built(monkeypatch
     two_states = _compliance_variant("TwoStateCompliance",
                                      lambda ctx, f: (ca.mtimes(ctx.J.T, f) + ctx.G,
                                                      ca.SX.zeros(2)))
+    ref = loop_mod.Reference(q_start=(0.3, 0.1))
     with pytest.raises(ValueError, match="TwoStateCompliance.law returned 2 state "
                                          "derivatives for 0 states"):
-        loop_mod.build_loop(model, two_states, Environment(),
-                            loop_mod.Reference(q_start=(0.3, 0.1)))
+        loop_mod.build_loop(model, two_states, Environment(), ref)
+    short_tau = _compliance_variant("ShortTauCompliance",
+                                    lambda ctx, f: (ctx.G[:1], ca.SX.zeros(0)))
+    with pytest.raises(ValueError, match=r"ShortTauCompliance.law returned tau of shape "
+                                         r"\(1, 1\), not \(2, 1\)"):
+        loop_mod.build_loop(model, short_tau, Environment(), ref)
     assert model.functions.built_groups() == []
+
+
+def test_a_law_the_probe_cannot_evaluate_is_built_for_real(monkeypatch):
+    # A law wrapping ctx.J in a Function of (q, p) fails on the probe's free symbols but
+    # is a good law: build_loop then builds it for real, and it is the compliance law.
+    import casadi as ca
+
+    from contirobot_casadi import loop as loop_mod
+    from contirobot_casadi.controllers import Compliance
+    from contirobot_casadi.environment import Environment
+
+    monkeypatch.setattr(loop_mod, "_LOOPS", {})
+    model = _fresh_small_model()
+
+    def wrapped(ctx, f):
+        jac = ca.Function("jacobian_of_q", [ctx.q, ctx.p], [ctx.J])(ctx.q, ctx.p)
+        return ca.mtimes(jac.T, f) + ctx.G, ca.SX.zeros(0)
+
+    ref = loop_mod.Reference(q_start=(0.3, 0.1))
+    lp = loop_mod.build_loop(model, _compliance_variant("WrappedJacobianCompliance", wrapped),
+                             Environment(), ref)
+    assert lp.functions.built_groups() == ["loop"]  # built by build_loop itself
+    plain = loop_mod.build_loop(model, Compliance(), Environment(), ref)
+    t, s, prm = 0.3, np.linspace(-0.2, 0.3, lp.ns), lp.param_vector()
+    assert_close(np.array(lp.functions["rhs"](t, s, 0.0, prm)).ravel(),
+                 np.array(plain.functions["rhs"](t, s, 0.0, prm)).ravel(), EXACT,
+                 "rhs of the wrapped-Jacobian law vs Compliance")

@@ -22,9 +22,9 @@
  * Steps never cross a breakpoint (wall switch times: the right-hand side
  * jumps there) nor the chunk's last sample; log samples in between are cubic
  * Hermite interpolants from the step's end values and slopes.  The first step
- * after a breakpoint is sized afresh from the new slope (one more rhs), as at
- * the start of a run: the last segment's long steps would step over the new
- * transient, whose error the W^-1 filter then underestimates.
+ * after a breakpoint (in the same call or at the start of the next) is sized
+ * afresh from the new slope (one more rhs): the last segment's long steps would
+ * step over the new transient, whose error the W^-1 filter then underestimates.
  *
  * Re-entrant: no global or static mutable state, no allocation; every call
  * works in the arrays its caller passes.
@@ -185,6 +185,8 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
     return -2;
   for (i = 0; i < CR_NS; ++i) y[i] = ts0[1 + i];
   while (next_break < n_breaks && breaks[next_break] <= t) ++next_break;
+  /* a chunk that starts on a breakpoint (the last one ended there) starts afresh too */
+  if (next_break > 0 && t - breaks[next_break - 1] <= 1e-12 * (fabs(t) + 1.0)) restart = 1;
 
   while (n_out < n_log) {
     casadi_real t_stop, h_step, t_new, h_min, t_lim, err;
@@ -206,25 +208,30 @@ int CR(loop_run_adaptive)(const casadi_real* ts0, const casadi_real* P, casadi_r
       need_f = 0;
     }
     if (restart) {
-      /* After a jump of the right-hand side the solution starts a new transient:
-         the step is chosen afresh (Hairer, Norsett & Wanner I, II.4), never larger
-         than the one the last segment ended with. */
+      /* After a jump of the right-hand side the solution starts a new transient: the
+         step is chosen afresh by Hairer, Norsett & Wanner's starting-step estimate
+         (I, II.4; p = 2, the order of the controlled embedded solution: the exponent
+         1/3 of the step control), never larger than the one the last segment ended
+         with.  A slope below the tolerance (nothing moves) or a non-finite estimate
+         keeps h. */
       casadi_real d0, d1, d2, h0, h1;
+      restart = 0;
       for (i = 0; i < CR_NS; ++i) wt[i] = atol + rtol * fabs(y[i]);
       d0 = cr_wrms(y, wt);
       d1 = cr_wrms(k, wt);
-      h0 = (d0 < 1e-5 || d1 < 1e-5) ? 1e-6 : 0.01 * d0 / d1;
-      if (h0 > h) h0 = h;
-      for (i = 0; i < CR_NS; ++i) y_new[i] = y[i] + h0 * k[i];
-      if (cr_rhs(t + h0, y_new, P, fz, arg, res, iw, sub_w)) return -1;
-      stats[CR_ST_RHS]++;
-      for (i = 0; i < CR_NS; ++i) e[i] = (fz[i] - k[i]) / h0;
-      d2 = cr_wrms(e, wt);
-      if (d2 < d1) d2 = d1;
-      h1 = d2 <= 1e-15 ? fmax(1e-6, 1e-3 * h0) : pow(0.01 / d2, 1.0 / 3.0);
-      if (h1 > 100 * h0) h1 = 100 * h0;
-      if (h1 < h) h = h1;
-      restart = 0;
+      if (d1 >= 1e-5 && isfinite(d1)) {
+        h0 = d0 < 1e-5 ? 1e-6 : 0.01 * d0 / d1;
+        if (h0 > h) h0 = h;
+        for (i = 0; i < CR_NS; ++i) y_new[i] = y[i] + h0 * k[i];
+        if (cr_rhs(t + h0, y_new, P, fz, arg, res, iw, sub_w)) return -1;
+        stats[CR_ST_RHS]++;
+        for (i = 0; i < CR_NS; ++i) e[i] = (fz[i] - k[i]) / h0;
+        d2 = cr_wrms(e, wt);
+        if (d2 < d1) d2 = d1;
+        h1 = pow(0.01 / d2, 1.0 / 3.0);
+        if (h1 > 100 * h0) h1 = 100 * h0;
+        if (h1 > 0 && h1 < h) h = h1;  /* (d2 infinite: h1 = 0, h kept) */
+      }
     }
     /* where this step must stop: the next breakpoint or the chunk's last sample (or,
        with log_stops, the next sample: no interpolation) */
