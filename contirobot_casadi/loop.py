@@ -129,6 +129,13 @@ class ClosedLoop:
         return 0 if self.allocation is None else n_tendons(self.model)
 
     @property
+    def n_params(self) -> int:
+        """Size of ``P`` (:meth:`param_vector`), from the structure alone."""
+        return int(sum(param_sizes(self.model, self.environment,
+                                   controller_gains(self.controller, self.model.nx),
+                                   self.n_tendons)))
+
+    @property
     def n_outputs(self) -> int:
         """Rows of ``outputs``: ``(x, x_d, f_ext, tau[, f, tau_c])``."""
         nt = self.n_tendons
@@ -494,6 +501,14 @@ def _structure(controller: Controller, environment: Environment, nx: int) -> tup
             tuple((w.component, len(w.positions), w.unilateral) for w in environment.walls))
 
 
+def param_sizes(model: Model, environment: Environment, gains: Mapping[str, np.ndarray],
+                n_tendons: int) -> list[int]:
+    """Sizes of the blocks of ``P``: ``p``, the environment, the reference (``2 nq + nx``),
+    each gain(, ``f_min`` and ``f_max`` with tendon actuation)."""
+    return [model.np, environment.n_params, 2 * model.nq + model.nx] \
+        + [gains[k].size for k in gains] + ([2 * n_tendons] if n_tendons else [])
+
+
 #: Symbolic loops by (model, structure): gains and positions are runtime
 #: parameters, so a loop's functions are built once per structure (with the model's
 #: dynamics and cse, seconds), and only when first used.
@@ -669,13 +684,11 @@ def _assemble(model: Model, controller: Controller, environment: Environment,
     nq, nx = model.nq, model.nx
     nt = 0 if allocation is None else n_tendons(model)
     nz = controller.n_states
-    n_env = environment.n_params
 
     t = ca.SX.sym("t")
     s = ca.SX.sym("s", 2 * nq + nz)
     xi, xid, z = s[:nq], s[nq:2 * nq], s[2 * nq:]
-    sizes = [model.np, n_env, 2 * nq + nx] + [gains[k].size for k in gains] \
-        + ([2 * nt] if nt else [])
+    sizes = param_sizes(model, environment, gains, nt)
     prm = ca.SX.sym("P", int(sum(sizes)))
     parts = ca.vertsplit(prm, list(np.concatenate([[0], np.cumsum(sizes)]).astype(int)))
     p, env_p, ref_p = parts[0], parts[1], parts[2]

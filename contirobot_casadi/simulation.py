@@ -204,8 +204,7 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
                          f"may take: at most {MAX_STEPS * cl.options.dt:g} s at dt = "
                          f"{cl.options.dt:g} s")
     loop, opt = cl.loop, cl.options
-    # (P's size from the loop's function: no second P built only to count it)
-    n_p = loop.functions["rhs"].nnz_in(3)
+    n_p = loop.n_params  # (from the structure: no second P built only to count it)
     prm = loop.param_vector() if params is None else np.asarray(params, dtype=float)
     if prm.size != n_p:
         raise ValueError(f"params must have {n_p} entries, got {prm.size}"

@@ -532,3 +532,15 @@ def test_a_law_the_probe_cannot_evaluate_is_built_for_real(monkeypatch):
     assert_close(np.array(lp.functions["rhs"](t, s, 0.0, prm)).ravel(),
                  np.array(plain.functions["rhs"](t, s, 0.0, prm)).ravel(), EXACT,
                  "rhs of the wrapped-Jacobian law vs Compliance")
+
+
+@pytest.mark.parametrize("experiment,controller,actuation", [
+    ("A", "compliance", "torque"), ("A", "impedance", "tendons"),
+    ("B", "admittance", "torque"), ("B", "impedance_force", "tendons")])
+def test_n_params_is_the_size_of_p_without_building(experiment, controller, actuation):
+    from contirobot_casadi.simulation import actuated
+
+    _, base, opt, _ = setup(experiment, controller)
+    lp = actuated(base, dataclasses.replace(opt, actuation=actuation))
+    assert lp.n_params == lp.param_vector().size
+    assert lp.n_params == lp.functions["rhs"].nnz_in(3)  # the functions' own P
