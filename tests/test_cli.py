@@ -187,9 +187,10 @@ def test_a_failing_compiler_is_one_line(tmp_path, monkeypatch, capsys):
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
-    # on CasADi's virtual machine 20 s of experiment B take far longer than the 6 s we wait
+    # on CasADi's virtual machine 400 s of experiment B take far longer than the 6 s we
+    # wait (its 20 s took under 6 s once the set-up got faster: the run ended first)
     proc = subprocess.Popen([sys.executable, "-m", "contirobot_casadi.cli", "simulate", "-e",
-                             "B", "--no-compile", "--out", str(tmp_path)],
+                             "B", "--no-compile", "--duration", "400", "--out", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=ROOT)
     time.sleep(6.0)
