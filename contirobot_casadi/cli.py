@@ -22,6 +22,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -393,6 +394,15 @@ def _note_lost_interrupt(unraisable) -> None:  # noqa: ANN001 - sys.UnraisableHo
         _LOST_INTERRUPT.set()
     else:
         sys.__unraisablehook__(unraisable)
+
+
+def _on_sigint(signum, frame) -> None:  # noqa: ANN001 - signal handler
+    """SIGINT during a command: note it, then raise the KeyboardInterrupt as Python's own
+    handler does.  A bare ``except:`` in a library can swallow the exception (CasADi's
+    ``DM_from_array`` has one, and a Ctrl-C can land in it); the note still stops the
+    command before it writes anything (:func:`_stop_if_interrupted`)."""
+    _LOST_INTERRUPT.set()
+    raise KeyboardInterrupt
 
 
 def _stop_if_interrupted() -> None:
@@ -838,6 +848,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     hook = sys.unraisablehook
     _LOST_INTERRUPT.clear()
     sys.unraisablehook = _note_lost_interrupt
+    # (a handler can only be set from the main thread; main() called elsewhere keeps its own)
+    sigint = signal.getsignal(signal.SIGINT) \
+        if threading.current_thread() is threading.main_thread() else None
+    if sigint is not None:
+        signal.signal(signal.SIGINT, _on_sigint)
     try:
         rc = int(args.func(args) or 0)
         _stop_if_interrupted()
@@ -861,6 +876,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     finally:  # --cache applies to this command only, also when main() is called in-process
         sys.unraisablehook = hook
+        if sigint is not None:
+            signal.signal(signal.SIGINT, sigint)
         if cache_env is None:
             os.environ.pop("CONTIROBOT_CACHE", None)
         else:

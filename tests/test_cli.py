@@ -187,10 +187,12 @@ def test_a_failing_compiler_is_one_line(tmp_path, monkeypatch, capsys):
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
-    # on CasADi's virtual machine 400 s of experiment B take far longer than the 6 s we
-    # wait (its 20 s took under 6 s once the set-up got faster: the run ended first)
+    # on CasADi's virtual machine 60 s of experiment B take longer than the 6 s we wait
+    # (its 20 s took under 6 s once the set-up got faster: the run ended first), and end
+    # well within the timeout: a Ctrl-C that lands in CasADi's own bare `except:`
+    # (DM_from_array) is lost there and only stops the command at the end of its run
     proc = subprocess.Popen([sys.executable, "-m", "contirobot_casadi.cli", "simulate", "-e",
-                             "B", "--no-compile", "--duration", "400", "--out", str(tmp_path)],
+                             "B", "--no-compile", "--duration", "60", "--out", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=ROOT)
     time.sleep(6.0)
@@ -465,3 +467,26 @@ def test_simulate_with_tendon_actuation_logs_tensions(tmp_path, capsys):
     assert metrics["peak_tension_N"] == np.max(res.tensions)
     head = (tmp_path / "B_impedance_force.csv").read_text().splitlines()[0]
     assert "f_6 [N]" in head and "tau_c_phi_2 [N m]" in head
+
+
+def test_ctrl_c_swallowed_by_a_bare_except_still_stops_before_writing(tmp_path, monkeypatch,
+                                                                     capsys):
+    # CasADi's DM_from_array wraps a numpy call in a bare `except:`: a Ctrl-C landing there
+    # was swallowed outright, and the command wrote its files and exited 0.
+    real = experiments.run_experiment
+
+    def run(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)  # the handler runs here, and the exception is swallowed
+        except:  # noqa: E722 - the library's bare except, on purpose
+            pass
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(experiments, "run_experiment", run)
+    handler = signal.getsignal(signal.SIGINT)
+    assert main(["simulate", "-e", "B", "--duration", "0.05", "--out", str(tmp_path)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == \
+        "contirobot: interrupted (no half-written files left)"
+    assert not list(tmp_path.iterdir())
+    assert signal.getsignal(signal.SIGINT) is handler  # the command's own handler is gone
