@@ -427,12 +427,11 @@ def _carried_planes(line: np.ndarray) -> np.ndarray:
     gap = np.isnan(line)
     if not gap.any():
         # No gap: the seed is each section's first angle, a zero first step, so the row
-        # is np.unwrap's of ``line`` itself; without a jump that is ``line + 0.0`` (the
-        # zero corrections added: -0.0 -> 0.0), the usual case, in one operation.
-        dd = line[:, 1:] - line[:, :-1]
-        if dd.size == 0 or np.abs(dd).max() < np.pi / 2:
-            return line + 0.0
-        return _unwrap_pi(np.hstack([line[:, :1], line]))[:, 1:]
+        # is np.unwrap's of ``line`` itself, its first angle through the "+ 0" too
+        # (-0.0 -> 0.0); without a jump, ``line + 0.0`` (_unwrap_pi's own shortcut).
+        up = _unwrap_pi(line)
+        up[:, :1] += 0.0
+        return up
     first = line[:, 0]
     if gap[:, 0].any():
         # the previous section's first angle went through np.unwrap's "+ 0" (-0.0 -> 0.0)
@@ -441,7 +440,7 @@ def _carried_planes(line: np.ndarray) -> np.ndarray:
     else:
         seed = first
     # (a section NaN from the start holds its seed until its first angle)
-    body = _from_previous(line, gap, axis=1, fill=seed[:, None]) if gap.any() else line
+    body = _from_previous(line, gap, axis=1, fill=seed[:, None])
     return _unwrap_pi(np.hstack([seed[:, None], body]))[:, 1:]
 
 
@@ -472,6 +471,7 @@ def _unwrap_pi(p: np.ndarray) -> np.ndarray:
     up = np.array(p, dtype=float)
     up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
     return up
+
 
 _PACKAGE = __name__.split(".")[0]
 
@@ -798,8 +798,6 @@ def _assemble(model: Model, controller: Controller, environment: Environment,
                       ["x", "x_d", "f_ext", "tau"] + (["f", "tau_c"] if extra else [])),
     }
     return [fns[name] for name in LOOP_FUNCTIONS]
-
-
 
 
 __all__ = ["Reference", "ClosedLoop", "build_loop", "inverse_dynamics_forms"]
