@@ -66,7 +66,7 @@ def compute_metrics(res, exp) -> dict:  # noqa: ANN001 - SimResult, Experiment
     m: dict = {"peak_force_N": peak, "final_force_N": float(f[-1])}
     target = exp.force_target
     if target is not None:
-        m["overshoot_pct"] = float(max(0.0, 100.0 * (peak - target) / target))  # overshoot_pct
+        m["overshoot_pct"] = overshoot_pct(f, target)
         m["settling_time_s"] = settling_time(t, f, target)
         m["ss_force_error_N"] = float(target - f[-1])
         wall = next(w for w in exp.walls if w.component == c)
