@@ -102,7 +102,12 @@ def experiment(name: str, model: Model | None = None) -> Experiment:
         return _experiment(name, model)
     fns = model.functions
     key = (name, id(fns), model.n_sections, model.p.tobytes())
-    exp = memoised(_EXPERIMENTS, key, lambda: _experiment(name, model), owner=fns)
+    return _own_dicts(memoised(_EXPERIMENTS, key, lambda: _experiment(name, model), owner=fns))
+
+
+def _own_dicts(exp: Experiment) -> Experiment:
+    """``exp`` with its own ``controllers`` and ``paper`` dicts (a memo's entry is shared;
+    the rest of it is frozen dataclasses and tuples)."""
     return dataclasses.replace(exp, controllers=dict(exp.controllers),
                                paper={k: dict(v) for k, v in exp.paper.items()})
 
@@ -350,9 +355,7 @@ def setup(name: str, controller: str | Controller, **overrides: object
     exp, loop, options, run = memoised(  # type: ignore[misc]
         _SETUPS, (name, ctrl_key, id(base), ov), lambda: _setup(name, controller, **overrides),
         owner=base)
-    exp = dataclasses.replace(exp, controllers=dict(exp.controllers),
-                              paper={k: dict(v) for k, v in exp.paper.items()})
-    return exp, loop, options, {**run, "params": run["params"].copy()}
+    return _own_dicts(exp), loop, options, {**run, "params": run["params"].copy()}
 
 
 def _setup(name: str, controller: str | Controller, **overrides: object
