@@ -219,7 +219,6 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     # the first sample's outputs: with the first chunk's when the driver logs the states
     # only (one C call fewer), else on their own after the run
     y0 = None
-    joined = None  # then the first sample and chunk as one array of states, one of outputs
     label = progress if isinstance(progress, str) else "simulating"
     t_start = time.perf_counter()
     failure = None
@@ -256,11 +255,8 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
         # (the virtual machine's chunk is always per_call samples: none past t_final)
         ts_log = np.asarray(ts_log).T[:n_k]
         if y_log is None and y0 is None:  # (k = 0: ts is the first sample)
-            first = np.vstack([ts[None, :], ts_log])
-            y_first = cl.outputs(first, prm, True)
-            # the chunk as views of these: a run of this one chunk is these arrays
-            ts_log, y0, y_log = first[1:], y_first[:1], y_first[1:]
-            joined = (first, y_first, ts_log, y_log)
+            y_first = cl.outputs(np.vstack([ts[None, :], ts_log]), prm, True)
+            y0, y_log = y_first[:1], y_first[1:]
         elif y_log is None:  # states only: the chunk's task outputs in one more C call
             y_log = cl.outputs(ts_log, prm, True)
         else:  # (the virtual machine's chunk computes every output: task's are the first)
@@ -296,12 +292,8 @@ def simulate(cl: CompiledLoop, t_final: float, s0: np.ndarray, params: np.ndarra
     wall = time.perf_counter() - t_start
     if y0 is None:
         y0 = cl.outputs(ts_rows[0][0], prm, task)
-    if joined is not None and len(y_rows) == 1 and ts_rows[1] is joined[2] \
-            and y_rows[0] is joined[3]:  # the first chunk, whole, and no other
-        tsa, ya = joined[0][: n_logs + 1], joined[1][: n_logs + 1]
-    else:
-        tsa = np.vstack(ts_rows)[: n_logs + 1]
-        ya = np.vstack([y0, *y_rows])[: n_logs + 1]
+    tsa = np.vstack(ts_rows)[: n_logs + 1]
+    ya = np.vstack([y0, *y_rows])[: n_logs + 1]
     result = result_from_log(loop, tsa, ya, outputs)
     result.meta.update({"controller": loop.controller.kind, "method": opt.method,
                         "dt": opt.dt, "newton_iters": opt.newton_iters,
